@@ -1,0 +1,3 @@
+from spotcli.cli import main
+
+main()

@@ -1,0 +1,171 @@
+"""Moment family: centre-of-gravity estimators, vectorised over the batch.
+
+These are the classic baselines the four seed papers compare against
+(paper 000 §III, paper 001 eq. 1-2 and §II, paper 002 eq. 1, paper 003 §1).
+All return frame coordinates in the package convention (0-based, pixel centres
+on integers, x = column, y = row).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from spotcli.centroid.registry import Param, register
+from spotcli.flags import Flag
+
+
+def weighted_centroid(weights: np.ndarray, batch) -> dict[str, np.ndarray]:
+    """First moments of ``weights`` (n, h, w) in frame coordinates.
+
+    ``x = x0 + Σ w·c / Σ w`` (paper 001 eq. 1). A spot whose weight sum is not
+    positive gets NaN and ``Flag.FAILED``.
+    """
+    w = np.where(batch.mask, weights, 0.0)
+    s = w.sum(axis=(1, 2))
+    h, wd = batch.shape
+    sx = w.sum(axis=1) @ np.arange(wd, dtype=np.float64)
+    sy = w.sum(axis=2) @ np.arange(h, dtype=np.float64)
+    ok = s > 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x = np.where(ok, sx / s, np.nan) + batch.x0
+        y = np.where(ok, sy / s, np.nan) + batch.y0
+    flag = np.where(ok, 0, int(Flag.FAILED))
+    return {"x": x, "y": y, "flag": flag, "flux": s}
+
+
+def threshold_level(batch, threshold: float | None, k: float) -> np.ndarray:
+    """Per-spot threshold in ADU: ``threshold`` if given, else background + k·noise."""
+    if threshold is not None:
+        return np.full(batch.n, float(threshold))
+    return batch.background + k * batch.noise
+
+
+@register(
+    "cg",
+    summary="Centre of gravity of background-subtracted pixels",
+    paper="baseline; paper 001 eq. 1, paper 003 eq. 1",
+    equation="x = Σ I·x / Σ I",
+)
+def cg(batch):
+    """Plain centre of gravity on background-subtracted pixels (paper 001 eq. 1).
+
+    Negative pixels are kept, as in ``photutils.centroids.centroid_com``.
+    """
+    return weighted_centroid(batch.subtracted(), batch)
+
+
+@register(
+    "cgt",
+    summary="Thresholded centre of gravity, threshold subtracted",
+    paper="baseline; paper 000 eq. 2, paper 001 eq. 2",
+    equation="x = Σ (I-T)·x / Σ (I-T) over I > T",
+    params=(
+        Param("threshold", None, "absolute threshold T in ADU (default: background + k·noise)"),
+        Param("k", 3.0, "threshold in units of the background noise when T is not given"),
+    ),
+)
+def cgt(batch, threshold=None, k=3.0):
+    """CG of ``I - T`` over pixels with ``I > T``; T is subtracted (paper 001 eq. 2)."""
+    t = threshold_level(batch, threshold, k)[:, None, None]
+    return weighted_centroid(np.clip(batch.data - t, 0.0, None), batch)
+
+
+@register(
+    "wcg",
+    summary="Squared-gray weighted centre of gravity",
+    paper="baseline; paper 003 §1 (SWCG)",
+    equation="x = Σ I²·x / Σ I²",
+)
+def wcg(batch):
+    """Square-weighted CG: weights are the squared background-subtracted values,
+    negatives clipped to 0 first (paper 003 §1)."""
+    s = np.clip(batch.subtracted(), 0.0, None)
+    out = weighted_centroid(s * s, batch)
+    out["flux"] = s.sum(axis=(1, 2))
+    return out
+
+
+@register(
+    "fcg",
+    summary="Median-filtered (3x3) centre of gravity above a threshold",
+    paper="baseline; paper 000 §III (filtered CG)",
+    equation="x = CG(median3x3(I) - T)",
+    params=(
+        Param("size", 3, "median filter size (odd)", int),
+        Param("k", 3.0, "threshold in units of the background noise"),
+        Param("threshold", None, "absolute threshold T in ADU (default: background + k·noise)"),
+    ),
+)
+def fcg(batch, size=3, k=3.0, threshold=None):
+    """Median-filter each cutout, then thresholded CG (paper 000 §III's filtered CG).
+
+    The median filter is applied per cutout (no mixing across spots); masked
+    pixels are filled with the background before filtering.
+    """
+    from scipy.ndimage import median_filter
+
+    if size < 1 or size % 2 == 0:
+        raise ValueError(f"parameter 'size' must be a positive odd integer, got {size}")
+    filled = np.where(batch.mask, batch.data, batch.background[:, None, None])
+    filt = median_filter(filled, size=(1, size, size), mode="nearest")
+    t = threshold_level(batch, threshold, k)[:, None, None]
+    return weighted_centroid(np.clip(filt - t, 0.0, None), batch)
+
+
+@register(
+    "iwcog",
+    summary="Iteratively weighted CoG with a re-centred Gaussian weight",
+    paper="Baker & Moallem 2007 (cited in papers 001, 002)",
+    equation="x_{k+1} = Σ I·W_k·x / Σ I·W_k, W_k = exp(-r_k²/2s²)",
+    params=(
+        Param("sigma", None, "weight sigma in px (default: from second moments)"),
+        Param("tol", 1e-4, "stop when the shift is below this (px)"),
+        Param("max_iter", 50, "iteration cap", int),
+    ),
+)
+def iwcog(batch, sigma=None, tol=1e-4, max_iter=50):
+    """Iteratively weighted centre of gravity (Baker & Moallem 2007).
+
+    The weight is a Gaussian of width ``sigma`` (default: the spot's RMS width
+    from clipped second moments, at least 0.5 px) re-centred on the current
+    estimate each iteration, starting from the CG. All spots iterate together;
+    each stops when its shift falls below ``tol``.
+    """
+    s = np.clip(batch.subtracted(), 0.0, None)
+    start = weighted_centroid(s, batch)
+    xx, yy = batch.grid()
+    cx = start["x"] - batch.x0
+    cy = start["y"] - batch.y0
+    ok = np.isfinite(cx)
+    cx = np.where(ok, cx, 0.0)
+    cy = np.where(ok, cy, 0.0)
+    if sigma is None:
+        tot = np.maximum(s.sum(axis=(1, 2)), 1e-300)
+        r2 = (xx - cx[:, None, None]) ** 2 + (yy - cy[:, None, None]) ** 2
+        sig = np.sqrt(np.maximum((s * r2).sum(axis=(1, 2)) / tot / 2.0, 0.25))
+    else:
+        sig = np.full(batch.n, float(sigma))
+    inv2s2 = 1.0 / (2.0 * sig**2)
+    active = ok.copy()
+    iters = np.zeros(batch.n, dtype=np.int64)
+    for _ in range(max_iter):
+        if not active.any():
+            break
+        wgt = s * np.exp(-((xx - cx[:, None, None]) ** 2 + (yy - cy[:, None, None]) ** 2) * inv2s2[:, None, None])
+        sw = wgt.sum(axis=(1, 2))
+        good = sw > 0
+        nx = np.where(good, (wgt * xx).sum(axis=(1, 2)) / np.where(good, sw, 1), cx)
+        ny = np.where(good, (wgt * yy).sum(axis=(1, 2)) / np.where(good, sw, 1), cy)
+        shift = np.hypot(nx - cx, ny - cy)
+        cx = np.where(active, nx, cx)
+        cy = np.where(active, ny, cy)
+        iters += active
+        active &= shift >= tol
+    flag = np.where(ok, 0, int(Flag.FAILED)) | np.where(active, int(Flag.NOT_CONVERGED), 0)
+    return {
+        "x": np.where(ok, cx + batch.x0, np.nan),
+        "y": np.where(ok, cy + batch.y0, np.nan),
+        "flag": flag,
+        "flux": start["flux"],
+        "iterations": iters,
+    }

@@ -1,0 +1,154 @@
+"""Simulator of Gaussian spots on a camera: the source of ground truth.
+
+Spot model (package pixel convention): a 2-D Gaussian of total signal ``flux``
+electrons centred at ``(x, y)``; pixel ``(r, c)`` covers
+``[c - 0.5, c + 0.5] x [r - 0.5, r + 0.5]``. ``sampling="integrated"`` (default)
+integrates the Gaussian over each pixel with error functions;
+``sampling="point"`` samples the density at the pixel centre (the variant some
+papers use). The camera adds a uniform background (e⁻/px), Poisson shot noise,
+Gaussian read noise (e⁻), converts to ADU with ``gain`` (e⁻/ADU) and
+``offset`` (ADU), then optionally quantises and clips to ``bit_depth`` bits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import erf
+
+from spotcli.batch import Camera, SpotBatch, from_cutouts
+
+_SQRT2 = np.sqrt(2.0)
+
+
+def axis_profile(centre, sigma, n: int, sampling: str = "integrated") -> np.ndarray:
+    """Fraction of a unit 1-D Gaussian falling in pixels ``0..n-1``: shape (k, n)."""
+    c = np.atleast_1d(np.asarray(centre, dtype=np.float64))[:, None]
+    s = np.atleast_1d(np.asarray(sigma, dtype=np.float64))[:, None]
+    edges = np.arange(n, dtype=np.float64)[None, :]
+    if sampling == "integrated":
+        return 0.5 * (erf((edges + 0.5 - c) / (_SQRT2 * s)) - erf((edges - 0.5 - c) / (_SQRT2 * s)))
+    if sampling == "point":
+        return np.exp(-0.5 * ((edges - c) / s) ** 2) / (np.sqrt(2 * np.pi) * s)
+    raise ValueError(f"sampling must be 'integrated' or 'point', got '{sampling}'")
+
+
+def spot_fraction(x, y, sigma_x, sigma_y, shape, sampling="integrated") -> np.ndarray:
+    """(k, h, w) fraction of each spot's flux per pixel of an ``(h, w)`` grid."""
+    h, w = shape
+    ex = axis_profile(x, sigma_x, w, sampling)
+    ey = axis_profile(y, sigma_y, h, sampling)
+    return ey[:, :, None] * ex[:, None, :]
+
+
+def expose(expected_e, camera: Camera, rng, shot_noise=True, bit_depth=None) -> np.ndarray:
+    """Electrons → ADU with shot noise, read noise, gain, offset, quantisation."""
+    e = np.asarray(expected_e, dtype=np.float64)
+    if shot_noise:
+        e = rng.poisson(np.clip(e, 0, None)).astype(np.float64)
+    if camera.read_noise > 0:
+        e = e + rng.normal(0.0, camera.read_noise, e.shape)
+    adu = e / camera.gain + camera.offset
+    if bit_depth:
+        adu = np.clip(np.round(adu), 0, 2**bit_depth - 1)
+    return adu
+
+
+def salt_and_pepper(adu: np.ndarray, density: float, full_scale: float, rng) -> np.ndarray:
+    """Set a fraction ``density`` of pixels to 0 or ``full_scale`` at random (paper 000 §III-C)."""
+    if density <= 0:
+        return adu
+    out = adu.copy()
+    hit = rng.random(out.shape) < density
+    out[hit] = np.where(rng.random(int(hit.sum())) < 0.5, 0.0, full_scale)
+    return out
+
+
+@dataclass
+class Truth:
+    x: np.ndarray  #: frame x of each spot
+    y: np.ndarray
+    flux: np.ndarray  #: electrons
+    sigma_x: np.ndarray
+    sigma_y: np.ndarray
+
+
+def simulate_batch(
+    n: int,
+    shape=(11, 11),
+    *,
+    sigma=1.0,
+    sigma_y=None,
+    flux=1e4,
+    background=0.0,
+    camera: Camera | None = None,
+    shot_noise=True,
+    bit_depth=None,
+    sampling="integrated",
+    salt_pepper=0.0,
+    offset_range=0.5,
+    x=None,
+    y=None,
+    seed=None,
+    rng=None,
+) -> tuple[SpotBatch, Truth]:
+    """``n`` independent cutouts with one spot each, for Monte Carlo.
+
+    Centres default to the cutout centre plus a uniform offset in
+    ``[-offset_range, offset_range)``. ``flux`` and ``background`` are in
+    electrons; the batch's ``background`` is the true level in ADU, ``noise``
+    the true background noise in ADU, ``saturation`` the ADC full scale.
+    """
+    camera = camera or Camera()
+    rng = rng if rng is not None else np.random.default_rng(seed)
+    h, w = shape
+    if x is None:
+        x = (w - 1) / 2 + rng.uniform(-offset_range, offset_range, n)
+    if y is None:
+        y = (h - 1) / 2 + rng.uniform(-offset_range, offset_range, n)
+    x = np.broadcast_to(np.asarray(x, dtype=np.float64), (n,)).copy()
+    y = np.broadcast_to(np.asarray(y, dtype=np.float64), (n,)).copy()
+    sx = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (n,)).copy()
+    sy = sx.copy() if sigma_y is None else np.broadcast_to(np.asarray(sigma_y, float), (n,)).copy()
+    f = np.broadcast_to(np.asarray(flux, dtype=np.float64), (n,)).copy()
+    expected = f[:, None, None] * spot_fraction(x, y, sx, sy, shape, sampling) + background
+    adu = expose(expected, camera, rng, shot_noise, bit_depth)
+    full = 2.0**bit_depth - 1 if bit_depth else np.inf
+    adu = salt_and_pepper(adu, salt_pepper, full if bit_depth else adu.max(), rng)
+    bg_adu = background / camera.gain + camera.offset
+    noise = np.sqrt((background if shot_noise else 0.0) + camera.read_noise**2) / camera.gain
+    batch = from_cutouts(adu, background=bg_adu, noise=noise, saturation=full, camera=camera)
+    return batch, Truth(x, y, f, sx, sy)
+
+
+def render_frame(shape, x, y, sigma_x, sigma_y, flux, background=0.0, sampling="integrated"):
+    """Expected electrons of a full frame with several spots (no noise).
+
+    Separable model: ``frame = Ey.T @ (flux · Ex)``, one matrix product.
+    """
+    h, w = shape
+    ex = axis_profile(x, sigma_x, w, sampling) * np.asarray(flux, dtype=np.float64).reshape(-1, 1)
+    ey = axis_profile(y, sigma_y, h, sampling)
+    return ey.T @ ex + background
+
+
+def place_spots(n, shape, min_sep, margin, rng, max_tries=10000) -> tuple[np.ndarray, np.ndarray]:
+    """Random positions at least ``min_sep`` px apart and ``margin`` px from the border."""
+    h, w = shape
+    xs: list[float] = []
+    ys: list[float] = []
+    tries = 0
+    while len(xs) < n and tries < max_tries:
+        tries += 1
+        cx = rng.uniform(margin, w - 1 - margin)
+        cy = rng.uniform(margin, h - 1 - margin)
+        if all((cx - a) ** 2 + (cy - b) ** 2 >= min_sep**2 for a, b in zip(xs, ys, strict=True)):
+            xs.append(cx)
+            ys.append(cy)
+    if len(xs) < n:
+        raise ValueError(
+            f"could not place {n} spots {min_sep} px apart in a {w}x{h} frame; "
+            "lower --spots or --min-sep"
+        )
+    return np.array(xs), np.array(ys)
