@@ -152,3 +152,115 @@ def place_spots(n, shape, min_sep, margin, rng, max_tries=10000) -> tuple[np.nda
             "lower --spots or --min-sep"
         )
     return np.array(xs), np.array(ys)
+
+
+def sweep_offsets(frames: int, step_x: float, step_y: float, per_position: int):
+    """Commanded offset of each frame of a sweep: position ``p = frame // K``
+    moves by ``p·step`` px. Returns (position, dx, dy) arrays."""
+    if per_position < 1:
+        raise ValueError(f"frames per position must be >= 1, got {per_position}")
+    pos = np.arange(frames) // per_position
+    return pos, pos * step_x, pos * step_y
+
+
+def simulate_sequence(
+    outdir,
+    *,
+    frames: int = 10,
+    shape=(256, 256),
+    spots: int = 10,
+    min_sep: float = 15.0,
+    sigma_x: float = 1.2,
+    sigma_y: float | None = None,
+    flux: float | None = 2e4,
+    peak: float | None = None,
+    background: float = 100.0,
+    camera: Camera | None = None,
+    shot_noise: bool = True,
+    bit_depth: int | None = 16,
+    salt_pepper: float = 0.0,
+    sampling: str = "integrated",
+    fmt: str = "fits",
+    cube: bool = False,
+    seed: int | None = 0,
+    step_x: float = 0.0,
+    step_y: float = 0.0,
+    frames_per_position: int = 1,
+    start: tuple[float, float] | None = None,
+    margin: float = 8.0,
+) -> dict:
+    """Write a frame sequence plus ``truth.csv`` (and ``positions.csv`` for a
+    sweep) into ``outdir``. Spot positions are drawn once (a static scene); a
+    sweep (``step_x``/``step_y`` ≠ 0) moves every spot by the commanded offset
+    of its position. Deterministic for a given ``seed``. ``flux`` is the total
+    signal in electrons; alternatively ``peak`` is the Gaussian amplitude in
+    electrons (flux = 2π·σx·σy·peak). Returns a summary dict.
+    """
+    import os
+
+    import pandas as pd
+
+    from spotcli.io import atomic_write_csv, write_frames
+
+    camera = camera or Camera()
+    sy = sigma_x if sigma_y is None else sigma_y
+    if peak is not None:
+        flux = 2 * np.pi * sigma_x * sy * peak
+    if flux is None or flux < 0:
+        raise ValueError("give a non-negative --flux or --peak")
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    pos, dx, dy = sweep_offsets(frames, step_x, step_y, frames_per_position)
+    travel_x, travel_y = abs(dx[-1]), abs(dy[-1])
+    if start is not None:
+        bx, by = np.array([start[0]]), np.array([start[1]])
+        if spots != 1:
+            raise ValueError("--start places one spot; use --spots 1")
+    else:
+        if travel_x > w - 2 * margin or travel_y > h - 2 * margin:
+            raise ValueError(
+                f"sweep travel ({travel_x:g}, {travel_y:g}) px does not fit a {w}x{h} frame"
+            )
+        bx, by = place_spots(spots, (h - travel_y, w - travel_x), min_sep, margin, rng)
+        bx = bx + (np.minimum(dx.min(), 0) * -1)
+        by = by + (np.minimum(dy.min(), 0) * -1)
+    os.makedirs(outdir, exist_ok=True)
+    full = 2.0**bit_depth - 1 if bit_depth else np.inf
+    dtype = np.uint8 if bit_depth and bit_depth <= 8 else np.uint16 if bit_depth else np.float32
+    ext = {"fits": "fits", "tiff": "tif"}[fmt]
+    truth_rows = []
+    stack = []
+    files = []
+    for f in range(frames):
+        x = bx + dx[f]
+        y = by + dy[f]
+        expected = render_frame(shape, x, y, sigma_x, sy, flux, background, sampling)
+        adu = expose(expected, camera, rng, shot_noise, bit_depth)
+        adu = salt_and_pepper(adu, salt_pepper, full if bit_depth else float(adu.max()), rng)
+        img = adu.astype(dtype)
+        for k in range(len(x)):
+            truth_rows.append((f, k, x[k], y[k], flux, sigma_x, sy))
+        if cube:
+            stack.append(img)
+        else:
+            name = os.path.join(outdir, f"frame_{f:05d}.{ext}")
+            write_frames(name, img, fmt, header=_header(full))
+            files.append(name)
+    if cube:
+        name = os.path.join(outdir, f"frames.{ext}")
+        write_frames(name, np.stack(stack), fmt, header=_header(full))
+        files.append(name)
+    truth = pd.DataFrame(
+        truth_rows, columns=["frame", "spot", "x_true", "y_true", "flux", "sigma_x", "sigma_y"]
+    )
+    atomic_write_csv(truth, os.path.join(outdir, "truth.csv"))
+    if step_x or step_y:
+        positions = pd.DataFrame(
+            {"frame": np.arange(frames), "position": pos, "x_cmd": bx[0] + dx, "y_cmd": by[0] + dy}
+        )
+        atomic_write_csv(positions, os.path.join(outdir, "positions.csv"))
+    return {"files": files, "frames": frames, "spots": len(bx), "saturation": full}
+
+
+def _header(full: float) -> dict:
+    return {"SATURATE": float(full)} if np.isfinite(full) else {}

@@ -151,7 +151,9 @@ def iwcog(batch, sigma=None, tol=1e-4, max_iter=50):
     for _ in range(max_iter):
         if not active.any():
             break
-        wgt = s * np.exp(-((xx - cx[:, None, None]) ** 2 + (yy - cy[:, None, None]) ** 2) * inv2s2[:, None, None])
+        wgt = s * np.exp(
+            -((xx - cx[:, None, None]) ** 2 + (yy - cy[:, None, None]) ** 2) * inv2s2[:, None, None]
+        )
         sw = wgt.sum(axis=(1, 2))
         good = sw > 0
         nx = np.where(good, (wgt * xx).sum(axis=(1, 2)) / np.where(good, sw, 1), cx)

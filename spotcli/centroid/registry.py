@@ -118,7 +118,9 @@ def parse_params(method: Method, items) -> dict:
     for key, value in pairs:
         if key not in known:
             hint = ", ".join(known) if known else "none"
-            raise ValueError(f"method '{method.name}' has no parameter '{key}' (parameters: {hint})")
+            raise ValueError(
+                f"method '{method.name}' has no parameter '{key}' (parameters: {hint})"
+            )
         out[key] = known[key].parse(value) if isinstance(value, str) else value
     return out
 
@@ -157,6 +159,8 @@ def run(name: str, batch, **params) -> dict[str, np.ndarray]:
     for k, v in out.items():
         v = np.asarray(v)
         if v.shape != (n,):
-            raise RuntimeError(f"method '{name}' returned '{k}' of shape {v.shape}, expected ({n},)")
+            raise RuntimeError(
+                f"method '{name}' returned '{k}' of shape {v.shape}, expected ({n},)"
+            )
         out[k] = v
     return out

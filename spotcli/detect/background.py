@@ -1,0 +1,141 @@
+"""Background level and noise of a frame.
+
+``global``: one sigma-clipped median over the frame with a MAD-based sigma
+(σ = 1.4826·MAD, 3σ clipping until stable, at most 10 rounds), computed on an
+evenly strided subsample of at most 2¹⁸ finite pixels for speed.
+
+``mesh``: a local map like SExtractor/SEP: the same clipped statistics in
+boxes of ``box`` px, a ``filter``×``filter`` median filter over the mesh, then
+bicubic interpolation back to full resolution.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MAX_SAMPLES = 1 << 18
+
+
+@dataclass
+class Background:
+    level: np.ndarray | float  #: scalar (global) or (H, W) map (mesh), ADU
+    rms: np.ndarray | float  #: scalar or (H, W) map, ADU
+    mode: str
+    global_level: float  #: scalar summary: median of the level
+    global_rms: float  #: scalar summary: median of the rms
+
+    def at(self, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Level and rms at integer pixel positions."""
+        if np.ndim(self.level) == 0:
+            n = np.shape(rows)
+            return np.full(n, float(self.level)), np.full(n, float(self.rms))
+        return self.level[rows, cols], self.rms[rows, cols]
+
+
+def clipped_stats(
+    values: np.ndarray, nsigma: float = 3.0, max_iter: int = 10
+) -> tuple[float, float]:
+    """Sigma-clipped median and MAD-based sigma of a 1-D array of finite values."""
+    v = values
+    med, sig = np.nan, np.nan
+    for _ in range(max_iter):
+        if v.size == 0:
+            break
+        med = float(np.median(v))
+        sig = 1.4826 * float(np.median(np.abs(v - med)))
+        if sig == 0:
+            # Quantised, nearly constant data: fall back to the standard deviation.
+            sig = float(np.std(v))
+        keep = np.abs(v - med) <= nsigma * sig if sig > 0 else np.ones(v.size, bool)
+        if keep.all():
+            break
+        v = v[keep]
+    return med, sig
+
+
+def _subsample(img: np.ndarray, bad: np.ndarray | None) -> np.ndarray:
+    step = max(1, int(np.ceil(np.sqrt(img.size / MAX_SAMPLES))))
+    sub = img[::step, ::step]
+    ok = np.isfinite(sub)
+    if bad is not None:
+        ok &= ~bad[::step, ::step]
+    return sub[ok]
+
+
+def _box_stats(img: np.ndarray, bad: np.ndarray | None, box: int) -> tuple[np.ndarray, np.ndarray]:
+    """Clipped median and sigma per box: one vectorised pass per clipping round."""
+    h, w = img.shape
+    ny, nx = -(-h // box), -(-w // box)
+    pad = np.full((ny * box, nx * box), np.nan)
+    valid = np.isfinite(img) if bad is None else np.isfinite(img) & ~bad
+    pad[:h, :w] = np.where(valid, img, np.nan)
+    cells = pad.reshape(ny, box, nx, box).transpose(0, 2, 1, 3).reshape(ny, nx, box * box)
+    for _ in range(5):
+        med = np.nanmedian(cells, axis=2)
+        sig = 1.4826 * np.nanmedian(np.abs(cells - med[..., None]), axis=2)
+        clip = np.abs(cells - med[..., None]) > 3.0 * sig[..., None]
+        if not clip.any():
+            break
+        cells = np.where(clip, np.nan, cells)
+    return med, sig
+
+
+def estimate_background(
+    img: np.ndarray,
+    bad: np.ndarray | None = None,
+    mode: str = "global",
+    box: int = 64,
+    filter_size: int = 3,
+) -> Background:
+    """Background level and noise (see module docstring). Raises ValueError on
+    a frame with no usable pixels."""
+    if mode == "global":
+        vals = _subsample(img, bad)
+        if vals.size == 0:
+            raise ValueError("frame has no finite pixels")
+        med, sig = clipped_stats(vals)
+        return Background(med, sig, "global", med, sig)
+    if mode != "mesh":
+        raise ValueError(f"background mode must be 'global' or 'mesh', got '{mode}'")
+    from scipy.ndimage import median_filter
+
+    if box < 4:
+        raise ValueError(f"background box size must be at least 4 px, got {box}")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med, sig = _box_stats(img, bad, box)
+    if not np.isfinite(med).any():
+        raise ValueError("frame has no finite pixels")
+    # Empty boxes take the global value, then the mesh is median-filtered (SExtractor BACK_FILTERSIZE).
+    gmed, gsig = np.nanmedian(med), np.nanmedian(sig)
+    med = np.where(np.isfinite(med), med, gmed)
+    sig = np.where(np.isfinite(sig), sig, gsig)
+    if filter_size > 1:
+        med = median_filter(med, size=filter_size, mode="nearest")
+        sig = median_filter(sig, size=filter_size, mode="nearest")
+    h, w = img.shape
+    # Interpolate box centres to pixels: bicubic on the mesh, box centres aligned.
+    level = _upsample(med, (h, w), box)
+    rms = _upsample(sig, (h, w), box)
+    return Background(level, rms, "mesh", float(gmed), float(gsig))
+
+
+def _upsample(mesh: np.ndarray, shape, box: int) -> np.ndarray:
+    """Bicubic interpolation of a mesh whose node (j, i) sits at pixel
+    ((j + 0.5)·box - 0.5, (i + 0.5)·box - 0.5); constant extrapolation."""
+    from scipy.interpolate import RectBivariateSpline
+
+    h, w = shape
+    ny, nx = mesh.shape
+    yc = (np.arange(ny) + 0.5) * box - 0.5
+    xc = (np.arange(nx) + 0.5) * box - 0.5
+    if ny < 2 or nx < 2:
+        return np.full(shape, float(np.mean(mesh)))
+    spline = RectBivariateSpline(yc, xc, mesh, kx=min(3, ny - 1), ky=min(3, nx - 1))
+    yy = np.clip(np.arange(h, dtype=float), yc[0], yc[-1])
+    xx = np.clip(np.arange(w, dtype=float), xc[0], xc[-1])
+    return spline(yy, xx)

@@ -1,0 +1,86 @@
+"""Cut the batch of spot cutouts from a frame."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from spotcli.batch import Camera, SpotBatch
+from spotcli.detect.background import Background
+from spotcli.detect.components import Detection
+from spotcli.flags import Flag
+
+
+def window_sizes(det: Detection, window: int | str, margin: int = 2) -> np.ndarray:
+    """Side of each spot's square window: ``window`` (odd int) for all, or for
+    ``"auto"`` the component bounding box plus ``margin`` px each side, made odd."""
+    if window == "auto":
+        side = np.maximum(det.bbox[:, 2], det.bbox[:, 3]) + 2 * margin
+        side = np.maximum(side, 5)
+        return side + (side % 2 == 0)
+    n = int(window)
+    if n < 3 or n % 2 == 0:
+        raise ValueError(f"--window must be an odd integer >= 3 or 'auto', got {window}")
+    return np.full(det.n, n, dtype=np.int64)
+
+
+def cut_batches(
+    img: np.ndarray,
+    det: Detection,
+    background: Background,
+    bad: np.ndarray | None = None,
+    window: int | str = "auto",
+    margin: int = 2,
+    saturation: float = np.inf,
+    camera: Camera | None = None,
+) -> list[tuple[np.ndarray, SpotBatch]]:
+    """One :class:`SpotBatch` per distinct window size, with the indices (into
+    the detection arrays) of the spots it holds. Windows are centred on the peak
+    pixel; pixels outside the frame or bad are masked (``CLIPPED``, ``MASKED``).
+    A mesh background is flattened inside each window (``data - map + map(peak)``)
+    so methods see a constant background ``batch.background``."""
+    h, w = img.shape
+    sizes = window_sizes(det, window, margin)
+    valid_img = np.isfinite(img) if bad is None else np.isfinite(img) & ~bad
+    lvl_peak, rms_peak = background.at(det.peak_y, det.peak_x)
+    out = []
+    for n in np.unique(sizes):
+        idx = np.nonzero(sizes == n)[0]
+        half = n // 2
+        y0 = det.peak_y[idx] - half
+        x0 = det.peak_x[idx] - half
+        rows = y0[:, None] + np.arange(n)
+        cols = x0[:, None] + np.arange(n)
+        in_r = (rows >= 0) & (rows < h)
+        in_c = (cols >= 0) & (cols < w)
+        rr = np.clip(rows, 0, h - 1)[:, :, None]
+        cc = np.clip(cols, 0, w - 1)[:, None, :]
+        inside = in_r[:, :, None] & in_c[:, None, :]
+        data = img[rr, cc].astype(np.float64)
+        good = inside & valid_img[rr, cc]
+        if np.ndim(background.level):
+            data = data - background.level[rr, cc] + lvl_peak[idx, None, None]
+        lab = det.labels[rr, cc]
+        own = det.label[idx][:, None, None]
+        flag = det.flag[idx].copy()
+        flag |= np.where((~inside).any(axis=(1, 2)), int(Flag.CLIPPED), 0)
+        flag |= np.where((inside & ~good).any(axis=(1, 2)), int(Flag.MASKED), 0)
+        flag |= np.where(
+            (inside & (lab != 0) & (lab != own)).any(axis=(1, 2)), int(Flag.NEIGHBOR), 0
+        )
+        raw = img[rr, cc]
+        flag |= np.where((good & (raw >= saturation)).any(axis=(1, 2)), int(Flag.SATURATED), 0)
+        batch = SpotBatch(
+            data=np.where(good, data, 0.0),
+            x0=x0,
+            y0=y0,
+            mask=good,
+            background=lvl_peak[idx],
+            noise=rms_peak[idx],
+            peak=det.peak[idx],
+            npix=det.npix[idx],
+            flag=flag,
+            saturation=saturation,
+            camera=camera or Camera(),
+        )
+        out.append((idx, batch))
+    return out

@@ -1,0 +1,278 @@
+"""The frame loop: ingest → calibrate → detect → cut → centroid → table.
+
+Frames are processed independently: nothing is carried from one frame to the
+next except explicit inputs (settings, calibration frames, the parameters a
+method's ``calibrate`` hook fixed on the first frame). A frame that cannot be
+processed is recorded in ``RunResult.skipped`` and the run goes on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from spotcli.batch import Camera
+from spotcli.flags import Flag
+
+#: Fixed leading columns of the centroid CSV (method extras follow).
+COLUMNS = [
+    "frame",
+    "file",
+    "frame_in_file",
+    "spot",
+    "x",
+    "y",
+    "flux",
+    "background",
+    "peak",
+    "npix",
+    "flag",
+    "method",
+]
+
+
+@dataclass
+class Settings:
+    """Every option that changes the numbers; recorded in the sidecar JSON."""
+
+    hdu: int | str | None = None
+    invert: bool = False
+    dark: str | None = None
+    flat: str | None = None
+    mask: str | None = None
+    background: str = "global"
+    back_size: int = 64
+    back_filter: int = 3
+    threshold: float = 5.0
+    threshold_adu: float | None = None
+    smooth: bool = False
+    min_area: int = 5
+    max_area: int | None = None
+    saturation: float | None = None
+    window: int | str = "auto"
+    margin: int = 2
+    gain: float = 1.0
+    read_noise: float = 0.0
+    offset: float = 0.0
+    pixel_size: float | None = None
+    crlb: bool = False
+
+    def camera(self) -> Camera:
+        return Camera(self.gain, self.read_noise, self.offset)
+
+
+@dataclass
+class RunResult:
+    table: object  #: pandas DataFrame (COLUMNS + extras)
+    skipped: list = field(default_factory=list)  #: spotcli.io.Skipped entries
+    frames: int = 0  #: frames processed
+    spots: int = 0
+    failed: int = 0  #: spots with Flag.FAILED
+    frame_stats: list = field(default_factory=list)  #: per-frame background/noise/threshold
+    method_params: dict = field(default_factory=dict)  #: parameters actually used
+    settings: dict = field(default_factory=dict)
+
+
+def frame_batches(data, bad, settings: Settings, saturation: float):
+    """Detect spots in one calibrated frame and cut their batches.
+
+    Returns ``(background, detection, [(indices, batch), ...])``; raises
+    ValueError with a one-line reason for a frame that cannot be used.
+    """
+    from spotcli.detect import cut_batches, detect, estimate_background
+
+    if data.ndim != 2 or min(data.shape) < 3:
+        raise ValueError(f"image too small for detection ({'x'.join(map(str, data.shape[::-1]))})")
+    bg = estimate_background(
+        data, bad, settings.background, settings.back_size, settings.back_filter
+    )
+    if settings.threshold_adu is None and not bg.global_rms > 0:
+        raise ValueError(
+            f"constant frame (all pixels {bg.global_level:g}): noise is 0, use --threshold-adu"
+        )
+    det = detect(
+        data,
+        bg,
+        bad,
+        settings.threshold,
+        settings.threshold_adu,
+        settings.smooth,
+        settings.min_area,
+        settings.max_area,
+    )
+    batches = cut_batches(
+        data, det, bg, bad, settings.window, settings.margin, saturation, settings.camera()
+    )
+    return bg, det, batches
+
+
+def centroid_frame(batches, det, method: str | None, params: dict, settings: Settings) -> dict:
+    """Run ``method`` on every batch of a frame; columns as arrays in detection order."""
+    from spotcli.centroid import run
+
+    n = det.n
+    cols: dict[str, np.ndarray] = {
+        "x": det.peak_x.astype(np.float64),
+        "y": det.peak_y.astype(np.float64),
+        "flux": det.flux.astype(np.float64),
+        "background": np.zeros(n),
+        "peak": det.peak.astype(np.float64),
+        "npix": det.npix,
+        "flag": det.flag.copy(),
+    }
+    for idx, batch in batches:
+        cols["background"][idx] = batch.background
+        cols["flag"][idx] = batch.flag
+        if method is None:
+            continue
+        out = run(method, batch, **params)
+        if settings.crlb:
+            from spotcli.crlb import add_crlb
+
+            out = add_crlb(batch, out)
+        for k, v in out.items():
+            if k not in cols:
+                cols[k] = np.full(n, np.nan if v.dtype.kind == "f" else 0, dtype=v.dtype)
+            cols[k][idx] = v
+    if method is None:
+        cols.update(
+            bbox_x=det.bbox[:, 0],
+            bbox_y=det.bbox[:, 1],
+            bbox_w=det.bbox[:, 2],
+            bbox_h=det.bbox[:, 3],
+        )
+    return cols
+
+
+def run_centroid(
+    inputs: list[str],
+    method: str | None,
+    params: dict | None = None,
+    progress: Callable[[int, int | None], None] | None = None,
+    notify: Callable[[str], None] | None = None,
+    calibration_inputs: list[str] | None = None,
+    **settings,
+) -> RunResult:
+    """Centroid every spot of every frame of ``inputs`` with ``method``
+    (``None``: detection only, x/y are the peak pixel). A method with a
+    ``calibrate`` hook fills its unset parameters from the spots of
+    ``calibration_inputs`` (all their frames) or else the first frame with
+    spots. ``settings`` are
+    :class:`Settings` fields. Raises ``spotcli.io.InputError`` for unusable
+    arguments (missing paths, bad calibration frames); a bad frame or file is
+    skipped and reported, never fatal.
+    """
+    import pandas as pd
+
+    from spotcli import io
+    from spotcli.centroid import get
+
+    s = Settings(**settings)
+    m = get(method) if method is not None else None
+    params = dict(params or {})
+    paths = io.expand_inputs(inputs)
+    cal = io.Calibration.load(s.dark, s.flat, s.mask, hdu=s.hdu)
+    total = io.count_frames(paths, s.hdu)
+    result = RunResult(table=None, settings=asdict(s))
+    chunks = []
+    first_shape = None
+    pending_calibration = m is not None and m.calibrate is not None
+    if pending_calibration and calibration_inputs:
+        _calibrate(m, params, _collect_batches(calibration_inputs, s, cal))
+        pending_calibration = False
+    done = 0
+    for item in io.iter_frames(paths, hdu=s.hdu, invert=s.invert, notify=notify):
+        if isinstance(item, io.Skipped):
+            result.skipped.append(item)
+            continue
+        frame = item
+        try:
+            if first_shape is None:
+                first_shape = frame.data.shape
+            elif frame.data.shape != first_shape:
+                raise ValueError(
+                    f"frame is {_wh(frame.data.shape)} but the first frame was {_wh(first_shape)};"
+                    " one run needs frames of one size"
+                )
+            data, bad = cal.apply(frame)
+            sat = s.saturation if s.saturation is not None else frame.saturation
+            bg, det, batches = frame_batches(data, bad, s, sat)
+            if pending_calibration and det.n:
+                _calibrate(m, params, [b for _, b in batches])
+                pending_calibration = False
+            cols = centroid_frame(batches, det, method, params, s)
+        except io.InputError:
+            raise
+        except (ValueError, MemoryError) as exc:
+            result.skipped.append(io.Skipped(frame.file, str(exc), frame.frame_in_file))
+            continue
+        n = det.n
+        head = {
+            "frame": np.full(n, frame.index),
+            "file": np.full(n, frame.file, dtype=object),
+            "frame_in_file": np.full(n, frame.frame_in_file),
+            "spot": np.arange(n),
+            "method": np.full(n, method or "detect", dtype=object),
+        }
+        chunks.append(pd.DataFrame({**head, **cols}))
+        result.frames += 1
+        result.frame_stats.append(
+            {
+                "frame": frame.index,
+                "file": frame.file,
+                "frame_in_file": frame.frame_in_file,
+                "background": bg.global_level,
+                "noise": bg.global_rms,
+                "threshold": det.threshold,
+                "spots": n,
+                **{k: v for k, v in frame.meta.items() if k in ("DATE-OBS", "EXPTIME")},
+            }
+        )
+        done += 1
+        if progress:
+            progress(done, total)
+    table = pd.concat(chunks, ignore_index=True) if chunks else pd.DataFrame(columns=COLUMNS)
+    extras = [c for c in table.columns if c not in COLUMNS]
+    result.table = table[COLUMNS + extras]
+    result.spots = len(table)
+    result.failed = int((table["flag"].astype(np.int64) & int(Flag.FAILED)).astype(bool).sum())
+    result.method_params = {**(m.defaults() if m else {}), **params}
+    return result
+
+
+def _calibrate(method, params: dict, batches: list) -> None:
+    """Fill the parameters the user left unset from ``method.calibrate``."""
+    if not batches:
+        raise ValueError(f"no spots found to calibrate method '{method.name}'")
+    kwargs = {**method.defaults(), **params}
+    values: dict[str, list] = {}
+    for batch in batches:
+        for k, v in method.calibrate(batch, **kwargs).items():
+            values.setdefault(k, []).append((v, batch.n))
+    for k, pairs in values.items():
+        if params.get(k) is None:
+            v = np.array([p[0] for p in pairs], dtype=float)
+            w = np.array([p[1] for p in pairs], dtype=float)
+            ok = np.isfinite(v)
+            if not ok.any():
+                raise ValueError(f"could not calibrate parameter '{k}' of method '{method.name}'")
+            params[k] = float(np.sum(v[ok] * w[ok]) / np.sum(w[ok]))
+
+
+def _collect_batches(inputs, s: Settings, cal) -> list:
+    from spotcli import io
+
+    out = []
+    for item in io.iter_frames(io.expand_inputs(inputs), hdu=s.hdu, invert=s.invert):
+        if isinstance(item, io.Skipped):
+            raise io.InputError(item.file, item.problem)
+        data, bad = cal.apply(item)
+        sat = s.saturation if s.saturation is not None else item.saturation
+        out += [b for _, b in frame_batches(data, bad, s, sat)[2]]
+    return out
+
+
+def _wh(shape) -> str:
+    return f"{shape[1]}x{shape[0]}"
