@@ -1,0 +1,55 @@
+"""Input error type and the two things the frame iterator yields."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def one_line(text: object, limit: int = 300) -> str:
+    """Collapse ``text`` to one line of at most ``limit`` characters."""
+    s = " ".join(str(text).split())
+    return s if len(s) <= limit else s[: limit - 3] + "..."
+
+
+class InputError(Exception):
+    """A problem with one input. ``str(e) == f"{file}: {problem}"`` (one readable line).
+
+    ``file`` may be ``None`` for a problem not tied to a file; then ``str(e)`` is
+    just the problem.
+    """
+
+    def __init__(self, file: str | os.PathLike | None, problem: str):
+        self.file = None if file is None else os.fspath(file)
+        self.problem = one_line(problem)
+        super().__init__(self.file, self.problem)
+
+    def __str__(self) -> str:
+        return self.problem if self.file is None else f"{self.file}: {self.problem}"
+
+
+@dataclass
+class Frame:
+    """One 2-D image of the run and where it came from."""
+
+    data: np.ndarray  #: 2-D float64; BSCALE/BZERO, --invert and colour->grey applied
+    file: str  #: source path as given/expanded
+    frame_in_file: int  #: 0-based index within the file (cube plane / TIFF page)
+    index: int  #: global 0-based index over the run, counting only yielded frames
+    meta: dict = field(default_factory=dict)  #: "dtype", "bit_depth", DATE-OBS, EXPTIME, ...
+    saturation: float = np.inf  #: default saturation level (inf for float data)
+
+
+@dataclass
+class Skipped:
+    """A file (or the rest of a file, from ``frame_in_file`` on) that could not be read."""
+
+    file: str
+    problem: str  #: one line, e.g. "truncated FITS file (expected 161280 bytes, found 80000)"
+    frame_in_file: int | None = None
+
+    def __str__(self) -> str:
+        where = self.file if self.frame_in_file is None else f"{self.file}[{self.frame_in_file}]"
+        return f"{where}: {self.problem}"
