@@ -2,10 +2,11 @@
 
 ``global``: one sigma-clipped median over the frame with a MAD-based sigma
 (σ = 1.4826·MAD, 3σ clipping until stable, at most 10 rounds), computed on an
-evenly strided subsample of at most 2¹⁸ finite pixels for speed.
+evenly strided subsample of at most 2¹⁶ finite pixels for speed (the
+statistical error of σ is then about 0.3%).
 
-``mesh``: a local map like SExtractor/SEP: the same clipped statistics in
-boxes of ``box`` px, a ``filter``×``filter`` median filter over the mesh, then
+``mesh``: a local map like SExtractor/SEP: clipped statistics (see
+``_box_stats``) in boxes of ``box`` px, a ``filter``×``filter`` median filter over the mesh, then
 bicubic interpolation back to full resolution.
 """
 
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MAX_SAMPLES = 1 << 18
+MAX_SAMPLES = 1 << 16
 
 
 @dataclass
@@ -65,21 +66,39 @@ def _subsample(img: np.ndarray, bad: np.ndarray | None) -> np.ndarray:
 
 
 def _box_stats(img: np.ndarray, bad: np.ndarray | None, box: int) -> tuple[np.ndarray, np.ndarray]:
-    """Clipped median and sigma per box: one vectorised pass per clipping round."""
+    """Per-box level and sigma, vectorised over all boxes.
+
+    Start from the median and MAD of each box, then three rounds of 3σ clipping
+    with the clipped mean and standard deviation (masked sums, no per-box
+    medians). σ is corrected for the 3σ truncation (÷0.9866). Boxes of 32 px or
+    more are sampled every second pixel in each direction.
+    """
     h, w = img.shape
     ny, nx = -(-h // box), -(-w // box)
     pad = np.full((ny * box, nx * box), np.nan)
     valid = np.isfinite(img) if bad is None else np.isfinite(img) & ~bad
     pad[:h, :w] = np.where(valid, img, np.nan)
-    cells = pad.reshape(ny, box, nx, box).transpose(0, 2, 1, 3).reshape(ny, nx, box * box)
-    for _ in range(5):
+    step = 2 if box >= 32 else 1
+    cells = pad.reshape(ny, box, nx, box)[:, ::step, :, ::step]
+    cells = cells.transpose(0, 2, 1, 3).reshape(ny, nx, -1)
+    finite = np.isfinite(cells)
+    if finite.all():
+        med = np.median(cells, axis=2)
+        sig = 1.4826 * np.median(np.abs(cells - med[..., None]), axis=2)
+    else:
         med = np.nanmedian(cells, axis=2)
         sig = 1.4826 * np.nanmedian(np.abs(cells - med[..., None]), axis=2)
-        clip = np.abs(cells - med[..., None]) > 3.0 * sig[..., None]
-        if not clip.any():
-            break
-        cells = np.where(clip, np.nan, cells)
-    return med, sig
+    vals = np.where(finite, cells, 0.0)
+    level = med
+    for _ in range(3):
+        keep = finite & (np.abs(vals - level[..., None]) <= 3.0 * sig[..., None])
+        cnt = keep.sum(axis=2)
+        mean = (vals * keep).sum(axis=2) / np.maximum(cnt, 1)
+        var = ((vals - mean[..., None]) ** 2 * keep).sum(axis=2) / np.maximum(cnt - 1, 1)
+        ok = cnt > 2
+        level = np.where(ok, mean, level)
+        sig = np.where(ok, np.sqrt(var) / 0.9866, sig)
+    return level, sig
 
 
 def estimate_background(
@@ -105,7 +124,7 @@ def estimate_background(
         raise ValueError(f"background box size must be at least 4 px, got {box}")
     import warnings
 
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
         warnings.simplefilter("ignore", RuntimeWarning)
         med, sig = _box_stats(img, bad, box)
     if not np.isfinite(med).any():
@@ -125,17 +144,15 @@ def estimate_background(
 
 
 def _upsample(mesh: np.ndarray, shape, box: int) -> np.ndarray:
-    """Bicubic interpolation of a mesh whose node (j, i) sits at pixel
-    ((j + 0.5)·box - 0.5, (i + 0.5)·box - 0.5); constant extrapolation."""
-    from scipy.interpolate import RectBivariateSpline
+    """Bicubic interpolation of a mesh whose node (j, i) sits at the centre of
+    box (j, i), i.e. pixel ((j + 0.5)·box - 0.5, (i + 0.5)·box - 0.5).
+
+    ``cv2.resize`` by an integer factor maps destination pixel d to source
+    coordinate (d + 0.5)/box - 0.5, which is exactly that alignment; edges
+    replicate the outermost nodes."""
+    import cv2
 
     h, w = shape
     ny, nx = mesh.shape
-    yc = (np.arange(ny) + 0.5) * box - 0.5
-    xc = (np.arange(nx) + 0.5) * box - 0.5
-    if ny < 2 or nx < 2:
-        return np.full(shape, float(np.mean(mesh)))
-    spline = RectBivariateSpline(yc, xc, mesh, kx=min(3, ny - 1), ky=min(3, nx - 1))
-    yy = np.clip(np.arange(h, dtype=float), yc[0], yc[-1])
-    xx = np.clip(np.arange(w, dtype=float), xc[0], xc[-1])
-    return spline(yy, xx)
+    full = cv2.resize(mesh.astype(np.float64), (nx * box, ny * box), interpolation=cv2.INTER_CUBIC)
+    return np.ascontiguousarray(full[:h, :w])

@@ -49,19 +49,21 @@ def detect(
     import cv2
 
     h, w = img.shape
+    img = np.asarray(img, dtype=np.float64)
     level, rms = background.level, background.rms
-    sub = np.asarray(img, dtype=np.float64) - level
-    valid = np.isfinite(sub)
-    if bad is not None:
-        valid &= ~bad
-    sub = np.where(valid, sub, 0.0)
-    det = (
-        cv2.filter2D(sub, cv2.CV_64F, SEXTRACTOR_KERNEL, borderType=cv2.BORDER_REFLECT)
-        if smooth
-        else sub
-    )
     t = threshold_adu if threshold_adu is not None else threshold * rms
-    binary = ((det > t) & valid).astype(np.uint8)
+    if smooth:
+        sub = img - level
+        valid = np.isfinite(sub) if bad is None else np.isfinite(sub) & ~bad
+        sub[~valid] = 0.0
+        det = cv2.filter2D(sub, cv2.CV_64F, SEXTRACTOR_KERNEL, borderType=cv2.BORDER_REFLECT)
+        above = det > t
+    else:
+        # NaN compares False, so invalid pixels never pass the threshold.
+        above = img > level + t
+    if bad is not None:
+        above &= ~bad
+    binary = above.view(np.uint8)
     nlab, labels, stats, _ = cv2.connectedComponentsWithStats(
         binary, connectivity=8, ltype=cv2.CV_32S
     )
@@ -73,7 +75,7 @@ def detect(
     # Brightest pixel of each component: sort the labelled pixels by (label, -value).
     rows, cols = np.nonzero(labels)
     lab = labels[rows, cols]
-    vals = sub[rows, cols]
+    vals = img[rows, cols] - (level if np.ndim(level) == 0 else level[rows, cols])
     order = np.lexsort((-vals, lab))
     first = np.searchsorted(lab[order], np.arange(1, nlab))
     pr = np.zeros(nlab, dtype=np.int64)
@@ -90,7 +92,7 @@ def detect(
         label=ids,
         peak_x=pc[ids],
         peak_y=pr[ids],
-        peak=np.asarray(img, dtype=np.float64)[pr[ids], pc[ids]],
+        peak=img[pr[ids], pc[ids]],
         npix=area[ids - 1].astype(np.int64),
         bbox=bbox,
         flux=flux[ids],

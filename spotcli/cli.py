@@ -1,0 +1,522 @@
+"""The ``spotcli`` command line: parse options, call the library, print.
+
+No numerics live here. Exit codes: 0 success; 2 usage error (bad option,
+unknown method, bad ``--param``, missing input); 1 the run finished but
+skipped inputs or produced failed spots, or a file could not be used.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+
+import click
+
+from spotcli import __version__
+
+EXIT_OK, EXIT_PARTIAL, EXIT_USAGE = 0, 1, 2
+
+
+def _method_names() -> list[str]:
+    from spotcli.centroid.registry import methods
+
+    return sorted(methods())
+
+
+class WindowType(click.ParamType):
+    name = "N|auto"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, int) or str(value).lower() == "auto":
+            return value if isinstance(value, int) else "auto"
+        try:
+            n = int(value)
+        except ValueError:
+            self.fail(f"expected an odd integer or 'auto', got '{value}'", param, ctx)
+        if n < 3 or n % 2 == 0:
+            self.fail(f"expected an odd integer >= 3 or 'auto', got {n}", param, ctx)
+        return n
+
+
+def detection_options(f):
+    """Options shared by every command that reads frames."""
+    opts = [
+        click.option(
+            "--hdu", default=None, help="FITS HDU (index or name); default: first image HDU."
+        ),
+        click.option("--invert", is_flag=True, help="Dark spots on a bright background."),
+        click.option("--dark", type=click.Path(dir_okay=False), help="Dark frame, subtracted."),
+        click.option(
+            "--flat",
+            type=click.Path(dir_okay=False),
+            help="Flat field, divided (normalised to mean 1).",
+        ),
+        click.option(
+            "--mask", type=click.Path(dir_okay=False), help="Bad-pixel mask: non-zero = bad."
+        ),
+        click.option(
+            "--background",
+            type=click.Choice(["global", "mesh"]),
+            default="global",
+            show_default=True,
+            help="Global clipped median, or a local mesh map like SExtractor.",
+        ),
+        click.option(
+            "--back-size",
+            type=click.IntRange(4),
+            default=64,
+            show_default=True,
+            help="Mesh box size (px).",
+        ),
+        click.option(
+            "--back-filter",
+            type=click.IntRange(1),
+            default=3,
+            show_default=True,
+            help="Median filter over the mesh (boxes).",
+        ),
+        click.option(
+            "--threshold",
+            type=click.FloatRange(0, min_open=True),
+            default=5.0,
+            show_default=True,
+            help="Detection threshold in sigma above background.",
+        ),
+        click.option(
+            "--threshold-adu",
+            type=float,
+            default=None,
+            help="Absolute threshold in ADU above background (overrides --threshold).",
+        ),
+        click.option(
+            "--smooth",
+            is_flag=True,
+            help="Smooth with SExtractor's 3x3 kernel before thresholding.",
+        ),
+        click.option(
+            "--min-area",
+            type=click.IntRange(1),
+            default=5,
+            show_default=True,
+            help="Minimum component area (px).",
+        ),
+        click.option(
+            "--max-area", type=click.IntRange(1), default=None, help="Maximum component area (px)."
+        ),
+        click.option(
+            "--saturation",
+            type=float,
+            default=None,
+            help="Saturation level (ADU); default: SATURATE header or dtype maximum.",
+        ),
+        click.option(
+            "--window",
+            type=WindowType(),
+            default="auto",
+            show_default=True,
+            help="Cutout side N (odd), centred on the peak, or 'auto' (bounding box + margin).",
+        ),
+        click.option(
+            "--margin",
+            type=click.IntRange(0),
+            default=2,
+            show_default=True,
+            help="Margin (px) around the bounding box for --window auto.",
+        ),
+        click.option(
+            "--gain",
+            type=click.FloatRange(0, min_open=True),
+            default=1.0,
+            show_default=True,
+            help="Camera gain (e-/ADU).",
+        ),
+        click.option(
+            "--read-noise",
+            type=click.FloatRange(0),
+            default=0.0,
+            show_default=True,
+            help="Read noise (e- RMS).",
+        ),
+        click.option(
+            "--offset", type=float, default=0.0, show_default=True, help="Bias offset (ADU)."
+        ),
+        click.option(
+            "--pixel-size",
+            type=float,
+            default=None,
+            help="Pixel size (um), recorded with the results.",
+        ),
+    ]
+    for opt in reversed(opts):
+        f = opt(f)
+    return f
+
+
+def output_options(f):
+    f = click.option("--quiet", "-q", is_flag=True, help="No progress bar or summary.")(f)
+    f = click.option(
+        "-o", "--output", default="-", show_default=True, help="Output CSV ('-' = stdout)."
+    )(f)
+    return f
+
+
+DETECTION_KEYS = (
+    "hdu invert dark flat mask background back_size back_filter threshold threshold_adu smooth "
+    "min_area max_area saturation window margin gain read_noise offset pixel_size"
+).split()
+
+
+def library_errors(f):
+    """Turn library errors into one readable line and an exit code."""
+
+    @functools.wraps(f)
+    def wrapper(*args, **kwargs):
+        from spotcli.config import ConfigError
+
+        try:
+            return f(*args, **kwargs)
+        except (click.ClickException, click.exceptions.Exit, click.Abort):
+            raise
+        except ConfigError as exc:
+            raise click.UsageError(str(exc)) from None
+        except Exception as exc:
+            if os.environ.get("SPOTCLI_DEBUG"):
+                raise
+            from spotcli.io import InputError
+
+            if isinstance(exc, InputError):
+                raise click.UsageError(str(exc)) from None
+            if isinstance(exc, ValueError):
+                raise click.UsageError(str(exc)) from None
+            raise click.ClickException(f"internal error: {type(exc).__name__}: {exc}") from None
+
+    return wrapper
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="spotcli")
+@click.option(
+    "--config",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="TOML config file (default: ./spotcli.toml if present).",
+)
+@click.pass_context
+def cli(ctx, config):
+    """Sub-pixel centroids of point-like spots in FITS, TIFF and camera frames.
+
+    Pixel convention: 0-based, pixel i covers [i-0.5, i+0.5] (centres on
+    integers); x is the column, y the row.
+    """
+    from spotcli.config import ConfigError, default_map, find_config, load_config
+
+    path = find_config(config)
+    if path:
+        try:
+            params = {name: {p.name for p in cmd.params} for name, cmd in cli.commands.items()}
+            ctx.default_map = default_map(load_config(path), params, path)
+        except ConfigError as exc:
+            raise click.UsageError(str(exc)) from None
+        ctx.meta["config"] = path
+
+
+def _settings(kwargs: dict) -> dict:
+    s = {k: kwargs[k] for k in DETECTION_KEYS}
+    if s["hdu"] is not None and str(s["hdu"]).isdigit():
+        s["hdu"] = int(s["hdu"])
+    return s
+
+
+def _run(ctx, inputs, method, params, kwargs, crlb=False, calibration_inputs=None):
+    from spotcli import pipeline
+    from spotcli.report import Reporter
+
+    reporter = Reporter(quiet=kwargs["quiet"])
+    settings = _settings(kwargs)
+    settings["crlb"] = crlb
+    with reporter.progress() as tick:
+        result = pipeline.run_centroid(
+            list(inputs),
+            method,
+            params,
+            progress=tick,
+            notify=reporter.notice,
+            calibration_inputs=calibration_inputs,
+            **settings,
+        )
+    return result, reporter
+
+
+def _finish(ctx, result, reporter, output, extra_meta=None):
+    from spotcli.io import atomic_write_csv, write_json
+    from spotcli.report import sidecar
+
+    atomic_write_csv(result.table, output)
+    if output != "-":
+        meta = sidecar(result, config=ctx.find_root().meta.get("config"), **(extra_meta or {}))
+        write_json(os.path.splitext(output)[0] + ".meta.json", meta)
+    reporter.summary(result, output)
+    if result.skipped or result.failed:
+        ctx.exit(EXIT_PARTIAL)
+
+
+@cli.command()
+@click.argument("inputs", nargs=-1, required=True)
+@click.option(
+    "-m",
+    "--method",
+    type=click.Choice(_method_names()),
+    default="cg",
+    show_default=True,
+    help="Centroid algorithm (see 'spotcli methods').",
+)
+@click.option(
+    "-p",
+    "--param",
+    "params",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Method parameter, repeatable.",
+)
+@click.option(
+    "--crlb",
+    is_flag=True,
+    help="Add crlb_x, crlb_y: the Cramer-Rao bound of each spot under the camera model.",
+)
+@click.option(
+    "--calibration",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="S-curve calibration JSON from 'spotcli calibrate'; adds x_corr, y_corr.",
+)
+@click.option("--force", is_flag=True, help="Apply a calibration made for another method.")
+@click.option(
+    "--calibration-frames",
+    multiple=True,
+    help="Frames used to calibrate method parameters (e.g. the tc template sigma).",
+)
+@detection_options
+@output_options
+@click.pass_context
+@library_errors
+def centroid(ctx, inputs, method, params, crlb, calibration, force, calibration_frames, **kwargs):
+    """Detect and centroid every spot; one CSV row per spot.
+
+    INPUTS are files, folders and glob patterns (FITS, TIFF, PNG, PGM, BMP, JPEG).
+
+    \b
+    Examples:
+      spotcli centroid frames/ -m gf -o results.csv
+      spotcli centroid 'run1/*.fits' -m cgt -p k=4 --window 9 -o -
+    """
+    from spotcli.centroid import get, parse_params
+
+    try:
+        parsed = parse_params(get(method), params)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--param") from None
+    calib = None
+    if calibration:
+        from spotcli.calibrate import load_calibration
+
+        calib = load_calibration(calibration)
+    result, reporter = _run(
+        ctx, inputs, method, parsed, kwargs, crlb, list(calibration_frames) or None
+    )
+    if calib is not None:
+        from spotcli.calibrate import apply_calibration
+
+        result.table = apply_calibration(result.table, calib, force=force)
+    _finish(ctx, result, reporter, kwargs["output"], {"calibration": calibration})
+
+
+@cli.command("detect")
+@click.argument("inputs", nargs=-1, required=True)
+@detection_options
+@output_options
+@click.pass_context
+@library_errors
+def detect_cmd(ctx, inputs, **kwargs):
+    """Detect spots without sub-pixel refinement (x, y = peak pixel)."""
+    result, reporter = _run(ctx, inputs, None, {}, kwargs)
+    _finish(ctx, result, reporter, kwargs["output"])
+
+
+@cli.command("methods")
+@click.option(
+    "--format", "fmt", type=click.Choice(["table", "markdown"]), default="table", show_default=True
+)
+def methods_cmd(fmt):
+    """List the centroid methods, their parameters and papers."""
+    from spotcli.report import methods_listing
+
+    click.echo(methods_listing(fmt))
+
+
+def _size(ctx, param, value):
+    try:
+        w, h = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"expected WIDTHxHEIGHT, got '{value}'") from None
+    if w < 1 or h < 1:
+        raise click.BadParameter(f"size must be positive, got '{value}'")
+    return h, w
+
+
+@cli.command()
+@click.argument("outdir", type=click.Path(file_okay=False))
+@click.option("--frames", type=click.IntRange(1), default=10, show_default=True)
+@click.option("--size", default="256x256", show_default=True, callback=_size, help="WIDTHxHEIGHT.")
+@click.option(
+    "--spots", type=click.IntRange(1), default=10, show_default=True, help="Spots per frame."
+)
+@click.option(
+    "--min-sep",
+    type=click.FloatRange(0),
+    default=15.0,
+    show_default=True,
+    help="Minimum spot separation (px).",
+)
+@click.option(
+    "--sigma",
+    type=click.FloatRange(0, min_open=True),
+    default=1.2,
+    show_default=True,
+    help="Gaussian sigma (px).",
+)
+@click.option(
+    "--sigma-x",
+    type=click.FloatRange(0, min_open=True),
+    default=None,
+    help="Sigma along x (overrides --sigma).",
+)
+@click.option(
+    "--sigma-y",
+    type=click.FloatRange(0, min_open=True),
+    default=None,
+    help="Sigma along y (default: sigma x).",
+)
+@click.option(
+    "--flux",
+    type=click.FloatRange(0),
+    default=2e4,
+    show_default=True,
+    help="Total signal per spot (e-).",
+)
+@click.option(
+    "--peak", type=click.FloatRange(0), default=None, help="Peak amplitude (e-); overrides --flux."
+)
+@click.option(
+    "--sky",
+    "background",
+    type=click.FloatRange(0),
+    default=100.0,
+    show_default=True,
+    help="Background (e-/px).",
+)
+@click.option(
+    "--gain",
+    type=click.FloatRange(0, min_open=True),
+    default=1.0,
+    show_default=True,
+    help="e-/ADU.",
+)
+@click.option(
+    "--read-noise", type=click.FloatRange(0), default=5.0, show_default=True, help="e- RMS."
+)
+@click.option("--offset", type=float, default=100.0, show_default=True, help="Bias (ADU).")
+@click.option("--no-shot-noise", is_flag=True, help="Disable Poisson noise.")
+@click.option(
+    "--bit-depth",
+    type=click.IntRange(0, 32),
+    default=16,
+    show_default=True,
+    help="ADC bits (0 = float output, no clipping).",
+)
+@click.option(
+    "--salt-pepper",
+    type=click.FloatRange(0, 1),
+    default=0.0,
+    show_default=True,
+    help="Salt-and-pepper pixel density.",
+)
+@click.option(
+    "--sampling",
+    type=click.Choice(["integrated", "point"]),
+    default="integrated",
+    show_default=True,
+)
+@click.option(
+    "--format", "fmt", type=click.Choice(["fits", "tiff"]), default="fits", show_default=True
+)
+@click.option("--cube", is_flag=True, help="One multi-frame file instead of one file per frame.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--step-x", type=float, default=0.0, help="Sweep: px moved along x per position.")
+@click.option("--step-y", type=float, default=0.0, help="Sweep: px moved along y per position.")
+@click.option("--frames-per-position", type=click.IntRange(1), default=1, show_default=True)
+@click.option(
+    "--start", nargs=2, type=float, default=None, help="Sweep start X Y of a single spot."
+)
+@library_errors
+def simulate(
+    outdir,
+    size,
+    sigma,
+    sigma_x,
+    sigma_y,
+    background,
+    gain,
+    read_noise,
+    offset,
+    no_shot_noise,
+    bit_depth,
+    **kw,
+):
+    """Write simulated frames of Gaussian spots plus truth.csv (and positions.csv for a sweep).
+
+    \b
+    Examples:
+      spotcli simulate sim/ --frames 20 --spots 30 --sigma 1.0 --seed 1
+      spotcli simulate sweep/ --spots 1 --sigma 0.4 --step-x 0.0667 --frames 300 --frames-per-position 20
+    """
+    from spotcli.batch import Camera
+    from spotcli.simulate import simulate_sequence
+
+    sx = sigma_x or sigma
+    info = simulate_sequence(
+        outdir,
+        shape=size,
+        sigma_x=sx,
+        sigma_y=sigma_y,
+        background=background,
+        camera=Camera(gain, read_noise, offset),
+        shot_noise=not no_shot_noise,
+        bit_depth=bit_depth or None,
+        **kw,
+    )
+    click.echo(
+        f"wrote {info['frames']} frames with {info['spots']} spots each to {outdir}", err=True
+    )
+
+
+def _attach_lab_commands() -> None:
+    try:
+        from spotcli import cli_lab
+    except ImportError:  # pragma: no cover - module not yet present
+        return
+    for name in ("repeatability", "calibrate", "apply_cmd"):
+        cmd = getattr(cli_lab, name, None)
+        if cmd is not None:
+            cli.add_command(cmd)
+
+
+_attach_lab_commands()
+
+
+def main() -> None:
+    cli(prog_name="spotcli")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
