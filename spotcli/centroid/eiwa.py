@@ -1,1 +1,205 @@
-"""Placeholder: filled in by its issue."""
+"""Energy-iteration window-adaptive centroid ``eiwa`` (paper 001, Bao et al. 2022, §III).
+
+Start from the thresholded-CG window ``W0`` and its centroid (eq. 41). Each
+iteration raises the accuracy-control threshold ``α_{n+1} = α_n + β`` and keeps
+the pixels whose influence on the centroid (eq. 47)
+
+    ∇δ_k = d_k·i_k / I_s + d_k·σ_ik / I_s,   σ_ik = sqrt(i_k / K)
+
+exceeds it (eq. 48); the CG is recomputed on the new window (eq. 41, 49). The
+iteration stops when the centroid moves by ``<= ε`` (eq. 39-40) or at the cap.
+
+Interpretations of the paper (also in docs/seeds.md):
+
+* ``i_k`` is the dark/background-subtracted value (eq. 35: ``μ_y' = μ_y - μ_dark``),
+  i.e. ``data - batch.background``; the CG of eq. 41/49 weights by ``i_k`` itself
+  (the threshold is *not* subtracted, unlike the ``cgt`` baseline).
+* ``W0`` = valid pixels with ``i_k > T``, ``T = threshold`` if given, else
+  ``k·noise`` (the ``cgt`` default threshold).
+* ``d_k`` is the Euclidean distance of the pixel centre to the current 2-D
+  centroid (the paper derives the 1-D x case and says y is identical; one window
+  ROI' serves both axes in eq. 49).
+* ``σ_ik = sqrt(max(i_k, 0)/K)`` with ``K = batch.camera.gain`` (e⁻/ADU), the
+  shot-noise sigma in ADU (eq. 36 with the read-noise term left out, as eq. 47).
+* ``α_0 = alpha0`` (default 0: the paper gives none), so the first iteration uses
+  ``α_1 = β``. Windows only shrink (``W_{n+1} ⊆ W_n``). If a step would empty the
+  window the previous window is kept and the spot counts as converged.
+* The stopping rule is read literally: ``|c_{n+1} - c_n| <= ε`` (2-D shift),
+  including the case where the window did not change.
+
+Flags: empty ``W0`` (no spot) → NaN + FAILED; cap reached → NOT_CONVERGED; final
+window touching the cutout edge or a masked pixel → CLIPPED (position kept).
+Extras: ``iterations``, ``npix`` (final window size), ``flux`` (window sum).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from spotcli.centroid.registry import Param, register
+from spotcli.flags import Flag
+
+_KERNEL = None
+
+
+def _kernel():
+    """The numba kernel (compiled lazily, cached on disk)."""
+    global _KERNEL
+    if _KERNEL is not None:
+        return _KERNEL
+    from numba import njit
+
+    @njit(cache=True, nogil=True)
+    def eiwa_kernel(data, mask, thr, gain, alpha0, beta, eps, max_iter):
+        n, h, w = data.shape
+        xo = np.full(n, np.nan)
+        yo = np.full(n, np.nan)
+        it = np.zeros(n, np.int64)
+        status = np.zeros(n, np.int64)  # 0 ok, 1 no spot, 2 not converged
+        npix = np.zeros(n, np.int64)
+        flux = np.zeros(n)
+        edge = np.zeros(n, np.bool_)
+        win = np.zeros((h, w), np.bool_)
+        for s in range(n):
+            sw = 0.0
+            sx = 0.0
+            sy = 0.0
+            cnt = 0
+            for r in range(h):
+                for c in range(w):
+                    v = data[s, r, c]
+                    ok = mask[s, r, c] and v > thr[s]
+                    win[r, c] = ok
+                    if ok:
+                        sw += v
+                        sx += v * c
+                        sy += v * r
+                        cnt += 1
+            if cnt == 0 or sw <= 0.0:
+                status[s] = 1
+                continue
+            cx = sx / sw
+            cy = sy / sw
+            alpha = alpha0
+            conv = False
+            k = 0
+            while k < max_iter:
+                k += 1
+                alpha += beta
+                isum = sw
+                nsw = 0.0
+                nsx = 0.0
+                nsy = 0.0
+                ncnt = 0
+                for r in range(h):
+                    for c in range(w):
+                        if win[r, c]:
+                            v = data[s, r, c]
+                            d = np.sqrt((c - cx) ** 2 + (r - cy) ** 2)
+                            sig = np.sqrt(max(v, 0.0) / gain)
+                            if d * (v + sig) / isum > alpha:
+                                nsw += v
+                                nsx += v * c
+                                nsy += v * r
+                                ncnt += 1
+                if ncnt == 0 or nsw <= 0.0:
+                    conv = True  # keep the previous window
+                    break
+                for r in range(h):
+                    for c in range(w):
+                        if win[r, c]:
+                            v = data[s, r, c]
+                            d = np.sqrt((c - cx) ** 2 + (r - cy) ** 2)
+                            sig = np.sqrt(max(v, 0.0) / gain)
+                            win[r, c] = d * (v + sig) / isum > alpha
+                nx = nsx / nsw
+                ny = nsy / nsw
+                shift = np.sqrt((nx - cx) ** 2 + (ny - cy) ** 2)
+                cx = nx
+                cy = ny
+                sw = nsw
+                cnt = ncnt
+                if shift <= eps:
+                    conv = True
+                    break
+            it[s] = k
+            xo[s] = cx
+            yo[s] = cy
+            npix[s] = cnt
+            flux[s] = sw
+            if not conv and max_iter > 0:
+                status[s] = 2
+            # window touching the cutout edge or an invalid pixel
+            touch = False
+            for r in range(h):
+                for c in range(w):
+                    if win[r, c]:
+                        if r == 0 or c == 0 or r == h - 1 or c == w - 1:
+                            touch = True
+                        elif not (
+                            mask[s, r - 1, c]
+                            and mask[s, r + 1, c]
+                            and mask[s, r, c - 1]
+                            and mask[s, r, c + 1]
+                        ):
+                            touch = True
+            edge[s] = touch
+        return xo, yo, it, status, npix, flux, edge
+
+    _KERNEL = eiwa_kernel
+    return _KERNEL
+
+
+@register(
+    "eiwa",
+    summary="Energy-iteration window-adaptive CG: drop pixels of low centroid influence",
+    paper="paper 001 (Bao et al. 2022) §III",
+    equation="eq. 47-48: d_k(i_k + sqrt(i_k/K))/I_s > α_n, α_{n+1} = α_n + β; CG eq. 41, 49",
+    params=(
+        Param("threshold", None, "W0 threshold above background in ADU (default: k·noise)"),
+        Param("k", 3.0, "W0 threshold in units of the background noise when not given"),
+        Param("beta", 0.0005, "accuracy-control step β (px)"),
+        Param("alpha0", 0.0, "initial control threshold α_0 (px)"),
+        Param("eps", 0.005, "stop when the centroid moves by <= eps (px)"),
+        Param("max_iter", 50, "iteration cap", int),
+    ),
+)
+def eiwa(batch, threshold=None, k=3.0, beta=0.0005, alpha0=0.0, eps=0.005, max_iter=50):
+    """EIWA centroid (paper 001 eq. 41, 47-49); see the module docstring."""
+    if beta < 0:
+        raise ValueError(f"parameter 'beta' must be >= 0, got {beta}")
+    if eps < 0:
+        raise ValueError(f"parameter 'eps' must be >= 0, got {eps}")
+    if max_iter < 0:
+        raise ValueError(f"parameter 'max_iter' must be >= 0, got {max_iter}")
+    gain = float(batch.camera.gain)
+    if not gain > 0:
+        raise ValueError(f"camera gain must be > 0, got {gain}")
+    if threshold is not None:
+        thr = np.full(batch.n, float(threshold))
+    else:
+        thr = k * batch.noise
+    sub = np.ascontiguousarray(batch.subtracted())
+    xo, yo, it, status, npix, flux, edge = _kernel()(
+        sub,
+        np.ascontiguousarray(batch.mask),
+        np.ascontiguousarray(thr, dtype=np.float64),
+        gain,
+        float(alpha0),
+        float(beta),
+        float(eps),
+        int(max_iter),
+    )
+    flag = (
+        np.where(status == 1, int(Flag.FAILED), 0)
+        | np.where(status == 2, int(Flag.NOT_CONVERGED), 0)
+        | np.where(edge & (status != 1), int(Flag.CLIPPED), 0)
+    )
+    return {
+        "x": xo + batch.x0,
+        "y": yo + batch.y0,
+        "flag": flag,
+        "iterations": it,
+        "npix": npix,
+        "flux": flux,
+    }

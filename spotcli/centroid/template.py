@@ -1,1 +1,379 @@
-"""Placeholder: filled in by its issue."""
+"""Template correlation family: ``tc`` (paper 000, Meng et al. 2023, §II-B).
+
+The spot cutout is compared with a set of *comparable images*: a Gaussian
+template (eq. 1, ``I0 = 255``, ``sigma = sigma_mean``) sampled at the pixel
+centres of the cutout after shifting it by every multiple of ``1/N`` px (the
+N-fold subdivided template of Fig. 3, sampled every N sub-pixels). The Pearson
+correlation coefficient (eq. 10) is computed against every shift and the shift
+with the largest PCC is the answer (eq. 11).
+
+Interpretations of the paper (also in docs/seeds.md):
+
+* **Shift grid.** Eq. 11 (``Δ = (ind - m·N/2)/N``, ``ind = 0 … m·N-1``) spans the
+  whole cutout, i.e. ``(m·N)²`` candidates; the paper's FPGA trace shows about
+  40 × 40 for a 5 × 5 spot (N = 8). Shifts are measured from the cutout centre
+  ``((w-1)/2, (h-1)/2)`` and lie on the grid ``k/N``, which contains the integer
+  pixel positions of an odd cutout. ``search`` limits the grid to
+  ``|Δ| <= search`` px (default 1 px: detection centres a cutout on its peak
+  pixel, so the spot centre is within ~0.5 px of the centre); ``search=0``
+  gives the paper's full range. An argmax on the edge of the searched range
+  means the spot lies outside it: NaN + ``Flag.FAILED``.
+* **Template sampling.** "Sampling the template every N pixels" is read as point
+  samples of the continuous Gaussian (``sampling="point"``, default); the
+  pixel-integrated template of eq. 3-5 (``sampling="integrated"``) is offered
+  as an option. ``sigma`` always means the sigma of that template model.
+* **sigma_mean.** The paper averages Gaussian-fit radii of collimator spots.
+  :func:`calibrate` does the same on the brightest spots of a frame with a small
+  batched Levenberg-Marquardt fit of the *same* model as the template (so a
+  point-sampled template gets the point-sampled fit sigma, ≈ sqrt(σ² + 1/12)
+  for a pixel-integrated spot). It is registered as ``calibrate=`` and called by
+  the pipeline when ``sigma`` is unset; calling ``tc`` directly with
+  ``sigma=None`` calibrates on the batch itself.
+* **Batching.** PCCs of all spots against all shifts are one matrix product of
+  zero-mean unit-norm vectors (``(n, P) @ (P, K)``); spots with masked pixels use
+  the masked form of eq. 10 (three products, template statistics over the valid
+  pixels only).
+* **Beyond the paper:** ``refine=True`` puts a parabola through the PCC peak and
+  its neighbours along each axis (sub-grid vertex). ``check=True`` (default)
+  flags a spot whose best-fit residual is inconsistent with the noise model plus
+  a template-shape tolerance ``sigma_tol`` (a template sigma that does not fit),
+  or whose matched amplitude has ``snr < min_snr`` (no spot): NaN + FAILED.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from spotcli.centroid.registry import Param, register
+from spotcli.flags import Flag
+
+_CHUNK = 2048  # spots per matrix product (bounds the (chunk, K) PCC buffer)
+
+
+# ----------------------------------------------------------------------------- templates
+def shift_grid(n_pix: int, N: int, search: float) -> np.ndarray:
+    """Candidate shifts (px, from the cutout centre) along one axis of ``n_pix`` pixels.
+
+    ``search > 0``: ``k/N`` for ``|k/N| <= search``; ``search == 0``: eq. 11's
+    full range ``ind/N - n_pix/2`` for ``ind = 0 … n_pix·N - 1``.
+    """
+    if search and search > 0:
+        k = int(np.floor(search * N + 1e-9))
+        return np.arange(-k, k + 1, dtype=np.float64) / N
+    return np.arange(n_pix * N, dtype=np.float64) / N - n_pix / 2.0
+
+
+def _profile(n_pix: int, shifts: np.ndarray, sigma: float, sampling: str) -> np.ndarray:
+    """(n_pix, K) 1-D template profile: pixel ``c`` for centre ``(n_pix-1)/2 + shift``."""
+    c = np.arange(n_pix, dtype=np.float64)[:, None] - (n_pix - 1) / 2.0 - shifts[None, :]
+    if sampling == "point":
+        return np.exp(-0.5 * (c / sigma) ** 2)
+    if sampling == "integrated":
+        from scipy.special import erf
+
+        s = np.sqrt(2.0) * sigma
+        # scaled so that the peak of a centred pixel-integrated profile is ~1
+        return 0.5 * (erf((c + 0.5) / s) - erf((c - 0.5) / s)) * np.sqrt(2 * np.pi) * sigma
+    raise ValueError(f"parameter 'sampling' must be 'point' or 'integrated', got '{sampling}'")
+
+
+@lru_cache(maxsize=16)
+def templates(h: int, w: int, N: int, sigma: float, search: float, sampling: str = "point"):
+    """Comparable images for an ``(h, w)`` cutout (paper 000 Fig. 3).
+
+    Returns ``(T, That, dx, dy)``: ``T`` (P, K) raw templates with I0 = 255,
+    ``That`` the same centred and normalised to unit norm (eq. 10 denominators),
+    and the (Ky,), (Kx,) shift grids; column ``k = iy·Kx + ix``.
+    """
+    dx = shift_grid(w, N, search)
+    dy = shift_grid(h, N, search)
+    gx = _profile(w, dx, sigma, sampling)  # (w, Kx)
+    gy = _profile(h, dy, sigma, sampling)  # (h, Ky)
+    T = 255.0 * (gy[:, None, :, None] * gx[None, :, None, :]).reshape(h * w, dy.size * dx.size)
+    Tc = T - T.mean(axis=0, keepdims=True)
+    nrm = np.sqrt((Tc * Tc).sum(axis=0, keepdims=True))
+    That = Tc / np.where(nrm > 0, nrm, 1.0)
+    for a in (T, That, dx, dy):
+        a.setflags(write=False)
+    return T, That, dx, dy
+
+
+def pcc(batch, sigma: float, N: int = 20, search: float = 1.0, sampling: str = "point"):
+    """(n, Ky, Kx) Pearson correlation (eq. 10) of every spot with every shifted template.
+
+    Also returns ``(dx, dy, vs)`` with ``vs = Σ (spot - mean)²`` over valid pixels.
+    Invalid pixels (``mask == False``) are left out of both spot and template sums.
+    """
+    h, w = batch.shape
+    T, That, dx, dy = templates(h, w, int(N), float(sigma), float(search), sampling)
+    P, K = T.shape
+    s = batch.data.reshape(batch.n, P)
+    m = batch.mask.reshape(batch.n, P)
+    rho = np.empty((batch.n, K))
+    vs = np.empty(batch.n)
+    full = m.all(axis=1)
+    idx_full = np.flatnonzero(full)
+    for i in range(0, idx_full.size, _CHUNK):
+        j = idx_full[i : i + _CHUNK]
+        sc = s[j] - s[j].mean(axis=1, keepdims=True)
+        v = (sc * sc).sum(axis=1)
+        vs[j] = v
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rho[j] = (sc / np.sqrt(v)[:, None]) @ That
+    idx_m = np.flatnonzero(~full)
+    if idx_m.size:
+        T2 = T * T
+        for i in range(0, idx_m.size, _CHUNK):
+            j = idx_m[i : i + _CHUNK]
+            mk = m[j].astype(np.float64)
+            s0 = np.where(m[j], s[j], 0.0)
+            nv = mk.sum(axis=1)[:, None]
+            ss = s0.sum(axis=1)[:, None]
+            v = (s0 * s0).sum(axis=1)[:, None] - ss * ss / np.maximum(nv, 1)
+            st = mk @ T
+            vt = mk @ T2 - st * st / np.maximum(nv, 1)
+            cov = s0 @ T - ss * st / np.maximum(nv, 1)
+            vs[j] = v[:, 0]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rho[j] = cov / np.sqrt(np.maximum(v * vt, 0.0))
+    return rho.reshape(batch.n, dy.size, dx.size), dx, dy, vs
+
+
+# ----------------------------------------------------------------------------- calibration
+def fit_gaussian(data, mask, sampling: str = "point", n_iter: int = 40):
+    """Batched Levenberg-Marquardt fit of ``A·G(x, y, s) + B`` to (n, h, w) cutouts.
+
+    ``G`` is the point-sampled (peak 1) or pixel-integrated (peak ~1) Gaussian of
+    :func:`_profile`. Returns a dict of (n,) arrays ``x, y, sigma, amp, bg, ok``
+    in cutout coordinates. Used for the template sigma (paper 000 §II-B: "fitting
+    the captured laser spots to the Gaussian function") and as the reference
+    Gaussian fit of the seed benchmarks; not a replacement for the ``gf`` family.
+    """
+    from scipy.special import erf
+
+    d = np.asarray(data, dtype=np.float64)
+    m = np.broadcast_to(np.asarray(mask, dtype=bool), d.shape).astype(np.float64)
+    n, h, w = d.shape
+    xc = np.arange(w, dtype=np.float64)
+    yc = np.arange(h, dtype=np.float64)
+    # start: background = low quartile of valid pixels, moments of the excess
+    flat = np.where(m > 0, d, np.nan).reshape(n, -1)
+    bg = np.nanpercentile(flat, 25, axis=1)
+    e = np.clip(d - bg[:, None, None], 0, None) * m
+    tot = np.maximum(e.sum(axis=(1, 2)), 1e-12)
+    x = (e.sum(axis=1) @ xc) / tot
+    y = (e.sum(axis=2) @ yc) / tot
+    r2 = (xc[None, None, :] - x[:, None, None]) ** 2 + (yc[None, :, None] - y[:, None, None]) ** 2
+    s = np.sqrt(np.clip((e * r2).sum(axis=(1, 2)) / tot / 2.0, 0.09, 0.25 * min(h, w) ** 2))
+    amp = np.nanmax(flat, axis=1) - bg
+    p = np.stack([x, y, np.log(s), amp, bg], axis=1)
+    lam = np.full(n, 1e-2)
+    sq2pi = np.sqrt(2 * np.pi)
+
+    def model(p, jac):
+        x, y, ls, a, b = (p[:, i] for i in range(5))
+        s = np.exp(ls)
+        if sampling == "point":
+            ux = (xc[None, :] - x[:, None]) / s[:, None]
+            uy = (yc[None, :] - y[:, None]) / s[:, None]
+            gx, gy = np.exp(-0.5 * ux**2), np.exp(-0.5 * uy**2)
+            dgx_dx, dgy_dy = gx * ux / s[:, None], gy * uy / s[:, None]
+            dgx_dls, dgy_dls = gx * ux**2, gy * uy**2
+        else:
+            k = sq2pi * s[:, None]
+
+            def axis(c, c0):
+                up = (c[None, :] + 0.5 - c0[:, None]) / s[:, None]
+                um = (c[None, :] - 0.5 - c0[:, None]) / s[:, None]
+                big = 0.5 * (erf(up / np.sqrt(2)) - erf(um / np.sqrt(2)))
+                pp, pm = np.exp(-0.5 * up**2) / sq2pi, np.exp(-0.5 * um**2) / sq2pi
+                g = big * k
+                dg_dc0 = -(pp - pm) / s[:, None] * k
+                dg_dls = -(pp * up - pm * um) * k + g
+                return g, dg_dc0, dg_dls
+
+            gx, dgx_dx, dgx_dls = axis(xc, x)
+            gy, dgy_dy, dgy_dls = axis(yc, y)
+        G = gy[:, :, None] * gx[:, None, :]
+        f = a[:, None, None] * G + b[:, None, None]
+        if not jac:
+            return f, None
+        J = np.empty((n, h, w, 5))
+        J[..., 0] = a[:, None, None] * gy[:, :, None] * dgx_dx[:, None, :]
+        J[..., 1] = a[:, None, None] * dgy_dy[:, :, None] * gx[:, None, :]
+        J[..., 2] = a[:, None, None] * (
+            dgy_dls[:, :, None] * gx[:, None, :] + gy[:, :, None] * dgx_dls[:, None, :]
+        )
+        J[..., 3] = G
+        J[..., 4] = 1.0
+        return f, J
+
+    def cost(p):
+        f, _ = model(p, False)
+        return (((d - f) ** 2) * m).sum(axis=(1, 2))
+
+    c = cost(p)
+    for _ in range(n_iter):
+        f, J = model(p, True)
+        r = (d - f) * m
+        Jm = J * m[..., None]
+        A = np.einsum("nhwi,nhwj->nij", Jm, J)
+        g = np.einsum("nhwi,nhw->ni", Jm, r)
+        dia = np.einsum("nii->ni", A)
+        A2 = A + lam[:, None, None] * (dia[:, :, None] * np.eye(5) + 1e-12 * np.eye(5))
+        try:
+            step = np.linalg.solve(A2, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            step = np.zeros_like(p)
+        step = np.where(np.isfinite(step), step, 0.0)
+        step[:, 2] = np.clip(step[:, 2], -0.5, 0.5)
+        pn = p + step
+        cn = cost(pn)
+        better = cn < c
+        p = np.where(better[:, None], pn, p)
+        c = np.where(better, cn, c)
+        lam = np.where(better, lam * 0.3, lam * 10.0)
+        lam = np.clip(lam, 1e-9, 1e9)
+    sig = np.exp(p[:, 2])
+    ok = (
+        np.isfinite(p).all(axis=1)
+        & (p[:, 3] > 0)
+        & (sig > 0.05)
+        & (sig < max(h, w))
+        & (p[:, 0] > -0.5)
+        & (p[:, 0] < w - 0.5)
+        & (p[:, 1] > -0.5)
+        & (p[:, 1] < h - 0.5)
+    )
+    return {"x": p[:, 0], "y": p[:, 1], "sigma": sig, "amp": p[:, 3], "bg": p[:, 4], "ok": ok}
+
+
+def calibrate(batch, sampling="point", max_spots=64, **_) -> dict:
+    """sigma_mean for ``tc``: median Gaussian-fit sigma of the brightest clean spots.
+
+    Paper 000 §II-B fits several collimator spots and averages the radii; the
+    median is used here so that a few blended or hot-pixel spots do not pull it.
+    Raises ``ValueError`` when no spot can be fitted.
+    """
+    clean = (batch.flag & (Flag.SATURATED | Flag.NEIGHBOR | Flag.FAILED | Flag.BORDER)) == 0
+    idx = np.flatnonzero(clean)
+    if idx.size == 0:
+        idx = np.arange(batch.n)
+    idx = idx[np.argsort(-(batch.peak[idx] - batch.background[idx]), kind="stable")][:max_spots]
+    if idx.size == 0:
+        raise ValueError("tc: no spots to estimate the template sigma; pass --param sigma=...")
+    fit = fit_gaussian(batch.data[idx], batch.mask[idx], sampling=sampling)
+    good = fit["ok"]
+    if not good.any():
+        raise ValueError(
+            "tc: Gaussian fits of the calibration spots failed; pass --param sigma=..."
+        )
+    return {"sigma": float(np.median(fit["sigma"][good]))}
+
+
+# ----------------------------------------------------------------------------- method
+def _noise_var(batch) -> np.ndarray:
+    """(n, h, w) expected pixel variance (ADU²): background noise + signal shot + 1/12."""
+    sig = np.clip(batch.data - batch.background[:, None, None], 0.0, None) / batch.camera.gain
+    return batch.noise[:, None, None] ** 2 + sig + 1.0 / 12.0
+
+
+@register(
+    "tc",
+    summary="Template correlation: argmax of the Pearson coefficient over 1/N-px shifts",
+    paper="paper 000 (Meng et al. 2023) §II-B",
+    equation="eq. 10 (PCC), eq. 11 (Δ = (ind - mN/2)/N)",
+    params=(
+        Param("sigma", None, "template sigma in px (default: calibrated Gaussian-fit sigma)"),
+        Param("N", 20, "subdivision: shifts on a 1/N px grid", int),
+        Param("search", 1.0, "search half-width in px around the cutout centre (0: eq. 11 range)"),
+        Param("refine", False, "parabola through the PCC peak (beyond the paper)", bool),
+        Param(
+            "sampling",
+            "point",
+            "template: point samples or pixel-integrated",
+            str,
+            ("point", "integrated"),
+        ),
+        Param("check", True, "flag no-spot / template-sigma mismatch as FAILED", bool),
+        Param("sigma_tol", 0.25, "tolerated relative template-sigma error for the check"),
+        Param("min_snr", 5.0, "minimum matched-template S/N for the check"),
+    ),
+    calibrate=calibrate,
+)
+def tc(
+    batch,
+    sigma=None,
+    N=20,
+    search=1.0,
+    refine=False,
+    sampling="point",
+    check=True,
+    sigma_tol=0.25,
+    min_snr=5.0,
+):
+    """Template-correlation centroid (paper 000 eq. 10-11); see the module docstring.
+
+    Extras: ``pcc`` (max PCC), ``snr`` (matched-template S/N), ``sigma`` (template
+    sigma used).
+    """
+    N = int(N)
+    if N < 1:
+        raise ValueError(f"parameter 'N' must be >= 1, got {N}")
+    if search < 0:
+        raise ValueError(f"parameter 'search' must be >= 0, got {search}")
+    if sigma is None:
+        sigma = calibrate(batch, sampling=sampling)["sigma"]
+    sigma = float(sigma)
+    if not sigma > 0:
+        raise ValueError(f"parameter 'sigma' must be > 0, got {sigma}")
+    rho, dx, dy, vs = pcc(batch, sigma, N, search, sampling)
+    n, Ky, Kx = rho.shape
+    flat = np.where(np.isfinite(rho), rho, -np.inf).reshape(n, -1)
+    k = flat.argmax(axis=1)
+    best = flat[np.arange(n), k]
+    iy, ix = np.divmod(k, Kx)
+    ox = np.zeros(n)
+    oy = np.zeros(n)
+    edge = (ix == 0) | (ix == Kx - 1) | (iy == 0) | (iy == Ky - 1)
+    if refine:
+        inner = ~edge
+        j = np.flatnonzero(inner)
+        r0 = rho[j, iy[j], ix[j]]
+        for o, lo, hi in (
+            (ox, rho[j, iy[j], ix[j] - 1], rho[j, iy[j], ix[j] + 1]),
+            (oy, rho[j, iy[j] - 1, ix[j]], rho[j, iy[j] + 1, ix[j]]),
+        ):
+            den = lo - 2 * r0 + hi
+            with np.errstate(invalid="ignore", divide="ignore"):
+                v = np.where(den < 0, 0.5 * (lo - hi) / den, 0.0)
+            o[j] = np.clip(np.nan_to_num(v), -0.5, 0.5)
+    h, w = batch.shape
+    x = (w - 1) / 2.0 + dx[ix] + ox / N + batch.x0
+    y = (h - 1) / 2.0 + dy[iy] + oy / N + batch.y0
+    fail = ~np.isfinite(best) | edge
+    m = batch.mask.reshape(n, -1)
+    nv = m.sum(axis=1)
+    var = np.where(m, _noise_var(batch).reshape(n, -1), 0.0)
+    mean_var = var.sum(axis=1) / np.maximum(nv, 1)
+    rb = np.clip(np.where(np.isfinite(best), best, 0.0), 0.0, 1.0)
+    snr = rb * np.sqrt(np.maximum(vs, 0.0) / np.maximum(mean_var, 1e-300))
+    if check:
+        r = 1.0 + float(sigma_tol)
+        shape = 1.0 - (2.0 * r / (1.0 + r * r)) ** 2
+        rss = np.maximum(vs, 0.0) * (1.0 - rb**2)
+        dof = np.maximum(nv - 4, 1)
+        expect = mean_var * dof + 5.0 * mean_var * np.sqrt(2.0 * dof)
+        mismatch = rss > expect + shape * np.maximum(vs, 0.0)
+        fail |= mismatch | (snr < min_snr)
+    flag = np.where(fail, int(Flag.FAILED), 0)
+    return {
+        "x": np.where(fail, np.nan, x),
+        "y": np.where(fail, np.nan, y),
+        "flag": flag,
+        "pcc": np.where(np.isfinite(best), best, np.nan),
+        "snr": snr,
+        "sigma": np.full(n, sigma),
+    }
