@@ -1,0 +1,165 @@
+"""End to end on simulated sequences: detection completeness, positions against truth,
+mesh background against a known gradient, and frame-level error handling."""
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.spatial import cKDTree
+
+from spotcli.batch import Camera
+from spotcli.detect import detect, estimate_background
+from spotcli.flags import Flag
+from spotcli.io import write_frames
+from spotcli.pipeline import COLUMNS, run_centroid
+from spotcli.simulate import expose, render_frame, simulate_sequence, spot_fraction
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    out = tmp_path_factory.mktemp("seq")
+    simulate_sequence(
+        out,
+        frames=4,
+        shape=(128, 160),
+        spots=20,
+        min_sep=14,
+        sigma_x=1.2,
+        flux=2e4,
+        background=100.0,
+        camera=Camera(1.0, 5.0, 100.0),
+        seed=7,
+    )
+    return out, pd.read_csv(out / "truth.csv")
+
+
+def _match(table, truth):
+    rows = []
+    for f, t in truth.groupby("frame"):
+        got = table[table.frame == f]
+        d, j = cKDTree(np.c_[got.x, got.y]).query(np.c_[t.x_true, t.y_true])
+        rows.append(
+            pd.DataFrame(
+                {
+                    "d": d,
+                    "dx": got.x.values[j] - t.x_true.values,
+                    "dy": got.y.values[j] - t.y_true.values,
+                }
+            )
+        )
+    return pd.concat(rows)
+
+
+def test_every_spot_found_and_cg_error_matches_noise_model(seq):
+    out, truth = seq
+    res = run_centroid([str(out)], "cg", window=9, gain=1.0, read_noise=5.0, offset=100.0)
+    t = res.table
+    assert list(t.columns[: len(COLUMNS)]) == COLUMNS
+    assert res.frames == 4 and not res.skipped
+    assert len(t) == len(truth)  # no false detections, none missed
+    m = _match(t, truth)
+    assert (m.d < 0.5).all()
+    # Linearised CG noise for a 9x9 window (sky 100 e-, read noise 5 e-, 2e4 e-, sigma 1.2).
+    frac = spot_fraction([4.0], [4.0], 1.2, 1.2, (9, 9))[0]
+    var = 2e4 * frac + 100 + 25
+    xx = np.arange(9)[None, :] - 4.0
+    predicted = np.sqrt((xx**2 * var).sum()) / (2e4 * frac.sum())
+    rms = np.sqrt(np.mean(m.dx**2))
+    n = len(m)
+    # 80 samples: allow 4 standard errors of an RMS plus 10% for the 0-0.5 px phase spread
+    # and ADC rounding, which the centred-spot prediction does not include.
+    assert rms == pytest.approx(predicted, rel=4 / np.sqrt(2 * n) + 0.10)
+
+
+def test_detection_table_gives_peak_pixels(seq):
+    out, truth = seq
+    t = run_centroid([str(out)], None).table
+    assert (t.method == "detect").all()
+    m = _match(t, truth)
+    # The peak pixel holds the true centre unless noise flips a near-tie with a neighbour.
+    assert (np.abs(m.dx) < 1).all() and (np.abs(m.dy) < 1).all()
+    assert ((np.abs(m.dx) <= 0.5) & (np.abs(m.dy) <= 0.5)).mean() > 0.9
+    assert {"bbox_x", "bbox_y", "bbox_w", "bbox_h"} <= set(t.columns)
+
+
+def test_global_background_and_noise_match_truth():
+    rng = np.random.default_rng(1)
+    img = expose(np.full((200, 200), 400.0), Camera(2.0, 3.0, 50.0), rng)
+    bg = estimate_background(img)
+    assert bg.global_level == pytest.approx(250.0, abs=0.2)  # 400/2 + 50
+    assert bg.global_rms == pytest.approx(np.sqrt(400 + 9) / 2, rel=0.03)
+
+
+def test_mesh_background_follows_a_gradient_that_global_cannot():
+    rng = np.random.default_rng(2)
+    yy, xx = np.mgrid[0:256, 0:256]
+    sky = 100 + 0.5 * xx  # e-/px, 100..228
+    x, y = np.array([40.3, 128.7, 200.1]), np.array([60.2, 128.4, 190.8])
+    img = expose(render_frame((256, 256), x, y, 1.5, 1.5, 3e4, sky), Camera(), rng)
+    mesh = estimate_background(img, mode="mesh", box=32)
+    resid = mesh.level - sky
+    assert np.median(np.abs(resid[16:-16, 16:-16])) < 1.0  # < 0.1 sigma of the noise
+    det = detect(img, mesh, threshold=5)
+    assert det.n == 3
+    glob = estimate_background(img)
+    assert detect(img, glob, threshold=5).n != 3 or abs(glob.global_level - 164) < 5
+
+
+def test_flags_border_clipped_saturated_neighbor(tmp_path):
+    rng = np.random.default_rng(3)
+    x = np.array([1.2, 60.0, 100.0, 108.0])
+    y = np.array([30.0, 60.0, 20.0, 20.0])
+    flux = np.array([2e4, 4e5, 2e4, 2e4])
+    img = expose(render_frame((128, 128), x, y, 1.2, 1.2, flux, 50.0), Camera(), rng, bit_depth=12)
+    write_frames(tmp_path / "f.fits", img.astype(np.uint16), header={"SATURATE": 4095.0})
+    t = run_centroid([str(tmp_path / "f.fits")], "cg", window=13).table
+    assert len(t) == 4
+    near = cKDTree(np.c_[t.x, t.y]).query(np.c_[x, y])[1]
+    f = t.flag.values[near]
+    assert f[0] & Flag.BORDER and f[0] & Flag.CLIPPED
+    assert f[1] & Flag.SATURATED and not f[1] & Flag.BORDER
+    assert f[2] & Flag.NEIGHBOR and f[3] & Flag.NEIGHBOR
+    assert not f[1] & Flag.NEIGHBOR
+
+
+def test_bad_frames_are_skipped_and_the_rest_kept(tmp_path):
+    rng = np.random.default_rng(4)
+    good = expose(render_frame((64, 64), [30.0], [30.0], 1.2, 1.2, 2e4, 50.0), Camera(), rng)
+    write_frames(tmp_path / "a1.fits", good.astype(np.float32))
+    write_frames(tmp_path / "a2.fits", np.full((64, 64), np.nan, np.float32))
+    write_frames(tmp_path / "a3.fits", np.full((64, 64), 7.0, np.float32))
+    write_frames(tmp_path / "a4.fits", good[:32].astype(np.float32))
+    write_frames(tmp_path / "a5.fits", good.astype(np.float32))
+    (tmp_path / "a6.fits").write_bytes(b"SIMPLE  =                    T" + b" " * 100)
+    res = run_centroid([str(tmp_path)], "cg")
+    assert res.frames == 2 and sorted(set(res.table.file)) == [
+        str(tmp_path / "a1.fits"),
+        str(tmp_path / "a5.fits"),
+    ]
+    problems = {s.file.rsplit("/", 1)[-1]: s.problem for s in res.skipped}
+    assert set(problems) == {"a2.fits", "a3.fits", "a4.fits", "a6.fits"}
+    assert "no finite pixels" in problems["a2.fits"]
+    assert "constant frame" in problems["a3.fits"]
+    assert "first frame was 64x64" in problems["a4.fits"]
+
+
+def test_tc_style_calibration_hook_fills_unset_params(tmp_path, monkeypatch):
+    """A method's calibrate hook runs once on the first frame and its value is used and recorded."""
+    from spotcli.centroid import registry
+    from spotcli.centroid.moments import iwcog
+
+    seen = []
+
+    def cal(batch, **kw):
+        seen.append(batch.n)
+        return {"sigma": 1.25}
+
+    m = registry.REGISTRY["iwcog"]
+    monkeypatch.setitem(
+        registry.REGISTRY,
+        "iwcog",
+        registry.Method(m.name, iwcog, m.summary, m.paper, m.equation, m.params, m.family, cal),
+    )
+    simulate_sequence(tmp_path, frames=3, shape=(64, 64), spots=3, sigma_x=1.25, seed=1)
+    res = run_centroid([str(tmp_path)], "iwcog")
+    assert sum(seen) == 3  # the spots of the first frame only, whatever their window sizes
+    assert res.method_params["sigma"] == 1.25
