@@ -1,1 +1,99 @@
-"""Placeholder: filled in by its issue."""
+"""Fast Gaussian fitting (FGF), paper 003 §2.3–2.4, eq. 12–21.
+
+Two closed-form passes of the log-linear weighted least squares of eq. 15::
+
+    min Σ_{i∈U} ( I_i (m x_i² + n y_i² + p x_i + q y_i + k + ln I_i) )²
+
+solved from the 5x5 normal equations (eq. 16) and mapped back with eq. 17
+(``x_c = -p/2m``, ``σ_x = 1/sqrt(2m)``, ``A = exp(p²/4m + q²/4n - k)``).
+
+1. Pass 1: ``U`` = the five brightest usable pixels (§2.4 (2)(i)).
+2. The pass-1 model gives ``Ŝ_i`` (eq. 18), ``N̂_i = I_i - Ŝ_i`` (eq. 19) and
+   ``SNR_i = |Ŝ_i / N̂_i|`` for every usable pixel.
+3. Pass 2: ``U = {SNR_i > T}`` (eq. 21), ``T = 3`` (§3.2); FGF again.
+
+Interpretations (the paper leaves these open):
+
+* ``I_i`` is the background-subtracted intensity ``data - batch.background``;
+  the paper's simulations have no background (eq. 22). Only pixels with
+  ``I_i > 0`` can enter the logarithm: "usable" = valid, unsaturated
+  (§2.4 (1): saturated pixels are excluded), ``I_i > 0``.
+* The star area of §2.4 (1) is the cutout: the detection stage already
+  removed components of fewer than 5 pixels; we additionally require at least
+  ``min_pixels = 5`` usable pixels (else NaN + ``FAILED``).
+* Eq. 20 is missing from the text. We read it from the definition under
+  eq. 11 (``r_i = S_i / N_i``, SNR = ``|r_i|``) with the eq. 18–19 estimates:
+  ``SNR_i = Ŝ_i / |I_i - Ŝ_i|``. Note this selects pixels where the pass-1
+  model fits well, which includes bright pixels but is a per-pixel random
+  draw, not a noise-level threshold.
+* §3.2 requires ``|U| ≥ 5`` but does not say what happens otherwise; we then
+  take the 5 usable pixels of highest SNR.
+* Coordinates are taken relative to the brightest pixel before building the
+  normal equations (same solution in exact arithmetic, better conditioning).
+* The model is point-sampled (eq. 4 at pixel centres), as in the paper; on
+  pixel-integrated data of σ ≲ 0.7 this gives a small S-curve bias.
+* ``m ≤ 0`` or ``n ≤ 0`` (no maximum) → NaN + ``FAILED``.
+
+Package pixel convention: 0-based, pixel centres on integers, x = column.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from spotcli.centroid.registry import Param, register
+from spotcli.flags import Flag
+
+
+@register(
+    "fgf",
+    summary="Fast Gaussian fitting: two closed-form log-linear passes, SNR pixel selection",
+    paper="paper 003 §2.3-2.4 (Wan et al. 2018)",
+    equation="min Σ [I (ln I - ln S)]², eq. 12-17; U = {SNR > T}, eq. 19-21",
+    params=(
+        Param("T", 3.0, "SNR threshold of the second pass (paper 003 §3.2)"),
+        Param("min_pixels", 5, "minimum pixels in U (paper 003 §3.2)", int),
+        Param(
+            "snr",
+            "residual",
+            "'residual': SNR = S/|I-S| (eq. 19 literal); 'noise': SNR = S/batch.noise",
+            str,
+            ("residual", "noise"),
+        ),
+    ),
+)
+def fgf(batch, T=3.0, min_pixels=5, snr="residual"):
+    """Paper 003's two-pass FGF star centroiding (eq. 12–21); see module docstring."""
+    from spotcli.centroid import _lm_kernel as k
+
+    if int(min_pixels) < 5:
+        raise ValueError(f"parameter 'min_pixels' must be >= 5, got {min_pixels}")
+    n = batch.n
+    I = np.ascontiguousarray(batch.subtracted())
+    sat = batch.saturated()
+    use = np.ascontiguousarray(batch.mask & ~sat & (I > 0))
+    out = np.empty((n, 7))
+    if snr not in ("residual", "noise"):
+        raise ValueError(f"parameter 'snr' must be 'residual' or 'noise', got '{snr}'")
+    noise = batch.noise if snr == "noise" else np.zeros(n)
+    k.fgf_batch(I, use, float(T), int(min_pixels), np.ascontiguousarray(noise, float), out)
+    ok = out[:, 6] == k.OK
+    flag = np.where(ok, 0, int(Flag.FAILED)) | np.where(
+        sat.reshape(n, -1).any(axis=1), int(Flag.SATURATED), 0
+    )
+    h, w = batch.shape
+    inside = ok & (out[:, 0] >= -0.5) & (out[:, 0] <= w - 0.5)
+    inside &= (out[:, 1] >= -0.5) & (out[:, 1] <= h - 0.5)
+    flag |= np.where(ok & ~inside, int(Flag.FAILED), 0)
+    nan = np.where(inside, 1.0, np.nan)
+    sx, sy, A = out[:, 2], out[:, 3], out[:, 4]
+    return {
+        "x": (out[:, 0] + batch.x0) * nan,
+        "y": (out[:, 1] + batch.y0) * nan,
+        "flag": flag,
+        "sigma_x": sx * nan,
+        "sigma_y": sy * nan,
+        "amplitude": A * nan,
+        "flux": 2 * np.pi * sx * sy * A * nan,
+        "npix_fit": np.where(ok, out[:, 5], 0).astype(np.int64),
+    }

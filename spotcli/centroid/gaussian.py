@@ -1,1 +1,357 @@
-"""Placeholder: filled in by its issue."""
+"""Gaussian fitting family: ``gf`` (least squares), ``mle`` (Poisson + read
+noise likelihood) and ``ga`` (Gaussian analytic 3-point solution).
+
+Model (paper 003 eq. 4, pixel-integrated by default)::
+
+    mu[r, c] = A * Ex[c] * Ey[r] + b,   Ex[c] = ∫_{c-1/2}^{c+1/2} N(t; x0, sx) dt
+
+``A`` is the integrated flux, ``amplitude = A / (2 pi sx sy)`` the peak height
+of the Gaussian. Package pixel convention: 0-based, pixel centres on integers,
+x = column, y = row; positions are returned in frame coordinates.
+
+The fits are one numba kernel (:mod:`spotcli.centroid._lm_kernel`) that loops
+over spots, each with its own Levenberg–Marquardt damping and convergence
+test, analytic 6x6 normal equations and a Cholesky solve (no scipy, no Python
+loop per spot). Saturated pixels (``>= batch.saturation``) are excluded from
+every fit (paper 003 §2.4 (1)); the spot keeps its position and gets
+``Flag.SATURATED``.
+
+Failure rules (NaN + ``Flag.FAILED``): fewer than ``max(5, n_free)`` usable
+pixels; no positive signal above the border-ring median (all-zero, negative,
+NaN cutouts); the fitted centre outside the pixel-centre hull of the window
+(``[0, w-1] x [0, h-1]``: a spot at or beyond the window edge); a width at
+its upper bound ``sigma_max`` (window smaller than the spot); a singular
+normal matrix at the solution. Hitting ``max_iter`` keeps the position and
+sets ``Flag.NOT_CONVERGED``.
+
+Sigma collapse (undersampled spots, paper 001 regime, sigma ≈ 0.3): a
+free-width fit can drive a width to its lower bound ``sigma_min``. Such spots
+are re-fitted with both widths fixed to the batch median width of the spots
+that did not collapse (at least 5 of them, else ``collapse_sigma``), and get
+``Flag.SIGMA_COLLAPSE``. With ``sigma=`` given the widths are fixed for all
+spots and no collapse can occur.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from spotcli.centroid.registry import Param, register
+from spotcli.flags import Flag
+
+_FIT_PARAMS = (
+    Param("model", "integrated", "pixel model", str, ("integrated", "point")),
+    Param("sigma", None, "fix both widths to this value in px (default: free)"),
+    Param("max_iter", 50, "LM iteration cap (Flag.NOT_CONVERGED when hit)", int),
+    Param("tol", 1e-6, "stop when centre and width steps are below this (px)"),
+    Param("sigma_min", 0.15, "lower bound of the widths (px); collapse detection"),
+    Param("sigma_max", None, "upper bound of the widths (px, default: max(h, w) / 2)"),
+    Param("collapse_sigma", 0.3, "refit width when a collapse happens and no batch median exists"),
+)
+
+
+def _kernel():
+    from spotcli.centroid import _lm_kernel
+
+    return _lm_kernel
+
+
+def fit_batch(
+    batch,
+    *,
+    mode: str = "ls",
+    model: str = "integrated",
+    sigma=None,
+    weights: str = "none",
+    max_iter: int = 50,
+    tol: float = 1e-6,
+    sigma_min: float = 0.15,
+    sigma_max=None,
+    collapse_sigma: float = 0.3,
+    start=None,
+) -> dict[str, np.ndarray]:
+    """Batched Gaussian fit shared by ``gf`` and ``mle``.
+
+    ``mode="ls"``: least squares in ADU, unit weights (``weights="none"``) or
+    ``1/var`` from the camera model evaluated on the data (``"camera"``,
+    variance floored at one electron).
+    ``mode="poisson"``: maximum likelihood in electrons under the shifted
+    Poisson approximation of Poisson + Gaussian read noise (Huang et al.
+    2013): ``z = (adu - offset)·gain + rn² ~ Poisson(mu_e + rn²)``, ``z``
+    clipped at 0. Fisher scoring makes the LM normal matrix the Fisher
+    information, so ``err_x`` is the CRLB-type covariance at the solution.
+    ``start`` (n, 6) optional start (A, x0, y0, sx, sy, b) in local px / data units.
+    """
+    k = _kernel()
+    if model not in ("integrated", "point"):
+        raise ValueError(f"parameter 'model' must be 'integrated' or 'point', got '{model}'")
+    if weights not in ("none", "camera"):
+        raise ValueError(f"parameter 'weights' must be 'none' or 'camera', got '{weights}'")
+    if sigma is not None and not (float(sigma) > 0):
+        raise ValueError(f"parameter 'sigma' must be > 0, got {sigma}")
+    if int(max_iter) < 1:
+        raise ValueError(f"parameter 'max_iter' must be >= 1, got {max_iter}")
+    n = batch.n
+    h, w = batch.shape
+    cam = batch.camera
+    sat = batch.saturated()
+    any_sat = sat.reshape(n, -1).any(axis=1)
+    valid = np.ascontiguousarray(batch.mask)
+    fitmask = np.ascontiguousarray(valid & ~sat)
+    sat_peak = np.where(any_sat, float(min(batch.saturation, 1e300)), -np.inf)
+    s_hi = float(sigma_max) if sigma_max is not None else 0.5 * max(h, w)
+    s_lo = float(sigma_min)
+    if not 0 < s_lo < s_hi:
+        raise ValueError(f"need 0 < sigma_min < sigma_max, got {s_lo}, {s_hi}")
+
+    if mode == "ls":
+        data = batch.data
+        kmode = k.WLS if weights == "camera" else k.LS
+        if weights == "camera":
+            var = np.maximum(cam.variance_adu(data), 1.0 / cam.gain**2)
+            wts = np.ascontiguousarray(1.0 / var)
+        else:
+            wts = np.ones((1, h, w))
+        b_lo = -np.inf
+        to_e = 1.0
+    elif mode == "poisson":
+        rn2 = cam.read_noise**2
+        data = np.maximum((batch.data - cam.offset) * cam.gain + rn2, 0.0)
+        sat_peak = np.where(any_sat, (sat_peak - cam.offset) * cam.gain + rn2, -np.inf)
+        kmode = k.POISSON
+        wts = np.ones((1, h, w))
+        b_lo = 1e-6
+        to_e = cam.gain
+    else:
+        raise ValueError(f"mode must be 'ls' or 'poisson', got '{mode}'")
+    data = np.ascontiguousarray(data, dtype=np.float64)
+    integ = model == "integrated"
+
+    fsx = np.full(n, float(sigma) if sigma is not None else -1.0)
+    use_start = start is not None
+    st = np.ascontiguousarray(start, dtype=np.float64) if use_start else np.zeros((1, 6))
+
+    def run(sel, fsx_sel):
+        def pick(a):
+            return a if sel is None else a[sel]
+
+        m = n if sel is None else len(sel)
+        P = np.empty((m, 6))
+        V = np.empty((m, 6))
+        C = np.empty(m)
+        it = np.empty(m, dtype=np.int64)
+        stt = np.empty(m, dtype=np.int64)
+        npx = np.empty(m, dtype=np.int64)
+        k.lm_batch(
+            pick(data),
+            pick(fitmask),
+            pick(valid),
+            pick(wts) if kmode == k.WLS else wts,
+            pick(sat_peak),
+            pick(st) if use_start else st,
+            use_start,
+            fsx_sel,
+            fsx_sel,
+            integ,
+            kmode,
+            int(max_iter),
+            float(tol),
+            s_lo,
+            s_hi,
+            b_lo,
+            P,
+            V,
+            C,
+            it,
+            stt,
+            npx,
+        )
+        return P, V, C, it, stt, npx
+
+    P, V, C, it, stt, npx = run(None, fsx)
+    flag = np.zeros(n, dtype=np.int64)
+    coll = stt == k.COLLAPSE
+    if coll.any():
+        healthy = (stt == k.OK) | (stt == k.MAXITER)
+        sg = np.sqrt(P[healthy, 3] * P[healthy, 4])
+        s_fix = float(np.median(sg)) if sg.size >= 5 else float(collapse_sigma)
+        s_fix = max(s_fix, 1.5 * s_lo)
+        sel = np.flatnonzero(coll)
+        P2, V2, C2, it2, stt2, npx2 = run(sel, np.full(len(sel), s_fix))
+        P[sel], V[sel], C[sel], stt[sel], npx[sel] = P2, V2, C2, stt2, npx2
+        it[sel] += it2
+        flag[sel] |= int(Flag.SIGMA_COLLAPSE)
+    failed = (stt == k.FAILED) | (stt == k.EDGE) | (stt == k.WIDE)
+    flag |= np.where(failed, int(Flag.FAILED), 0)
+    flag |= np.where(stt == k.MAXITER, int(Flag.NOT_CONVERGED), 0)
+    flag |= np.where(any_sat, int(Flag.SATURATED), 0)
+
+    if kmode == k.LS:
+        noise2 = batch.noise**2
+        chi2 = np.where(noise2 > 0, C / np.where(noise2 > 0, noise2, 1.0), np.nan)
+    else:
+        chi2 = C
+    if mode == "poisson":
+        flux = P[:, 0] / to_e
+        bg = (P[:, 5] - cam.read_noise**2) / cam.gain + cam.offset
+    else:
+        flux = P[:, 0]
+        bg = P[:, 5]
+    sx, sy = P[:, 3], P[:, 4]
+    nan = np.where(failed, np.nan, 1.0)
+    return {
+        "x": (P[:, 1] + batch.x0) * nan,
+        "y": (P[:, 2] + batch.y0) * nan,
+        "flag": flag,
+        "sigma_x": sx * nan,
+        "sigma_y": sy * nan,
+        "amplitude": flux / (2 * np.pi * sx * sy) * nan,
+        "flux": flux * nan,
+        "background": bg * nan,
+        "chi2": chi2 * nan,
+        "iterations": it,
+        "err_x": np.sqrt(V[:, 1]) * nan,
+        "err_y": np.sqrt(V[:, 2]) * nan,
+    }
+
+
+@register(
+    "gf",
+    summary="2-D Gaussian least-squares fit (batched Levenberg–Marquardt)",
+    paper="paper 003 eq. 4-5 (GF); Cpufit-style batched LM",
+    equation="min Σ w·(I - A·Ex·Ey - b)²",
+    params=(
+        *_FIT_PARAMS,
+        Param(
+            "weights",
+            "none",
+            "'none' = unweighted, 'camera' = 1/variance from the camera model",
+            str,
+            ("none", "camera"),
+        ),
+    ),
+)
+def gf(
+    batch,
+    model="integrated",
+    sigma=None,
+    max_iter=50,
+    tol=1e-6,
+    sigma_min=0.15,
+    sigma_max=None,
+    collapse_sigma=0.3,
+    weights="none",
+):
+    """Least-squares Gaussian fit, paper 003 eq. 5 with the eq. 4 model plus a
+    background term; pixel-integrated unless ``model=point`` (paper 003 uses
+    point sampling, eq. 22). ML when the noise is Gaussian and uniform."""
+    return fit_batch(
+        batch,
+        mode="ls",
+        model=model,
+        sigma=sigma,
+        weights=weights,
+        max_iter=max_iter,
+        tol=tol,
+        sigma_min=sigma_min,
+        sigma_max=sigma_max,
+        collapse_sigma=collapse_sigma,
+    )
+
+
+@register(
+    "mle",
+    summary="Maximum-likelihood Gaussian fit, Poisson + read noise (camera model)",
+    paper="Smith et al. 2010 / Mortensen et al. 2010; Huang et al. 2013 (shifted Poisson)",
+    equation="min Σ λ - z ln λ, z = (I-offset)·g + rn², λ = A·Ex·Ey + b + rn²",
+    params=_FIT_PARAMS,
+)
+def mle(
+    batch,
+    model="integrated",
+    sigma=None,
+    max_iter=50,
+    tol=1e-6,
+    sigma_min=0.15,
+    sigma_max=None,
+    collapse_sigma=0.3,
+):
+    """Poisson + Gaussian read-noise MLE using the camera model
+    (``batch.camera``: gain e⁻/ADU, read noise e⁻, offset ADU).
+
+    Interpretation: the exact Poisson ⊗ Gaussian likelihood is replaced by the
+    standard shifted-Poisson approximation ``z = e + rn² ~ Poisson(λ + rn²)``
+    (exact mean and variance), solved by Fisher scoring inside LM.
+    """
+    return fit_batch(
+        batch,
+        mode="poisson",
+        model=model,
+        sigma=sigma,
+        max_iter=max_iter,
+        tol=tol,
+        sigma_min=sigma_min,
+        sigma_max=sigma_max,
+        collapse_sigma=collapse_sigma,
+    )
+
+
+@register(
+    "ga",
+    summary="Gaussian analytic 3-point log-intensity solution per axis",
+    paper="paper 003 ref. [14] (Wang et al. 2015, GA)",
+    equation="x = xp + (ln I₋ - ln I₊) / (2 (ln I₋ - 2 ln I₀ + ln I₊))",
+)
+def ga(batch):
+    """Closed-form Gaussian centre from the peak pixel and its two neighbours
+    on each axis (background-subtracted with ``batch.background``).
+
+    Interpretation: paper 003 only cites GA; we use the classic 3-point
+    log-parabola (exact for a noise-free point-sampled Gaussian). Fails (NaN)
+    when the peak is on the window border or any of the 5 stencil pixels is
+    invalid or not positive. Saturated stencil pixels are *used* (as in paper
+    003 Fig. 7, where GA degrades under saturation) and flagged ``SATURATED``.
+    ``sigma_x``/``sigma_y`` come from the log curvature.
+    """
+    n = batch.n
+    h, w = batch.shape
+    s = batch.subtracted()
+    m = batch.mask
+    flat = np.where(m, s, -np.inf).reshape(n, -1)
+    q = np.argmax(flat, axis=1)
+    pr, pc = np.divmod(q, w)
+    inner = (pr > 0) & (pr < h - 1) & (pc > 0) & (pc < w - 1)
+    r0 = np.clip(pr, 1, h - 2)
+    c0 = np.clip(pc, 1, w - 2)
+    i = np.arange(n)
+
+    def px(dr, dc):
+        return s[i, r0 + dr, c0 + dc], m[i, r0 + dr, c0 + dc]
+
+    (v0, m0), (vl, ml), (vr, mr), (vu, mu_), (vd, md) = (
+        px(0, 0),
+        px(0, -1),
+        px(0, 1),
+        px(-1, 0),
+        px(1, 0),
+    )
+    ok = inner & m0 & ml & mr & mu_ & md & (v0 > 0) & (vl > 0) & (vr > 0) & (vu > 0) & (vd > 0)
+    with np.errstate(all="ignore"):
+        l0, ll, lr, lu, ld = (np.log(np.where(ok, v, 1.0)) for v in (v0, vl, vr, vu, vd))
+        cx = ll - 2 * l0 + lr
+        cy = lu - 2 * l0 + ld
+        ok &= (cx < 0) & (cy < 0)
+        dx = np.where(ok, (ll - lr) / (2 * np.where(ok, cx, -1.0)), np.nan)
+        dy = np.where(ok, (lu - ld) / (2 * np.where(ok, cy, -1.0)), np.nan)
+        sx = np.sqrt(-1.0 / np.where(ok, cx, -1.0))
+        sy = np.sqrt(-1.0 / np.where(ok, cy, -1.0))
+    sat = batch.saturated().reshape(n, -1).any(axis=1)
+    flag = np.where(ok, 0, int(Flag.FAILED)) | np.where(sat, int(Flag.SATURATED), 0)
+    nan = np.where(ok, 1.0, np.nan)
+    return {
+        "x": c0 + dx + batch.x0,
+        "y": r0 + dy + batch.y0,
+        "flag": flag,
+        "sigma_x": sx * nan,
+        "sigma_y": sy * nan,
+    }

@@ -1,0 +1,219 @@
+"""Cramér–Rao lower bound of a spot's position under the camera model.
+
+Numeric Fisher information of the pixel-integrated Gaussian model
+``mu = F·Ex·Ey + b`` (the same model as ``gf``/``mle``) with per-pixel noise
+variance from the camera::
+
+    var_i [e⁻²] = mu_i [e⁻] (shot noise, if ``shot_noise``) + read_noise²
+    I(θ)       = Σ_i ∂mu_i/∂θ ∂mu_i/∂θᵀ / var_i
+
+This is the Fisher information of the Gaussian approximation of the
+Poisson ⊗ read-noise likelihood without the variance-derivative term, which
+equals the information of the shifted-Poisson model used by ``mle`` (Huang
+et al. 2013) and differs from the exact one by a few % only at very low
+counts. ``crlb = sqrt(diag(I⁻¹))`` for θ = (F, x, y, sx, sy, b) (widths
+free) or (F, x, y, b) (``fit_sigma=False``: widths known, the σ = 0.3 case).
+
+:func:`mortensen_var` gives the Mortensen et al. 2010 closed form as an
+independent check. Package pixel convention: 0-based, pixel centres on
+integers, x = column, y = row; ``x``, ``y`` are frame coordinates.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_SQ2 = np.sqrt(2.0)
+_ISQ2PI = 1.0 / np.sqrt(2.0 * np.pi)
+
+
+def _profile(c, s, n, sampling):
+    """(k, n) profile, d/dc, d/ds for centres c (k,), widths s (k,)."""
+    from scipy.special import erf
+
+    c = c[:, None]
+    s = s[:, None]
+    if sampling == "integrated":
+        e = np.arange(n + 1, dtype=np.float64)[None, :] - 0.5 - c
+        er = erf(e / (_SQ2 * s))
+        g = np.exp(-0.5 * (e / s) ** 2) * _ISQ2PI / s
+        E = 0.5 * (er[:, 1:] - er[:, :-1])
+        dc = g[:, :-1] - g[:, 1:]
+        ds = (e[:, :-1] * g[:, :-1] - e[:, 1:] * g[:, 1:]) / s
+        return E, dc, ds
+    if sampling == "point":
+        d = np.arange(n, dtype=np.float64)[None, :] - c
+        g = np.exp(-0.5 * (d / s) ** 2) * _ISQ2PI / s
+        return g, g * d / s**2, g * (d**2 / s**3 - 1.0 / s)
+    raise ValueError(f"sampling must be 'integrated' or 'point', got '{sampling}'")
+
+
+def fisher(
+    shape,
+    x,
+    y,
+    sigma_x,
+    sigma_y,
+    flux_e,
+    background_e,
+    read_noise_e=0.0,
+    *,
+    mask=None,
+    shot_noise: bool = True,
+    fit_sigma: bool = True,
+    sampling: str = "integrated",
+) -> np.ndarray:
+    """Fisher matrices (k, p, p) in electrons; ``x``, ``y`` local pixel coordinates.
+
+    ``mask`` (k, h, w) selects the pixels that carry information (valid and
+    unsaturated); ``read_noise_e`` may be an array (k,) for per-spot noise.
+    """
+    h, w = shape
+    arr = [np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in (x, y, sigma_x, sigma_y)]
+    k = max(len(a) for a in arr + [np.atleast_1d(flux_e), np.atleast_1d(background_e)])
+    x, y, sx, sy = (np.broadcast_to(a, (k,)) for a in arr)
+    F = np.broadcast_to(np.asarray(flux_e, dtype=np.float64), (k,))[:, None, None]
+    b = np.broadcast_to(np.asarray(background_e, dtype=np.float64), (k,))[:, None, None]
+    rn2 = np.broadcast_to(np.asarray(read_noise_e, dtype=np.float64) ** 2, (k,))[:, None, None]
+    Ex, dEx, dSx = _profile(x, sx, w, sampling)
+    Ey, dEy, dSy = _profile(y, sy, h, sampling)
+    E = Ey[:, :, None] * Ex[:, None, :]
+    mu = F * E + b
+    var = rn2 + (np.clip(mu, 0.0, None) if shot_noise else np.zeros_like(mu))
+    J = [E, F * Ey[:, :, None] * dEx[:, None, :], F * dEy[:, :, None] * Ex[:, None, :]]
+    if fit_sigma:
+        J += [F * Ey[:, :, None] * dSx[:, None, :], F * dSy[:, :, None] * Ex[:, None, :]]
+    J.append(np.ones_like(E))
+    J = np.stack(J, axis=-1).reshape(k, h * w, -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.where(var > 0, 1.0 / var, 0.0).reshape(k, h * w)
+    if mask is not None:
+        q = q * np.broadcast_to(mask, (k, h, w)).reshape(k, h * w)
+    return np.einsum("kn,kni,knj->kij", q, J, J)
+
+
+def crlb_xy(
+    batch,
+    x,
+    y,
+    sigma_x,
+    sigma_y,
+    flux,
+    background,
+    *,
+    fit_sigma: bool = True,
+    shot_noise: bool = True,
+    read_noise=None,
+    sampling: str = "integrated",
+) -> tuple[np.ndarray, np.ndarray]:
+    """CRLB (px) of ``x`` and ``y`` for each spot of ``batch``.
+
+    ``x``, ``y`` frame coordinates; ``flux`` integrated signal and
+    ``background`` level per pixel in ADU as the fits report them
+    (``background`` includes the camera offset). Units are converted with
+    ``batch.camera`` (gain e⁻/ADU, read noise e⁻, offset ADU). Only valid,
+    unsaturated pixels contribute. ``read_noise`` (e⁻, scalar or (n,))
+    overrides the camera's, e.g. ``batch.noise * gain`` with
+    ``shot_noise=False`` for purely Gaussian noise. Spots with non-finite
+    inputs get NaN.
+    """
+    cam = batch.camera
+    n = batch.n
+    vals = [np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)) for v in (x, y)]
+    lx = vals[0] - batch.x0
+    ly = vals[1] - batch.y0
+    sx = np.broadcast_to(np.asarray(sigma_x, dtype=np.float64), (n,))
+    sy = np.broadcast_to(np.asarray(sigma_y, dtype=np.float64), (n,))
+    F = np.broadcast_to(np.asarray(flux, dtype=np.float64), (n,)) * cam.gain
+    b = (np.broadcast_to(np.asarray(background, dtype=np.float64), (n,)) - cam.offset) * cam.gain
+    rn = cam.read_noise if read_noise is None else read_noise
+    ok = np.isfinite(lx) & np.isfinite(ly) & (sx > 0) & (sy > 0) & (F > 0) & np.isfinite(b)
+    cx = np.full(n, np.nan)
+    cy = np.full(n, np.nan)
+    if not ok.any():
+        return cx, cy
+    idx = np.flatnonzero(ok)
+    rn_a = np.broadcast_to(np.asarray(rn, dtype=np.float64), (n,))[idx]
+    mask = (batch.mask & ~batch.saturated())[idx]
+    fi = fisher(
+        batch.shape,
+        lx[idx],
+        ly[idx],
+        sx[idx],
+        sy[idx],
+        F[idx],
+        np.clip(b[idx], 0.0, None),
+        rn_a,
+        mask=mask,
+        shot_noise=shot_noise,
+        fit_sigma=fit_sigma,
+        sampling=sampling,
+    )
+    inv = _inverse(fi)
+    cx[idx] = np.sqrt(inv[:, 1, 1])
+    cy[idx] = np.sqrt(inv[:, 2, 2])
+    return cx, cy
+
+
+def _inverse(fi: np.ndarray) -> np.ndarray:
+    """Inverse of each Fisher matrix after diagonal scaling (the parameters
+    differ by many orders of magnitude); NaN where not positive definite."""
+    d = np.sqrt(np.clip(np.einsum("kii->ki", fi), 0.0, None))
+    ok = np.all(d > 0, axis=1) & np.all(np.isfinite(fi), axis=(1, 2))
+    ds = np.where(d > 0, d, 1.0)
+    sc = fi / (ds[:, :, None] * ds[:, None, :])
+    inv = np.full_like(fi, np.nan)
+    for_inv = sc[ok]
+    if for_inv.size:
+        eig = np.linalg.eigvalsh(for_inv)
+        pd = eig[:, 0] > 1e-12 * eig[:, -1]
+        idx = np.flatnonzero(ok)[pd]
+        inv[idx] = np.linalg.inv(for_inv[pd]) / (ds[idx][:, :, None] * ds[idx][:, None, :])
+    return inv
+
+
+def add_crlb(batch, out: dict, **kwargs) -> dict:
+    """Fill ``out["crlb_x"]``, ``out["crlb_y"]`` for any method's output.
+
+    Uses the output's ``x``, ``y`` and, when present, ``sigma_x``, ``sigma_y``,
+    ``flux``, ``background`` (ADU); missing ones come from a ``gf`` fit of the
+    same batch (fixed-position information is not needed: the CRLB depends
+    only weakly on the exact centre). Returns ``out`` (modified in place).
+    """
+    need = [k for k in ("sigma_x", "sigma_y", "flux", "background") if k not in out]
+    if need:
+        from spotcli.centroid.registry import run
+
+        ref = run("gf", batch)
+        src = {k: out.get(k, ref[k]) for k in ("sigma_x", "sigma_y", "flux", "background")}
+        if "background" not in out:
+            src["background"] = ref["background"]
+    else:
+        src = out
+    cx, cy = crlb_xy(
+        batch,
+        out["x"],
+        out["y"],
+        src["sigma_x"],
+        src["sigma_y"],
+        src["flux"],
+        src["background"],
+        **kwargs,
+    )
+    out["crlb_x"] = cx
+    out["crlb_y"] = cy
+    return out
+
+
+def mortensen_var(photons, sigma, background=0.0, pixel=1.0, em: bool = False) -> np.ndarray:
+    """Mortensen et al. 2010 (Nat. Methods 7, 377) position variance per axis.
+
+    ``σa² = σ² + a²/12``, ``τ = 2π σa² b / (N a²)``. MLE without EM gain (their
+    eq. 5's CCD case) ``var = σa²/N · (1 + 4τ + sqrt(2τ / (1 + 4τ)))``, EM gain
+    doubles it. (The LS formula is ``σa²/N (16/9 + 8τ)`` per unit excess noise.)
+    """
+    N = np.asarray(photons, dtype=np.float64)
+    s2 = np.asarray(sigma, dtype=np.float64) ** 2 + pixel**2 / 12.0
+    tau = 2 * np.pi * s2 * np.asarray(background, dtype=np.float64) / (N * pixel**2)
+    v = s2 / N * (1 + 4 * tau + np.sqrt(2 * tau / (1 + 4 * tau)))
+    return 2 * v if em else v
