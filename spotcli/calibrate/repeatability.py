@@ -1,0 +1,191 @@
+"""Repeatability of a static run: per-track statistics and Allan deviation.
+
+Paper 003 §3.5 judges methods by the standard deviation of the centroids of
+each star over 100 frames at a fixed turntable position (Table 2, one column
+per method); paper 001 §IV-A does the same ("static stability", Table III)
+and reports the RMS error of eq. 52.
+
+Interpretations (noted here, as the papers leave them open):
+
+* eq. 52, ``σ_RMS = sqrt(Σ δ_c²(k) / N)``: in a static run the true position
+  is unknown, so ``δ_c(k)`` is the 2-D deviation of frame ``k`` from the
+  track mean, ``δ² = (x - x̄)² + (y - ȳ)²``, divided by ``N`` (not ``N - 1``)
+  as written. ``std_x``/``std_y`` use ``ddof = 1``.
+* Allan deviation: the per-frame positions are treated as the sampled quantity
+  (like fractional frequency samples), overlapping estimator,
+  ``σ²(m) = ½ ⟨(ȳ_{i+m} - ȳ_i)²⟩`` over block means of ``m`` consecutive
+  frames. White noise gives ``σ(m) = σ/√m``; drift makes it rise with ``m``.
+  A block containing a missed frame is left out.
+
+Pixel convention: 0-based, pixel centres on integers, x = column, y = row.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from spotcli.flags import Flag
+
+
+def usable(table):
+    """Rows with a position: drop ``Flag.FAILED`` and NaN x/y."""
+    flag = table["flag"].fillna(0).astype(np.int64).to_numpy() if "flag" in table else 0
+    ok = np.isfinite(table["x"].to_numpy(float)) & np.isfinite(table["y"].to_numpy(float))
+    ok &= (np.asarray(flag) & int(Flag.FAILED)) == 0
+    return table[ok]
+
+
+def taus_for(span: int) -> list[int]:
+    """Averaging lengths 1, 2, 4, ... frames with at least one pair of blocks."""
+    out = []
+    m = 1
+    while 2 * m <= span:
+        out.append(m)
+        m *= 2
+    return out
+
+
+def allan_deviation(series: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Overlapping Allan deviation at ``τ = m`` frames, per row of ``series``.
+
+    ``series`` is ``(ntracks, nframes)`` with NaN for missed frames. Returns
+    ``(adev, npairs)``; ``adev`` is NaN where no pair of complete blocks exists.
+    """
+    s = np.asarray(series, dtype=np.float64)
+    valid = np.isfinite(s)
+    c = np.concatenate([np.zeros((s.shape[0], 1)), np.cumsum(np.where(valid, s, 0.0), 1)], 1)
+    k = np.concatenate([np.zeros((s.shape[0], 1)), np.cumsum(valid, 1)], 1)
+    blk = (c[:, m:] - c[:, :-m]) / m
+    full = (k[:, m:] - k[:, :-m]) == m
+    d = blk[:, m:] - blk[:, :-m]
+    ok = full[:, m:] & full[:, :-m]
+    npairs = ok.sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        avar = 0.5 * np.where(ok, d * d, 0.0).sum(1) / npairs
+    return np.sqrt(np.where(npairs > 0, avar, np.nan)), npairs
+
+
+def track_stats(linked, min_frames: int = 2, taus=None):
+    """Per-track repeatability table of a linked centroid table.
+
+    ``linked`` has ``frame, x, y, track`` (see :func:`spotcli.calibrate.tracks.add_tracks`)
+    and optionally ``flux``, ``peak``, ``method``. Columns: ``track, frames,
+    first_frame, last_frame, x_mean, y_mean, std_x, std_y, rms_radius, ptp_x,
+    ptp_y, flux_mean, peak_mean`` and ``adev_x_<m>, adev_y_<m>`` for
+    ``m = 1, 2, 4, ...`` frames (NaN where a track is too short). Tracks seen in
+    fewer than ``min_frames`` frames are dropped.
+    """
+    import pandas as pd
+
+    t = linked[linked["track"] >= 0]
+    g = t.groupby("track", sort=True)
+    x = g["x"]
+    y = g["y"]
+    out = pd.DataFrame(
+        {
+            "frames": g.size(),
+            "first_frame": g["frame"].min(),
+            "last_frame": g["frame"].max(),
+            "x_mean": x.mean(),
+            "y_mean": y.mean(),
+            "std_x": x.std(ddof=1),
+            "std_y": y.std(ddof=1),
+        }
+    )
+    dx = t["x"] - x.transform("mean")
+    dy = t["y"] - y.transform("mean")
+    out["rms_radius"] = np.sqrt((dx * dx + dy * dy).groupby(t["track"]).mean())
+    out["ptp_x"] = x.max() - x.min()
+    out["ptp_y"] = y.max() - y.min()
+    for col in ("flux", "peak"):
+        out[f"{col}_mean"] = g[col].mean() if col in t else np.nan
+    out = out[out["frames"] >= max(int(min_frames), 1)]
+    if len(out):
+        span = (out["last_frame"] - out["first_frame"] + 1).to_numpy()
+        tracks = out.index.to_numpy()
+        row = np.searchsorted(tracks, t["track"].to_numpy())
+        keep = (row < tracks.size) & (tracks[np.minimum(row, tracks.size - 1)] == t["track"])
+        row = row[keep]
+        col = (t["frame"].to_numpy() - out["first_frame"].to_numpy()[row])[keep]
+        L = int(span.max())
+        for axis in ("x", "y"):
+            dense = np.full((tracks.size, L), np.nan)
+            dense[row, col] = t[axis].to_numpy()[keep]
+            for m in taus if taus is not None else taus_for(L):
+                out[f"adev_{axis}_{m}"] = allan_deviation(dense, m)[0]
+    order = ["frames", "first_frame", "last_frame", "x_mean", "y_mean", "std_x", "std_y"]
+    adev = sorted(
+        (c for c in out.columns if c.startswith("adev_")),
+        key=lambda c: (int(c.rsplit("_", 1)[1]), c),
+    )
+    rest = [c for c in out.columns if c not in order and c not in adev]
+    out = out[order + rest + adev].reset_index()
+    return out
+
+
+def repeatability(table, radius: float = 1.0, memory: int = 1, min_frames: int = 2):
+    """Link a single-method centroid table and return ``(linked, stats)``."""
+    from spotcli.calibrate.tracks import add_tracks
+
+    linked = add_tracks(usable(table), radius=radius, memory=memory)
+    return linked, track_stats(linked, min_frames=min_frames)
+
+
+def compare_methods(stats_by_method: dict, radius: float = 1.0):
+    """Wide table: one row per track of the first method, ``std_x``/``std_y``
+    of every method in columns ``<method>_std_x``, ``<method>_std_y``
+    (paper 003 Table 2, paper 000 Fig. 15).
+
+    Tracks of the other methods are matched to the first method's tracks by
+    mean position within ``radius`` px (KD-tree); unmatched cells are NaN.
+    """
+    import pandas as pd
+    from scipy.spatial import cKDTree
+
+    names = list(stats_by_method)
+    if not names:
+        return pd.DataFrame()
+    ref = stats_by_method[names[0]]
+    out = pd.DataFrame(
+        {
+            "track": ref["track"].to_numpy(),
+            "x": ref["x_mean"].to_numpy(),
+            "y": ref["y_mean"].to_numpy(),
+            "frames": ref["frames"].to_numpy(),
+            "flux": ref["flux_mean"].to_numpy(),
+        }
+    )
+    ref_xy = np.column_stack([out["x"], out["y"]])
+    for name in names:
+        s = stats_by_method[name]
+        sx = np.full(len(out), np.nan)
+        sy = np.full(len(out), np.nan)
+        if len(s) and len(out):
+            d, j = cKDTree(np.column_stack([s["x_mean"], s["y_mean"]])).query(
+                ref_xy, distance_upper_bound=radius
+            )
+            hit = np.isfinite(d)
+            sx[hit] = s["std_x"].to_numpy()[j[hit]]
+            sy[hit] = s["std_y"].to_numpy()[j[hit]]
+        out[f"{name}_std_x"] = sx
+        out[f"{name}_std_y"] = sy
+    return out
+
+
+def method_summary(stats_by_method: dict):
+    """One row per method: tracks, median std x/y, median RMS radius, median ADEV(1)."""
+    import pandas as pd
+
+    rows = []
+    for name, s in stats_by_method.items():
+        rows.append(
+            {
+                "method": name,
+                "tracks": len(s),
+                "frames_median": float(s["frames"].median()) if len(s) else np.nan,
+                "std_x_median": float(s["std_x"].median()) if len(s) else np.nan,
+                "std_y_median": float(s["std_y"].median()) if len(s) else np.nan,
+                "rms_radius_median": float(s["rms_radius"].median()) if len(s) else np.nan,
+            }
+        )
+    return pd.DataFrame(rows)
