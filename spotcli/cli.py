@@ -194,7 +194,25 @@ def library_errors(f):
     return wrapper
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+class SpotGroup(click.Group):
+    """A click group whose errors are one line: ``Error: <file or option>: <problem>``."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.ClickException as exc:
+            click.echo(f"Error: {exc.format_message()}", err=True)
+            sys.exit(exc.exit_code)
+        except click.Abort:
+            click.echo("Aborted!", err=True)
+            sys.exit(EXIT_PARTIAL)
+        sys.exit(rv if isinstance(rv, int) else EXIT_OK)
+
+
+@click.group(
+    cls=SpotGroup,
+    context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100},
+)
 @click.version_option(__version__, prog_name="spotcli")
 @click.option(
     "--config",
@@ -515,8 +533,8 @@ _attach_lab_commands()
 
 
 def main() -> None:
-    cli(prog_name="spotcli")
+    cli.main(prog_name="spotcli")
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    main()
