@@ -9,6 +9,7 @@ centres on integers) the frame coordinate of that pixel centre is
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -131,14 +132,17 @@ def from_cutouts(
     if d.ndim == 2:
         d = d[None]
     m = np.broadcast_to(np.asarray(mask, dtype=bool), d.shape) & np.isfinite(d)
+    n, npx = d.shape[0], d.shape[1] * d.shape[2]
     if noise is None:
         ring = np.ones(d.shape[1:], dtype=bool)
         ring[1:-1, 1:-1] = False
-        vals = np.where(m & ring, d, np.nan).reshape(d.shape[0], -1)
-        med = np.nanmedian(vals, axis=1, keepdims=True) if vals.size else 0
-        noise = 1.4826 * np.nanmedian(np.abs(vals - med), axis=1)
+        vals = np.where(m & ring, d, np.nan).reshape(n, npx)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rings
+            med = np.nanmedian(vals, axis=1, keepdims=True) if n else 0.0
+            noise = 1.4826 * np.nanmedian(np.abs(vals - med), axis=1) if n else np.empty(0)
         noise = np.nan_to_num(noise, nan=0.0)
-    peak = np.where(m, d, -np.inf).reshape(d.shape[0], -1).max(axis=1)
+    peak = np.where(m, d, -np.inf).reshape(n, npx).max(axis=1, initial=-np.inf)
     return SpotBatch(
         data=d,
         x0=x0,
@@ -147,7 +151,7 @@ def from_cutouts(
         background=background,
         noise=noise,
         peak=peak,
-        npix=m.reshape(d.shape[0], -1).sum(axis=1),
+        npix=m.reshape(n, npx).sum(axis=1),
         flag=0,
         saturation=saturation,
         camera=camera or Camera(),
