@@ -48,7 +48,7 @@ def iter_frames(
     """Lazily yield the frames of all ``paths`` in order.
 
     Memory stays bounded by a few frames: FITS planes are read one at a time
-    through ``section`` on a memory map, TIFF pages one at a time. A file that
+    through ``section`` (file seeks, no full read), TIFF pages one at a time. A file that
     cannot be read yields ONE :class:`Skipped` (with ``frame_in_file`` set when
     some of its frames were already yielded) and iteration continues with the
     next file. ``notify(msg)`` is called once per distinct notice per run (colour

@@ -31,8 +31,9 @@ _DIGITS = re.compile(r"(\d+)")
 
 def natural_key(name: str) -> tuple:
     """Sort key that orders digit runs by value: ``frame2 < frame10``; case-insensitive."""
-    parts = _DIGITS.split(os.fspath(name))
-    return tuple((0, int(p), p) if i % 2 else (1, p.lower(), p) for i, p in enumerate(parts))
+    name = os.fspath(name)
+    parts = _DIGITS.split(name)
+    return tuple(int(p) if i % 2 else p.lower() for i, p in enumerate(parts)), name
 
 
 def is_image_name(name: str) -> bool:

@@ -1,7 +1,7 @@
 """Per-format readers: FITS (astropy), TIFF (tifffile), everything else (OpenCV).
 
 Each reader is a generator of :class:`Plane` for one file, reading one plane
-at a time (FITS through ``section`` on a memory map, TIFF page by page) so that
+at a time (FITS through ``section`` (file seeks, no full read), TIFF page by page) so that
 memory stays bounded by a few frames. A reader raises :class:`ReadError` with a
 one-line problem; :func:`spotcli.io.frames.iter_frames` turns that (and any
 unexpected library exception) into a :class:`~spotcli.io.Skipped`.
@@ -17,6 +17,7 @@ import contextlib
 import logging
 import os
 import re
+import struct
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -103,9 +104,11 @@ def check_dtype(dtype: np.dtype) -> None:
 def to_grey(rgb: np.ndarray, order: str = "RGB") -> np.ndarray:
     """(h, w, >=3) colour (channel ``order`` 'RGB' or 'BGR', alpha ignored) -> float64 grey."""
     wr, wg, wb = GREY_WEIGHTS
-    w = (wr, wg, wb) if order == "RGB" else (wb, wg, wr)
     c = rgb.astype(np.float64, copy=False)
-    return w[0] * c[..., 0] + w[1] * c[..., 1] + w[2] * c[..., 2]
+    r, g, b = (
+        (c[..., 0], c[..., 1], c[..., 2]) if order == "RGB" else (c[..., 2], c[..., 1], c[..., 0])
+    )
+    return wr * r + wg * g + wb * b
 
 
 @contextlib.contextmanager
@@ -120,7 +123,7 @@ def quiet_astropy():
 def quiet_tifffile():
     log = logging.getLogger("tifffile")
     old = log.level
-    log.setLevel(logging.ERROR)
+    log.setLevel(logging.CRITICAL + 1)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -144,7 +147,7 @@ def _fits_open(path: str):
 
     try:
         with quiet_astropy():
-            return fits.open(path, memmap=True, lazy_load_hdus=True, mode="readonly")
+            return fits.open(path, memmap=False, lazy_load_hdus=True, mode="readonly")
     except OSError as exc:
         msg = one_line(exc)
         if "END" in msg or "Empty or corrupt" in msg or "truncat" in msg.lower():
@@ -357,6 +360,69 @@ def _tiff_full_scale(tif, page, dtype) -> tuple[float, int]:
     return full, bits
 
 
+def _unpack_bits_page(tif, page) -> np.ndarray:
+    """Decode an uncompressed, grey, MSB-first bit-packed page (e.g. 12-bit) with numpy.
+
+    tifffile needs the optional ``imagecodecs`` package for packed integers; this
+    covers the common camera case (one sample, no compression, FillOrder 1).
+    """
+    bits = int(page.bitspersample)
+    if not (
+        int(page.compression) == 1
+        and int(page.samplesperpixel) == 1
+        and int(getattr(page, "fillorder", 1) or 1) == 1
+        and 1 < bits < 16
+    ):
+        raise ReadError(f"unsupported packed {bits}-bit TIFF (install imagecodecs)")
+    h, w = int(page.imagelength), int(page.imagewidth)
+    fh = tif.filehandle
+    chunks = []
+    for offset, nbytes in zip(page.dataoffsets, page.databytecounts, strict=False):
+        fh.seek(int(offset))
+        chunks.append(fh.read(int(nbytes)))
+    row_bytes = (w * bits + 7) // 8
+    raw = np.frombuffer(b"".join(chunks), dtype=np.uint8)
+    if raw.size < row_bytes * h:
+        raise ReadError(f"truncated {bits}-bit TIFF page ({raw.size} of {row_bytes * h} bytes)")
+    rows = np.unpackbits(raw[: row_bytes * h].reshape(h, row_bytes), axis=1)[:, : w * bits]
+    weights = (1 << np.arange(bits - 1, -1, -1)).astype(np.uint16)
+    return (rows.reshape(h, w, bits).astype(np.uint16) * weights).sum(axis=2, dtype=np.uint16)
+
+
+def _tiff_check_chain(tif, last, size: int, found: int) -> None:
+    """Raise if the IFD chain points past the end of the file (truncated multi-page TIFF).
+
+    tifffile stops quietly at a broken chain; without this check the missing pages
+    of a truncated file would vanish without a word.
+    """
+    try:
+        t = tif.tiff
+        fh = tif.filehandle
+        fh.seek(int(last.offset))
+        (ntags,) = struct.unpack(t.tagnoformat, fh.read(t.tagnosize))
+        fh.seek(int(last.offset) + t.tagnosize + ntags * t.tagsize)
+        (nxt,) = struct.unpack(t.offsetformat, fh.read(t.offsetsize))
+    except Exception:
+        return
+    if nxt >= size:
+        raise ReadError(
+            f"truncated TIFF file (next page expected at byte {nxt}, file has {size} bytes; "
+            f"{found} pages read)"
+        )
+
+
+def _tiff_check_page(page, i: int, size: int) -> None:
+    """Raise if the page's pixel data extends past the end of the file."""
+    try:
+        ends = [
+            int(o) + int(c) for o, c in zip(page.dataoffsets, page.databytecounts, strict=False)
+        ]
+    except Exception:
+        return
+    if ends and max(ends) > size:
+        raise ReadError(f"truncated TIFF file (page {i} needs {max(ends)} bytes, found {size})")
+
+
 def _tiff_pages(tif):
     pages = [p for p in tif.pages if not getattr(p, "is_reduced", False)]
     return pages
@@ -389,12 +455,20 @@ def tiff_planes(path: str, first_only: bool = False) -> Iterator[Plane]:
             # ImageJ stack with only the first IFD written ("truncated"): memory map it.
             yield from _tiff_truncated(path, tif, first, images, labels, base)
             return
+        size = os.path.getsize(path)
         i = 0
-        for page in pages:
+        for k in range(npages):
             with quiet_tifffile():
+                page = pages[k]
                 if getattr(page, "is_reduced", False):
                     continue
-                arr = page.asarray()
+                _tiff_check_page(page, i, size)
+                try:
+                    arr = page.asarray()
+                except NotImplementedError:
+                    arr = _unpack_bits_page(tif, page)  # packed 10/12/14-bit without imagecodecs
+                except Exception as exc:
+                    raise ReadError(f"corrupt TIFF page {i} ({one_line(exc, 200)})") from None
             check_dtype(arr.dtype)
             grey, notice = _tiff_page_grey(arr, page)
             full, bits = _tiff_full_scale(tif, page, arr.dtype)
@@ -405,6 +479,7 @@ def tiff_planes(path: str, first_only: bool = False) -> Iterator[Plane]:
             i += 1
             if first_only:
                 return
+        _tiff_check_chain(tif, pages[npages - 1], size, i)
     finally:
         tif.close()
 
@@ -412,6 +487,14 @@ def tiff_planes(path: str, first_only: bool = False) -> Iterator[Plane]:
 def _tiff_truncated(path, tif, first, images, labels, base) -> Iterator[Plane]:
     import tifffile
 
+    size = os.path.getsize(path)
+    need = 0
+    with contextlib.suppress(Exception):
+        need = int(first.dataoffsets[0]) + images * int(first.nbytes)
+    if need > size:
+        raise ReadError(
+            f"truncated TIFF file (ImageJ stack of {images} pages needs {need} bytes, found {size})"
+        )
     with quiet_tifffile():
         try:
             stack = tifffile.memmap(path, series=0, mode="r")
@@ -445,10 +528,26 @@ def _pnm_maxval(path: str) -> int | None:
     return int(m.group(4)) if m and m.group(1) in (b"2", b"3", b"5", b"6") else None
 
 
+def _cv2_imread_quiet(cv2, path: str):
+    """``cv2.imread(path, IMREAD_UNCHANGED)`` with OpenCV's own WARN/ERROR logging muted."""
+    log = getattr(getattr(cv2, "utils", None), "logging", None)
+    old = None
+    if log is not None:
+        with contextlib.suppress(Exception):
+            old = log.getLogLevel()
+            log.setLogLevel(log.LOG_LEVEL_FATAL)
+    try:
+        return cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    finally:
+        if old is not None:
+            with contextlib.suppress(Exception):
+                log.setLogLevel(old)
+
+
 def cv2_planes(path: str) -> Iterator[Plane]:
     import cv2
 
-    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    img = _cv2_imread_quiet(cv2, path)
     ext = os.path.splitext(path)[1].lower() or "(no extension)"
     if img is None:
         raise ReadError(f"cannot decode {ext} image (unsupported format or corrupt file)")

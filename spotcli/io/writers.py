@@ -160,5 +160,7 @@ def write_frames(path, frames: np.ndarray, fmt: str | None = None, header: dict 
             import tifffile
 
             meta = {k: to_jsonable(v) for k, v in (header or {}).items()}
-            meta = {k: v for k, v in meta.items() if not (isinstance(v, float) and not math.isfinite(v))}
+            meta = {
+                k: v for k, v in meta.items() if not (isinstance(v, float) and not math.isfinite(v))
+            }
             tifffile.imwrite(tmp, frames, photometric="minisblack", metadata=meta or None)
