@@ -32,7 +32,7 @@ def test_point_sampling_is_the_density_at_pixel_centres():
 
 
 def test_total_counts_and_centroid_of_the_noise_free_model():
-    img = render_frame((64, 80), [30.25, 70.7], [20.4, 40.1], [1.1, 2.0], [1.3, 0.9], [1e4, 3e4])
+    img = render_frame((64, 80), [30.25, 60.7], [20.4, 40.1], [1.1, 2.0], [1.3, 0.9], [1e4, 3e4])
     assert img.sum() == pytest.approx(4e4, rel=1e-9)
     yy, xx = np.indices(img.shape)
     left = img[:, :40]
