@@ -78,7 +78,7 @@ INT_FLOAT = ["uint8", "int16", "uint16", "int32", "uint32", "float32", "float64"
 # ----------------------------------------------------------------------------- round trips
 
 
-@pytest.mark.parametrize("dtype", INT_FLOAT)
+@pytest.mark.parametrize("dtype", [*INT_FLOAT, "int8"])
 def test_fits_roundtrip_image_and_cube(tmp_path, dtype):
     img = ramp((6, 7), dtype)
     cube = ramp((3, 6, 7), dtype, seed=1)
@@ -161,6 +161,20 @@ def test_tiff_rgb_converted_to_grey(tmp_path):
     expect = 0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2]
     assert np.array_equal(f.data, expect)
     assert len(notes) == 1 and "grey" in notes[0]
+
+
+def test_tiff_palette_through_colour_map(tmp_path):
+    idx = np.array([[0, 1, 2], [2, 1, 0], [1, 1, 1]], np.uint8)
+    cmap = np.zeros((3, 256), np.uint16)
+    cmap[:, 1] = (65535, 0, 0)  # red
+    cmap[:, 2] = (0, 0, 65535)  # blue
+    tifffile.imwrite(tmp_path / "pal.tif", idx, photometric="palette", colormap=cmap)
+    notes = []
+    (f,) = only_frames(frames_of([tmp_path / "pal.tif"], notify=notes.append))
+    lut = np.array([0.0, 0.299 * 65535, 0.114 * 65535])
+    assert np.array_equal(f.data, lut[idx])
+    assert len(notes) == 1 and "palette" in notes[0]
+    assert f.saturation == 65535.0  # the colour map's range, not the 8-bit index range
 
 
 @pytest.mark.parametrize(
@@ -625,11 +639,11 @@ def test_count_frames_mixed(tmp_path, data_dir):
         str(data_dir / "trackpy" / "stuck_crop.tif"),
         str(data_dir / "sep" / "image.fits"),
         str(data_dir / "trackpy" / "T76S3F00001.png"),
-        str(tmp_path / "truncated.fits"),  # truncation is found at read time: counted
+        str(tmp_path / "truncated.fits"),  # 0: the size check is header-only too
         str(tmp_path / "table.fits"),  # 0
         str(tmp_path / "corrupt.tif"),  # 0
     ]
-    assert io.count_frames(paths) == 7 + 5 + 1 + 1 + 1
+    assert io.count_frames(paths) == 7 + 5 + 1 + 1
 
 
 def test_import_is_light():

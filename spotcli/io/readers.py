@@ -269,6 +269,8 @@ def fits_count(path: str, hdu=None) -> int:
         _, h = _select_hdu(hdul, hdu)
         with quiet_astropy():
             _, sq = _fits_layout(h)
+            if type(h).__name__ in ("PrimaryHDU", "ImageHDU") and not _gzipped(path):
+                _fits_check_size(path, h)
         return 1 if len(sq) == 2 else sq[0]
     finally:
         hdul.close()
@@ -472,6 +474,8 @@ def tiff_planes(path: str, first_only: bool = False) -> Iterator[Plane]:
             check_dtype(arr.dtype)
             grey, notice = _tiff_page_grey(arr, page)
             full, bits = _tiff_full_scale(tif, page, arr.dtype)
+            if notice is not None and notice.startswith("palette"):
+                full = int_full_scale(page.colormap.dtype)  # grey is in colour-map units
             meta = {**base, "dtype": str(arr.dtype), "bit_depth": bits}
             if labels and i < len(labels):
                 meta["label"] = labels[i]
