@@ -533,9 +533,9 @@ def lm_batch(
 
 
 @numba.njit(cache=True)
-def _solve5(M, v, x):
-    """Solve a symmetric 5x5 system by Cholesky; False if not (numerically) PD."""
-    L = np.zeros((5, 5))
+def _solve5(M, v, L, x):
+    """Solve a symmetric 5x5 system (lower triangle of M) by Cholesky; False if
+    not numerically positive definite."""
     for i in range(5):
         for j in range(i + 1):
             s = M[i, j]
@@ -561,42 +561,50 @@ def _solve5(M, v, x):
 
 
 @numba.njit(cache=True)
-def _fgf_lsq(I, sel, rc, cc, x):
-    """Eq. 15-16 normal equations over the pixels ``sel``; False if singular.
+def _fgf_solve(I, LI, R, C, pix, npx, rc, cc, M, v, L, th, res):
+    """Eq. 15-17 over the pixels ``pix[:npx]`` (indices into the usable list).
 
-    Rows ``I·[X², Y², X, Y, 1]``, target ``-I ln I`` with coordinates
-    relative to ``(rc, cc)`` for conditioning.
+    Rows ``I·[X², Y², X, Y, 1]``, target ``-I ln I``, coordinates relative to
+    ``(rc, cc)`` for conditioning. ``res`` = (x_c, y_c, m, n, ln A) in window
+    coordinates. False if singular or without a maximum (m or n <= 0).
     """
-    h, w = I.shape
-    M = np.zeros((5, 5))
-    v = np.zeros(5)
-    a = np.empty(5)
-    for r in range(h):
-        for c in range(w):
-            if not sel[r, c]:
-                continue
-            i = I[r, c]
-            X = c - cc
-            Y = r - rc
-            a[0] = i * X * X
-            a[1] = i * Y * Y
-            a[2] = i * X
-            a[3] = i * Y
-            a[4] = i
-            t = -i * math.log(i)
-            for u in range(5):
-                v[u] += a[u] * t
-                for q in range(u + 1):
-                    M[u, q] += a[u] * a[q]
     for u in range(5):
-        for q in range(u + 1, 5):
-            M[u, q] = M[q, u]
-    return _solve5(M, v, x)
-
-
-@numba.njit(cache=True)
-def _fgf_params(th, rc, cc, res):
-    """Eq. 17: (m, n, p, q, k) -> (x_c, y_c, m, n, ln A) in res; False if no maximum."""
+        v[u] = 0.0
+        for q in range(5):
+            M[u, q] = 0.0
+    for j in range(npx):
+        t = pix[j]
+        i = I[t]
+        X = C[t] - cc
+        Y = R[t] - rc
+        a0 = i * X * X
+        a1 = i * Y * Y
+        a2 = i * X
+        a3 = i * Y
+        a4 = i
+        tt = -i * LI[t]
+        v[0] += a0 * tt
+        v[1] += a1 * tt
+        v[2] += a2 * tt
+        v[3] += a3 * tt
+        v[4] += a4 * tt
+        M[0, 0] += a0 * a0
+        M[1, 0] += a1 * a0
+        M[1, 1] += a1 * a1
+        M[2, 0] += a2 * a0
+        M[2, 1] += a2 * a1
+        M[2, 2] += a2 * a2
+        M[3, 0] += a3 * a0
+        M[3, 1] += a3 * a1
+        M[3, 2] += a3 * a2
+        M[3, 3] += a3 * a3
+        M[4, 0] += a4 * a0
+        M[4, 1] += a4 * a1
+        M[4, 2] += a4 * a2
+        M[4, 3] += a4 * a3
+        M[4, 4] += a4 * a4
+    if not _solve5(M, v, L, th):
+        return False
     m_ = th[0]
     n_ = th[1]
     if not (m_ > 0.0 and n_ > 0.0):
@@ -610,113 +618,148 @@ def _fgf_params(th, rc, cc, res):
 
 
 @numba.njit(cache=True)
-def _select(order, idx, count, nu, w, min_pix, sel, rows, cols):
-    """Mark ``order[:count]`` in ``sel``, then keep adding pixels along ``order``
-    until there are >= min_pix pixels on >= 3 distinct rows and columns (the
-    eq. 15 system is singular otherwise). Returns the number selected."""
-    sel[:, :] = False
+def _spans3(R, C, pix, npx, rows, cols):
+    """True if the pixels span >= 3 distinct rows and >= 3 distinct columns
+    (the eq. 15 system is singular otherwise)."""
     rows[:] = False
     cols[:] = False
     nr = 0
     nc = 0
-    j = 0
-    while j < nu:
-        if j >= count and j >= min_pix and nr >= 3 and nc >= 3:
-            break
-        q = idx[order[j]]
-        r = q // w
-        c = q % w
-        sel[r, c] = True
-        if not rows[r]:
-            rows[r] = True
+    for j in range(npx):
+        t = pix[j]
+        if not rows[R[t]]:
+            rows[R[t]] = True
             nr += 1
-        if not cols[c]:
-            cols[c] = True
+        if not cols[C[t]]:
+            cols[C[t]] = True
             nc += 1
-        j += 1
-    if nr < 3 or nc < 3:
-        return -1
-    return j
+    return nr >= 3 and nc >= 3
 
 
 @numba.njit(cache=True)
-def fgf_batch(I, use, T, min_pix, noise, out):
+def fgf_batch(data, mask, bg, sat, T, min_pix, noise, out):
     """Paper 003 §2.4 two-pass fast Gaussian fit for every spot.
 
-    ``I`` (n, h, w) background-subtracted intensity, ``use`` (n, h, w) usable
-    pixels (valid, unsaturated, ``I > 0``). ``noise[k] > 0`` replaces the
-    eq. 19 residual ``|I - S|`` by that noise level in the SNR. ``out[k]`` =
-    (x, y, sx, sy, A, n_pixels_pass2, status).
+    ``data`` (n, h, w) ADU, ``mask`` valid pixels, ``bg`` (n,) background,
+    ``sat`` saturation level. Usable pixels: valid, ``< sat``, ``I = data - bg
+    > 0``. ``noise[k] > 0`` replaces the eq. 19 residual ``|I - S|`` by that
+    noise level in the SNR. ``out[k]`` = (x, y, sx, sy, A, n_pixels_pass2,
+    status, any_saturated).
+
+    Pass 1 uses the 5 brightest pixels; while they span fewer than 3 rows or
+    columns, or the fit has no maximum, the next brightest pixel is added.
+    Pass 2 uses U = {SNR > T}; while it has fewer than ``min_pix`` pixels,
+    spans fewer than 3 rows/columns or has no maximum, the pixel of next
+    highest SNR is added.
     """
-    n, h, w = I.shape
-    sel = np.zeros((h, w), dtype=np.bool_)
+    n, h, w = data.shape
+    npx_max = h * w
+    I = np.empty(npx_max)
+    LI = np.empty(npx_max)
+    R = np.empty(npx_max, dtype=np.int64)
+    C = np.empty(npx_max, dtype=np.int64)
+    snr = np.empty(npx_max)
+    pix = np.empty(npx_max, dtype=np.int64)
+    used = np.zeros(npx_max, dtype=np.bool_)
     rows = np.zeros(h, dtype=np.bool_)
     cols = np.zeros(w, dtype=np.bool_)
-    th = np.zeros(6)
+    ex = np.empty(w)
+    ey = np.empty(h)
+    M = np.zeros((5, 5))
+    L = np.zeros((5, 5))
+    v = np.zeros(5)
+    th = np.zeros(5)
     res = np.zeros(5)
-    vals = np.empty(h * w)
-    idx = np.empty(h * w, dtype=np.int64)
-    snr = np.empty(h * w)
     for k in range(n):
-        for i in range(7):
+        for i in range(8):
             out[k, i] = np.nan
         out[k, 6] = FAILED
-        Ik = I[k]
-        uk = use[k]
+        out[k, 7] = 0.0
+        d = data[k]
+        mk = mask[k]
+        b = bg[k]
         nu = 0
+        anysat = False
         for r in range(h):
             for c in range(w):
-                if uk[r, c]:
-                    vals[nu] = Ik[r, c]
-                    idx[nu] = r * w + c
+                if not mk[r, c]:
+                    continue
+                val = d[r, c]
+                if val >= sat:
+                    anysat = True
+                    continue
+                val -= b
+                if val > 0.0:
+                    I[nu] = val
+                    LI[nu] = math.log(val)
+                    R[nu] = r
+                    C[nu] = c
                     nu += 1
+        out[k, 7] = 1.0 if anysat else 0.0
         if nu < min_pix:
             continue
-        # (2)(i): the five brightest pixels (more if they span < 3 rows/columns)
-        order = np.argsort(-vals[:nu])
-        q0 = idx[order[0]]
-        rc = q0 // w
-        cc = q0 % w
-        # (2)(ii): first FGF, eq. 15-17; if the fit has no maximum (m or n <= 0,
-        # e.g. the brightest pixels ring a saturated core), grow U by the next
-        # brightest pixel and refit
-        count = 5
+        # (2)(i): the brightest pixels, selected one by one (partial selection)
+        for j in range(nu):
+            used[j] = False
+        npx = 0
         good = False
-        while count <= nu:
-            got = _select(order, idx, count, nu, w, 5, sel, rows, cols)
-            if got < 0:
-                break
-            if _fgf_lsq(Ik, sel, rc, cc, th) and _fgf_params(th, rc, cc, res):
+        while npx < nu:
+            best = -1
+            bv = -1.0
+            for j in range(nu):
+                if not used[j] and I[j] > bv:
+                    bv = I[j]
+                    best = j
+            used[best] = True
+            pix[npx] = best
+            npx += 1
+            if npx == 1:
+                rc = R[best]
+                cc = C[best]
+            if npx < 5 or not _spans3(R, C, pix, npx, rows, cols):
+                continue
+            # (2)(ii): first FGF, eq. 15-17
+            if _fgf_solve(I, LI, R, C, pix, npx, rc, cc, M, v, L, th, res):
                 good = True
                 break
-            count = got + 1
         if not good:
             continue
-        # (2)(iii): eq. 18-20, SNR_i = |S_i / N_i| with N_i = I_i - S_i
-        ns = 0
+        # (2)(iii): eq. 18-20, SNR_i = S_i / |N_i| with N_i = I_i - S_i
+        for c in range(w):
+            X = c - res[0]
+            ex[c] = math.exp(-res[2] * X * X)
+        A1 = math.exp(min(res[4], 700.0))
+        for r in range(h):
+            Y = r - res[1]
+            ey[r] = A1 * math.exp(-res[3] * Y * Y)
+        npx = 0
         for j in range(nu):
-            q = idx[j]
-            X = q % w - res[0]
-            Y = q // w - res[1]
-            S = math.exp(res[4] - res[2] * X * X - res[3] * Y * Y)
-            N = abs(Ik[q // w, q % w] - S) if noise[k] <= 0 else noise[k]
+            S = ey[R[j]] * ex[C[j]]
+            N = abs(I[j] - S) if noise[k] <= 0 else noise[k]
             snr[j] = S / N if N > 0 else np.inf
-            if snr[j] > T:
-                ns += 1
-        # (3)(i): U = {SNR > T}; at least min_pix pixels on >= 3 rows/columns,
-        # completed in decreasing SNR order
-        o2 = np.argsort(-snr[:nu])
-        # (3)(ii): second FGF (same growth rule as pass 1 if it has no maximum)
+            used[j] = snr[j] > T
+            if used[j]:
+                pix[npx] = j
+                npx += 1
+        # (3): U = {SNR > T} (eq. 21), completed by decreasing SNR if needed
         good = False
-        while ns <= nu:
-            got = _select(o2, idx, ns, nu, w, min_pix, sel, rows, cols)
-            if got < 0:
+        while True:
+            if npx >= min_pix and _spans3(R, C, pix, npx, rows, cols):
+                # (3)(ii): second FGF
+                if _fgf_solve(I, LI, R, C, pix, npx, rc, cc, M, v, L, th, res):
+                    good = True
+                    break
+            if npx >= nu:
                 break
-            if _fgf_lsq(Ik, sel, rc, cc, th) and _fgf_params(th, rc, cc, res):
-                good = True
-                ns = got
-                break
-            ns = got + 1
+            best = -1
+            bv = -np.inf
+            for j in range(nu):
+                if not used[j] and snr[j] > bv:
+                    bv = snr[j]
+                    best = j
+            used[best] = True
+            pix[npx] = best
+            npx += 1
         if not good:
             continue
         out[k, 0] = res[0]
@@ -724,5 +767,5 @@ def fgf_batch(I, use, T, min_pix, noise, out):
         out[k, 2] = 1.0 / math.sqrt(2.0 * res[2])
         out[k, 3] = 1.0 / math.sqrt(2.0 * res[3])
         out[k, 4] = math.exp(res[4]) if res[4] < 700 else np.inf
-        out[k, 5] = ns
+        out[k, 5] = npx
         out[k, 6] = OK

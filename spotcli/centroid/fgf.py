@@ -32,7 +32,9 @@ Interpretations (the paper leaves these open):
   normal equations (same solution in exact arithmetic, better conditioning).
 * The model is point-sampled (eq. 4 at pixel centres), as in the paper; on
   pixel-integrated data of σ ≲ 0.7 this gives a small S-curve bias.
-* ``m ≤ 0`` or ``n ≤ 0`` (no maximum) → NaN + ``FAILED``.
+* ``m ≤ 0`` or ``n ≤ 0`` (no maximum) after growing U → NaN + ``FAILED``;
+  a centre outside the window or a width above ``min(h, w)/4`` (window
+  smaller than the spot, same rule as ``gf``) → NaN + ``FAILED``.
 
 Package pixel convention: 0-based, pixel centres on integers, x = column.
 """
@@ -68,22 +70,29 @@ def fgf(batch, T=3.0, min_pixels=5, snr="residual"):
 
     if int(min_pixels) < 5:
         raise ValueError(f"parameter 'min_pixels' must be >= 5, got {min_pixels}")
-    n = batch.n
-    I = np.ascontiguousarray(batch.subtracted())
-    sat = batch.saturated()
-    use = np.ascontiguousarray(batch.mask & ~sat & (I > 0))
-    out = np.empty((n, 7))
     if snr not in ("residual", "noise"):
         raise ValueError(f"parameter 'snr' must be 'residual' or 'noise', got '{snr}'")
+    n = batch.n
     noise = batch.noise if snr == "noise" else np.zeros(n)
-    k.fgf_batch(I, use, float(T), int(min_pixels), np.ascontiguousarray(noise, float), out)
-    ok = out[:, 6] == k.OK
-    flag = np.where(ok, 0, int(Flag.FAILED)) | np.where(
-        sat.reshape(n, -1).any(axis=1), int(Flag.SATURATED), 0
+    out = np.empty((n, 8))
+    sat = float(min(batch.saturation, 1e300))
+    k.fgf_batch(
+        batch.data,
+        batch.mask,
+        np.ascontiguousarray(batch.background, dtype=np.float64),
+        sat,
+        float(T),
+        int(min_pixels),
+        np.ascontiguousarray(noise, dtype=np.float64),
+        out,
     )
+    ok = out[:, 6] == k.OK
+    flag = np.where(ok, 0, int(Flag.FAILED)) | np.where(out[:, 7] > 0, int(Flag.SATURATED), 0)
     h, w = batch.shape
     inside = ok & (out[:, 0] >= -0.5) & (out[:, 0] <= w - 0.5)
     inside &= (out[:, 1] >= -0.5) & (out[:, 1] <= h - 0.5)
+    # window smaller than the spot: same rule as gf (sigma > min(h, w)/4)
+    inside &= (out[:, 2] <= 0.25 * min(h, w)) & (out[:, 3] <= 0.25 * min(h, w))
     flag |= np.where(ok & ~inside, int(Flag.FAILED), 0)
     nan = np.where(inside, 1.0, np.nan)
     sx, sy, A = out[:, 2], out[:, 3], out[:, 4]

@@ -20,12 +20,15 @@ Failure rules (NaN + ``Flag.FAILED``): fewer than ``max(5, n_free)`` usable
 pixels; no positive signal above the border-ring median (all-zero, negative,
 NaN cutouts); the fitted centre outside the pixel-centre hull of the window
 (``[0, w-1] x [0, h-1]``: a spot at or beyond the window edge); a width at
-its upper bound ``sigma_max`` (window smaller than the spot); a singular
+its upper bound ``sigma_max`` (default ``min(h, w)/4``: the window does not
+cover ±2 sigma, i.e. it is smaller than the spot); a singular
 normal matrix at the solution. Hitting ``max_iter`` keeps the position and
 sets ``Flag.NOT_CONVERGED``.
 
 Sigma collapse (undersampled spots, paper 001 regime, sigma ≈ 0.3): a
-free-width fit can drive a width to its lower bound ``sigma_min``. Such spots
+free-width fit can drive a width to its lower bound ``sigma_min`` or make the
+normal matrix singular (a spot inside one pixel carries no width or position
+information once sigma → 0). Such spots
 are re-fitted with both widths fixed to the batch median width of the spots
 that did not collapse (at least 5 of them, else ``collapse_sigma``), and get
 ``Flag.SIGMA_COLLAPSE``. With ``sigma=`` given the widths are fixed for all
@@ -45,7 +48,7 @@ _FIT_PARAMS = (
     Param("max_iter", 50, "LM iteration cap (Flag.NOT_CONVERGED when hit)", int),
     Param("tol", 1e-6, "stop when centre and width steps are below this (px)"),
     Param("sigma_min", 0.15, "lower bound of the widths (px); collapse detection"),
-    Param("sigma_max", None, "upper bound of the widths (px, default: max(h, w) / 2)"),
+    Param("sigma_max", None, "upper bound of the widths (px, default: min(h, w) / 4)"),
     Param("collapse_sigma", 0.3, "refit width when a collapse happens and no batch median exists"),
 )
 
@@ -99,7 +102,7 @@ def fit_batch(
     valid = np.ascontiguousarray(batch.mask)
     fitmask = np.ascontiguousarray(valid & ~sat)
     sat_peak = np.where(any_sat, float(min(batch.saturation, 1e300)), -np.inf)
-    s_hi = float(sigma_max) if sigma_max is not None else 0.5 * max(h, w)
+    s_hi = float(sigma_max) if sigma_max is not None else 0.25 * min(h, w)
     s_lo = float(sigma_min)
     if not 0 < s_lo < s_hi:
         raise ValueError(f"need 0 < sigma_min < sigma_max, got {s_lo}, {s_hi}")
@@ -170,7 +173,7 @@ def fit_batch(
 
     P, V, C, it, stt, npx = run(None, fsx)
     flag = np.zeros(n, dtype=np.int64)
-    coll = stt == k.COLLAPSE
+    coll = (stt == k.COLLAPSE) | ((stt == k.FAILED) & (fsx <= 0))
     if coll.any():
         healthy = (stt == k.OK) | (stt == k.MAXITER)
         sg = np.sqrt(P[healthy, 3] * P[healthy, 4])
@@ -180,7 +183,7 @@ def fit_batch(
         P2, V2, C2, it2, stt2, npx2 = run(sel, np.full(len(sel), s_fix))
         P[sel], V[sel], C[sel], stt[sel], npx[sel] = P2, V2, C2, stt2, npx2
         it[sel] += it2
-        flag[sel] |= int(Flag.SIGMA_COLLAPSE)
+        flag[sel] |= np.where(stt2 == k.FAILED, 0, int(Flag.SIGMA_COLLAPSE))
     failed = (stt == k.FAILED) | (stt == k.EDGE) | (stt == k.WIDE)
     flag |= np.where(failed, int(Flag.FAILED), 0)
     flag |= np.where(stt == k.MAXITER, int(Flag.NOT_CONVERGED), 0)
@@ -308,8 +311,9 @@ def ga(batch):
 
     Interpretation: paper 003 only cites GA; we use the classic 3-point
     log-parabola (exact for a noise-free point-sampled Gaussian). Fails (NaN)
-    when the peak is on the window border or any of the 5 stencil pixels is
-    invalid or not positive. Saturated stencil pixels are *used* (as in paper
+    when the peak is on the window border, any of the 5 stencil pixels is
+    invalid or not positive, or the curvature width exceeds ``min(h, w)/4``
+    (window smaller than the spot). Saturated stencil pixels are *used* (as in paper
     003 Fig. 7, where GA degrades under saturation) and flagged ``SATURATED``.
     ``sigma_x``/``sigma_y`` come from the log curvature.
     """
@@ -341,6 +345,8 @@ def ga(batch):
         cx = ll - 2 * l0 + lr
         cy = lu - 2 * l0 + ld
         ok &= (cx < 0) & (cy < 0)
+        # window smaller than the spot (same rule as gf: sigma > min(h, w)/4)
+        ok &= (cx < -16.0 / min(h, w) ** 2) & (cy < -16.0 / min(h, w) ** 2)
         dx = np.where(ok, (ll - lr) / (2 * np.where(ok, cx, -1.0)), np.nan)
         dy = np.where(ok, (lu - ld) / (2 * np.where(ok, cy, -1.0)), np.nan)
         sx = np.sqrt(-1.0 / np.where(ok, cx, -1.0))

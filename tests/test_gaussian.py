@@ -1,0 +1,268 @@
+"""gf, mle, ga against truth, scipy/photutils oracles and the CRLB."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from spotcli.batch import Camera, from_cutouts
+from spotcli.centroid import run
+from spotcli.crlb import crlb_xy
+from spotcli.flags import Flag
+from spotcli.simulate import simulate_batch, spot_fraction
+
+
+def rms_ratio(err, crlb):
+    """RMS error / RMS CRLB over x and y pooled, and the 1-sigma statistical
+    uncertainty of that ratio (relative std of an RMS of m samples ≈ 1/sqrt(2m))."""
+    e = np.concatenate(err)
+    c = np.concatenate(crlb)
+    ratio = np.sqrt(np.nanmean(e**2)) / np.sqrt(np.nanmean(c**2))
+    return ratio, ratio / np.sqrt(2 * np.isfinite(e).sum())
+
+
+def noise_free(n=20, shape=(9, 9), sigma=1.2, sampling="integrated", seed=0, bg=5.0):
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    x = (w - 1) / 2 + rng.uniform(-1, 1, n)
+    y = (h - 1) / 2 + rng.uniform(-1, 1, n)
+    s = rng.uniform(0.8, 1.2, n) * sigma
+    f = rng.uniform(500, 5000, n)
+    data = f[:, None, None] * spot_fraction(x, y, s, s * 1.1, shape, sampling) + bg
+    return from_cutouts(data, background=bg), x, y, s, s * 1.1, f
+
+
+@pytest.mark.parametrize("model", ["integrated", "point"])
+@pytest.mark.parametrize("method", ["gf", "mle"])
+def test_noise_free_exact(method, model):
+    b, x, y, sx, sy, f = noise_free(sampling=model)
+    o = run(method, b, model=model)
+    assert np.all(o["flag"] & Flag.FAILED == 0)
+    np.testing.assert_allclose(o["x"], x, atol=1e-6)
+    np.testing.assert_allclose(o["y"], y, atol=1e-6)
+    np.testing.assert_allclose(o["sigma_x"], sx, rtol=1e-5)
+    np.testing.assert_allclose(o["sigma_y"], sy, rtol=1e-5)
+    np.testing.assert_allclose(o["flux"], f, rtol=1e-5)
+    np.testing.assert_allclose(o["background"], 5.0, atol=1e-4)
+    np.testing.assert_allclose(o["amplitude"], f / (2 * np.pi * sx * sy), rtol=1e-5)
+    assert np.all(o["iterations"] < 30)
+
+
+def test_ga_noise_free_point_exact():
+    b, x, y, sx, sy, f = noise_free(sampling="point")
+    o = run("ga", b)
+    np.testing.assert_allclose(o["x"], x, atol=1e-9)
+    np.testing.assert_allclose(o["y"], y, atol=1e-9)
+    np.testing.assert_allclose(o["sigma_x"], sx, rtol=1e-9)
+
+
+def _lsq_reference(cut, model, start):
+    from scipy.optimize import least_squares
+
+    h, w = cut.shape
+
+    def resid(p):
+        A, x0, y0, sx, sy, b = p
+        return (A * spot_fraction(x0, y0, sx, sy, (h, w), model)[0] + b - cut).ravel()
+
+    return least_squares(resid, start, method="lm", xtol=1e-12, ftol=1e-12).x
+
+
+@pytest.mark.parametrize("model", ["integrated", "point"])
+def test_gf_matches_scipy_least_squares(model):
+    """Same model, same data: our batched LM and scipy's MINPACK LM agree."""
+    b, t = simulate_batch(25, (7, 7), sigma=1.0, flux=3000, background=20, seed=3,
+                          sampling=model)
+    o = run("gf", b, model=model)
+    for k in range(b.n):
+        start = [t.flux[k], t.x[k] - b.x0[k], t.y[k] - b.y0[k], 1.0, 1.0, 20.0]
+        p = _lsq_reference(b.data[k], model, start)
+        assert abs(o["x"][k] - b.x0[k] - p[1]) < 1e-5
+        assert abs(o["y"][k] - b.y0[k] - p[2]) < 1e-5
+        assert abs(o["sigma_x"][k] - p[3]) < 1e-5
+
+
+def test_gf_matches_photutils_centroid_2dg():
+    """photutils fits a point-sampled Gaussian2D (theta free, no constant) to the
+    background-subtracted data. Noise-free with zero background the models
+    coincide: agreement to 1e-5 px. With noise they differ by the extra theta
+    parameter and the missing constant: agreement well inside the RMS error."""
+    from photutils.centroids import centroid_2dg
+
+    b, x, y, *_ = noise_free(n=10, shape=(9, 9), sampling="point", bg=0.0)
+    o = run("gf", b, model="point")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = np.array([centroid_2dg(c) for c in b.data])
+    np.testing.assert_allclose(o["x"], ref[:, 0], atol=1e-5)
+    np.testing.assert_allclose(o["y"], ref[:, 1], atol=1e-5)
+
+    cam = Camera(read_noise=5.0)
+    b, t = simulate_batch(40, (9, 9), sigma=1.0, flux=3000, camera=cam, shot_noise=False,
+                          sampling="point", seed=4)
+    o = run("gf", b, model="point")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = np.array([centroid_2dg(c) for c in b.data])
+    rms = np.sqrt(np.mean((o["x"] - t.x) ** 2))
+    assert np.sqrt(np.mean((o["x"] - ref[:, 0]) ** 2)) < 0.3 * rms
+
+
+def test_mle_on_crlb_poisson_ci():
+    """mle ≤ 1.05x CRLB (σ=1, Poisson + read noise), 500 spots; the bound adds
+    3 statistical sigmas of the RMS estimate."""
+    cam = Camera(gain=2.0, read_noise=3.0, offset=100.0)
+    b, t = simulate_batch(500, (9, 9), sigma=1.0, flux=3000, background=20, camera=cam, seed=5)
+    o = run("mle", b)
+    cx, cy = crlb_xy(b, t.x, t.y, 1.0, 1.0, t.flux / cam.gain, 20 / cam.gain + cam.offset)
+    r, s = rms_ratio([o["x"] - t.x, o["y"] - t.y], [cx, cy])
+    assert r < 1.05 + 3 * s
+    assert r > 0.9
+    # the reported uncertainty is the Fisher-information one
+    np.testing.assert_allclose(np.sqrt(np.mean(o["err_x"] ** 2)), np.sqrt(np.mean(cx**2)),
+                               rtol=0.05)
+    np.testing.assert_allclose(np.median(o["background"]), 20 / cam.gain + cam.offset,
+                               atol=0.5)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sigma", [0.5, 1.0, 2.0])
+def test_mle_on_crlb_full(sigma):
+    cam = Camera(gain=1.0, read_noise=2.0)
+    b, t = simulate_batch(2000, (11, 11), sigma=sigma, flux=2000, background=10, camera=cam,
+                          seed=6)
+    o = run("mle", b)
+    cx, cy = crlb_xy(b, t.x, t.y, sigma, sigma, t.flux, 10)
+    r, s = rms_ratio([o["x"] - t.x, o["y"] - t.y], [cx, cy])
+    assert r < 1.05 + 2 * s
+
+
+def test_gf_gaussian_noise_on_crlb_ci():
+    cam = Camera(read_noise=8.0)
+    b, t = simulate_batch(400, (9, 9), sigma=1.0, flux=3000, camera=cam, shot_noise=False,
+                          seed=7)
+    o = run("gf", b)
+    cx, cy = crlb_xy(b, t.x, t.y, 1.0, 1.0, t.flux, 0.0, shot_noise=False)
+    r, s = rms_ratio([o["x"] - t.x, o["y"] - t.y], [cx, cy])
+    assert r < 1.10 + 3 * s
+    # robust (HC2) uncertainty is calibrated within 10 %
+    np.testing.assert_allclose(np.sqrt(np.mean(o["err_x"] ** 2)),
+                               np.sqrt(np.mean((o["x"] - t.x) ** 2)), rtol=0.12)
+
+
+def test_photon_regime_ls_loses_4_3():
+    """Bright spot, no background, pure shot noise: unweighted LS has ≈ 4/3 the
+    RMS of the MLE (Mortensen 2010, 16/9 in variance); mle removes it."""
+    b, t = simulate_batch(600, (11, 11), sigma=1.0, flux=2e4, background=0.0, seed=8)
+    g = run("gf", b)
+    m = run("mle", b)
+    eg = np.sqrt(np.mean(np.r_[g["x"] - t.x, g["y"] - t.y] ** 2))
+    em = np.sqrt(np.mean(np.r_[m["x"] - t.x, m["y"] - t.y] ** 2))
+    assert 1.15 < eg / em < 1.55
+    cx, cy = crlb_xy(b, t.x, t.y, 1.0, 1.0, t.flux, 0.0)
+    r, s = rms_ratio([m["x"] - t.x, m["y"] - t.y], [cx, cy])
+    assert r < 1.05 + 3 * s
+
+
+def test_undersampled_known_sigma_mle_on_crlb():
+    """σ = 0.3 (paper 001 regime) with σ known: mle sits on the known-σ CRLB."""
+    b, t = simulate_batch(500, (7, 7), sigma=0.3, flux=3000, background=5, seed=9)
+    o = run("mle", b, sigma=0.3)
+    assert np.all(np.isfinite(o["x"]))
+    cx, cy = crlb_xy(b, t.x, t.y, 0.3, 0.3, t.flux, 5.0, fit_sigma=False)
+    r, s = rms_ratio([o["x"] - t.x, o["y"] - t.y], [cx, cy])
+    assert r < 1.05 + 3 * s
+
+
+def test_undersampled_free_sigma_no_collapse_blowup():
+    """Free-σ fits at σ = 0.3: collapsed fits are detected, flagged and re-fitted
+    with the batch median width; no spot is lost and the error stays bounded."""
+    b, t = simulate_batch(400, (7, 7), sigma=0.3, flux=3000, background=5, seed=10,
+                          offset_range=0.5)
+    for method in ("gf", "mle"):
+        o = run(method, b)
+        assert np.all(np.isfinite(o["x"])), method
+        coll = (o["flag"] & Flag.SIGMA_COLLAPSE) > 0
+        assert np.all(o["sigma_x"][coll] > 0.2)
+        err = np.hypot(o["x"] - t.x, o["y"] - t.y)
+        assert np.max(err) < 0.25, method
+        cx, cy = crlb_xy(b, t.x, t.y, 0.3, 0.3, t.flux, 5.0)
+        r, _ = rms_ratio([o["x"] - t.x, o["y"] - t.y], [cx, cy])
+        assert r < 1.5, (method, r)
+
+
+def test_fixed_sigma_and_weights():
+    cam = Camera(gain=1.0, read_noise=2.0)
+    b, t = simulate_batch(200, (7, 7), sigma=1.0, flux=3000, background=10, camera=cam, seed=11)
+    o = run("gf", b, sigma=1.0)
+    assert np.all(o["sigma_x"] == 1.0) and np.all(o["sigma_y"] == 1.0)
+    w = run("gf", b, weights="camera")
+    m = run("mle", b)
+    ew = np.sqrt(np.mean((w["x"] - t.x) ** 2))
+    em = np.sqrt(np.mean((m["x"] - t.x) ** 2))
+    assert ew < 1.1 * em
+
+
+def test_iteration_cap_flags_not_converged():
+    b, t = simulate_batch(20, (7, 7), sigma=1.0, flux=3000, background=10, seed=12)
+    o = run("gf", b, max_iter=1)
+    assert np.all(o["flag"] & Flag.NOT_CONVERGED)
+    assert np.all(np.isfinite(o["x"]))
+    assert np.all(o["iterations"] == 1)
+
+
+@pytest.mark.parametrize("kw, name", [({"model": "gauss"}, "model"), ({"sigma": -1.0}, "sigma"),
+                                      ({"max_iter": 0}, "max_iter"),
+                                      ({"weights": "x"}, "weights")])
+def test_bad_parameters_raise_naming_parameter(kw, name):
+    b, _ = simulate_batch(2, (7, 7), seed=0)
+    with pytest.raises(ValueError, match=name):
+        run("gf", b, **kw)
+
+
+def _bad_cutouts():
+    h = w = 7
+    yy, xx = np.mgrid[0:h, 0:w]
+    spot = 1000 * np.exp(-((xx - 3.2) ** 2 + (yy - 2.9) ** 2) / 2.0) + 10
+    cases = {}
+    cases["zero"] = (np.zeros((h, w)), True)
+    cases["negative"] = (-5 - np.abs(spot - 10), True)
+    nan = np.full((h, w), np.nan)
+    cases["nan"] = (nan, True)
+    edge = 1000 * np.exp(-((xx - 6.6) ** 2 + (yy - 3.0) ** 2) / 2.0) + 10
+    cases["edge"] = (edge, True)
+    wide = 1000 * np.exp(-((xx - 3.0) ** 2 + (yy - 3.0) ** 2) / (2 * 8.0**2)) + 10
+    cases["wider_than_window"] = (wide, True)
+    few = spot.copy()
+    few[:, :] = np.nan
+    few[2:4, 2:4] = spot[2:4, 2:4]
+    cases["four_valid"] = (few, True)
+    return cases
+
+
+@pytest.mark.parametrize("case", list(_bad_cutouts()))
+@pytest.mark.parametrize("method", ["gf", "mle", "ga", "fgf"])
+def test_bad_input_nan_and_flag(method, case):
+    data, _ = _bad_cutouts()[case]
+    b = from_cutouts(np.stack([data, data]), background=10.0)
+    o = run(method, b)
+    assert np.all(np.isnan(o["x"])) and np.all(np.isnan(o["y"]))
+    assert np.all(o["flag"] & Flag.FAILED)
+
+
+@pytest.mark.parametrize("method", ["gf", "mle", "fgf"])
+def test_saturated_core_excluded(method):
+    """Saturated pixels are excluded (paper 003 §2.4): the position stays accurate
+    and the spot is flagged SATURATED."""
+    b, t = simulate_batch(100, (9, 9), sigma=1.0, flux=6e4, background=10, seed=13,
+                          sampling="point" if method == "fgf" else "integrated")
+    sat = 0.5 * b.data.max(axis=(1, 2)).min()
+    b2 = from_cutouts(np.minimum(b.data, sat), background=b.background, noise=b.noise,
+                      saturation=sat)
+    kw = {} if method == "fgf" else {}
+    o = run(method, b2, **kw)
+    assert np.all(o["flag"] & Flag.SATURATED)
+    assert np.all(np.isfinite(o["x"]))
+    assert np.sqrt(np.mean((o["x"] - t.x) ** 2)) < 0.05
