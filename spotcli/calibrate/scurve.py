@@ -304,6 +304,16 @@ def _affine_design(means) -> np.ndarray:
     return np.hstack([onehot, _command_matrix(means)])
 
 
+def _fit(X, m):
+    """OLS: coefficients, residuals, residual variance, covariance."""
+    beta = _lstsq(X, m)
+    e = m - X @ beta
+    dof = X.shape[0] - X.shape[1]
+    s2 = float(e @ e) / dof if dof > 0 else np.nan
+    cov = (s2 if np.isfinite(s2) else 0.0) * np.linalg.pinv(X.T @ X)
+    return beta, e, s2, cov
+
+
 def _lstsq(X, m):
     beta, *_ = np.linalg.lstsq(X, m, rcond=None)
     return beta
@@ -330,8 +340,14 @@ def max_phase_gap(phi) -> float:
     return float(gaps.max())
 
 
-def fit_axis(means, axis: str, order: int = 3, cos: bool = False, lut_bins: int = 16) -> dict:
-    """Fit the harmonic model and the table of one axis; see the module doc."""
+def fit_axis(
+    means, axis: str, order: int = 3, cos: bool = False, lut_bins: int = 16, null_p: float = 1e-3
+) -> dict:
+    """Fit the harmonic model and the table of one axis; see the module doc.
+
+    If the harmonic terms together are not significant (chi-square p-value
+    above ``null_p``) they are all set to zero (``null_p = 0`` keeps them).
+    """
     m = means[axis].to_numpy(np.float64)
     phi = phase(m)
     A = _affine_design(means)
@@ -357,13 +373,25 @@ def fit_axis(means, axis: str, order: int = 3, cos: bool = False, lut_bins: int 
             f"the {axis} phases and commanded positions do not separate the S-curve from the "
             f"affine fit for {terms}; cover more pixels or lower --order"
         )
-    beta = _lstsq(X, m)
-    e = m - X @ beta
-    dof = n - X.shape[1]
-    s2 = float(e @ e) / dof if dof > 0 else np.nan
-    cov = s2 * np.linalg.pinv(X.T @ X)
-    hb = beta[pa:]
+    beta, e, s2, cov = _fit(X, m)
     herr = np.sqrt(np.clip(np.diag(cov)[pa:], 0, None))
+    keep = np.ones(ph, dtype=bool)
+    p_value = None
+    if np.isfinite(s2) and s2 > 0:
+        # joint test of all harmonic terms (chi-square with the fit covariance):
+        # an S-curve indistinguishable from noise calibrates to the identity, so
+        # calibration adds no error where there is none (null test)
+        from scipy.stats import chi2 as _chi2
+
+        hc = cov[pa:, pa:]
+        stat = float(beta[pa:] @ np.linalg.pinv(hc) @ beta[pa:])
+        p_value = float(_chi2.sf(stat, ph))
+        if null_p > 0 and p_value > null_p:
+            keep[:] = False
+            beta = np.r_[_lstsq(A, m), np.zeros(ph)]
+            e = m - A @ beta[:pa]
+    dof = n - pa - int(keep.sum())
+    hb = beta[pa:]
     sin = hb[:order]
     cosv = hb[order:] if cos else np.array([])
     r_h = m - A @ beta[:pa]  # the S-curve points
@@ -426,6 +454,8 @@ def fit_axis(means, axis: str, order: int = 3, cos: bool = False, lut_bins: int 
             "cos": cosv.tolist(),
             "sin_err": herr[:order].tolist(),
             "cos_err": herr[order:].tolist(),
+            "significant": bool(keep.all()),
+            "p_value": p_value,
             "rms_fit": float(np.sqrt(np.mean(e * e))),
             "chi2_red": chi2,
         },
@@ -437,7 +467,9 @@ def fit_axis(means, axis: str, order: int = 3, cos: bool = False, lut_bins: int 
         "amplitude_err": amp_err,
         # RMS over phase of the harmonic model's own estimation error: an
         # independent sweep corrected with it reaches sqrt(floor² + this²)
-        "calibration_error": float(np.sqrt(np.sum(herr**2) / 2)) if np.isfinite(s2) else None,
+        "calibration_error": (float(np.sqrt(np.sum(herr**2) / 2)) if keep.all() else 0.0)
+        if np.isfinite(s2)
+        else None,
         "affine": {
             "offset": beta[: int(means["track"].nunique())].tolist(),
             "slope": beta[int(means["track"].nunique()) : pa].tolist(),
@@ -506,6 +538,7 @@ def calibrate_sweep(
     radius: float = 1.0,
     memory: int = 1,
     settle: int = 0,
+    null_p: float = 1e-3,
     conditions: dict | None = None,
 ):
     """Calibrate the S-curve of one method from a sweep.
@@ -524,6 +557,15 @@ def calibrate_sweep(
         raise CalibrationError(f"--model must be harmonic or lut, got '{model}'")
     table, method = select_method(table, method)
     means = position_means(table, commanded, radius=radius, memory=memory, settle=settle)
+    pa = _affine_design(means).shape[1]
+    ph = order * (2 if cos else 1)
+    terms = f"order {order}" + (" with cosine terms" if cos else "")
+    need = pa + ph + 1
+    if len(means) < need:
+        raise CalibrationError(
+            f"too few positions to fit {terms} ({ph} harmonic + {pa} affine parameters): "
+            f"need at least {need} positions, got {len(means)}"
+        )
     chosen = _swept_axes(means, axes, order, lut_bins, model)
     points = means.copy()
     result_axes = {}
@@ -531,7 +573,7 @@ def calibrate_sweep(
         if a not in chosen:
             result_axes[a] = None
             continue
-        fit = fit_axis(means, a, order=order, cos=cos, lut_bins=lut_bins)
+        fit = fit_axis(means, a, order=order, cos=cos, lut_bins=lut_bins, null_p=null_p)
         if model == "lut" and fit["lut"] is None:
             need = fit["positions"] + 1
             raise CalibrationError(
@@ -566,6 +608,7 @@ def calibrate_sweep(
         "order": int(order),
         "cos": bool(cos),
         "lut_bins": int(lut_bins),
+        "null_p": float(null_p),
         "axes": result_axes,
         "conditions": cond,
     }
