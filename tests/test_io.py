@@ -342,13 +342,14 @@ def test_fits_cube_is_lazy(tmp_path):
     assert peak < 4 * frame_bytes, f"peak {peak / frame_bytes:.1f} frames"  # whole cube: 200
 
 
-def test_multipage_tiff_is_lazy(tmp_path):
+@pytest.mark.parametrize(
+    "how", [{"photometric": "minisblack"}, {"imagej": True, "truncate": True}], ids=["pages", "ij"]
+)
+def test_multipage_tiff_is_lazy(tmp_path, how):
     n, h, w = 100, 128, 128
-    tifffile.imwrite(
-        tmp_path / "many.tif",
-        np.random.default_rng(14).integers(0, 4000, (n, h, w)).astype(np.uint16),
-        photometric="minisblack",
-    )
+    stack = np.random.default_rng(14).integers(0, 4000, (n, h, w)).astype(np.uint16)
+    tifffile.imwrite(tmp_path / "many.tif", stack, **how)
+    del stack
     tracemalloc.start()
     try:
         seen = sum(1 for _ in io.iter_frames([str(tmp_path / "many.tif")]))

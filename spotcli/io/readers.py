@@ -140,6 +140,7 @@ def shape_text(shape) -> str:
 # --------------------------------------------------------------------------- FITS
 
 _FITS_META = ("DATE-OBS", "TIME-OBS", "MJD-OBS", "EXPTIME", "EXPOSURE")
+_STORED = {8: np.uint8, 16: np.int16, 32: np.int32, 64: np.int64}
 
 
 def _fits_open(path: str):
@@ -234,7 +235,9 @@ def _fits_scaling(hdr):
     if bitpix < 0:
         dtype, bits, full = f"float{-bitpix}", -bitpix, np.inf
     else:
-        stored = {8: np.uint8, 16: np.int16, 32: np.int32, 64: np.int64}[bitpix]
+        stored = _STORED.get(bitpix)
+        if stored is None:
+            raise ReadError(f"invalid BITPIX = {bitpix}")
         info = np.iinfo(stored)
         if bscale == 1.0 and bitpix > 8 and bzero == 2.0 ** (bitpix - 1):
             dtype, full = f"uint{bitpix}", float(2**bitpix - 1)
@@ -288,7 +291,10 @@ def fits_planes(path: str, hdu=None, first_only: bool = False) -> Iterator[Plane
                 _fits_check_size(path, h)
             meta = {k: hdr[k] for k in _FITS_META if k in hdr and _plain(hdr[k])}
             meta.update(extras, hdu=idx, dtype=dtype, bit_depth=bits)
-            blank = hdr.get("BLANK") if int(hdr["BITPIX"]) > 0 and not extras else None
+            plain_int = (
+                int(hdr["BITPIX"]) > 0 and dtype == np.dtype(_STORED[int(hdr["BITPIX"])]).name
+            )
+            blank = hdr.get("BLANK") if plain_int and not extras else None
         n = 1 if len(sq) == 2 else sq[0]
         frame_axis = None if len(sq) == 2 else next(k for k, s in enumerate(shape) if s != 1)
         for i in range(1 if first_only else n):
