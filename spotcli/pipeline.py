@@ -205,8 +205,12 @@ def run_centroid(
             cols = centroid_frame(batches, det, method, params, s)
         except io.InputError:
             raise
-        except (ValueError, MemoryError) as exc:
+        except ValueError as exc:
             result.skipped.append(io.Skipped(frame.file, str(exc), frame.frame_in_file))
+            continue
+        except Exception as exc:  # a bug or resource limit must not lose the rest of the run
+            problem = f"internal error ({type(exc).__name__}: {exc})"
+            result.skipped.append(io.Skipped(frame.file, problem, frame.frame_in_file))
             continue
         n = det.n
         head = {

@@ -2,8 +2,8 @@
 
 ``global``: one sigma-clipped median over the frame with a MAD-based sigma
 (σ = 1.4826·MAD, 3σ clipping until stable, at most 10 rounds), computed on an
-evenly strided subsample of at most 2¹⁶ finite pixels for speed (the
-statistical error of σ is then about 0.3%).
+evenly strided subsample of at most 2¹⁵ finite pixels for speed (the
+statistical error of the MAD σ is then about 0.5%).
 
 ``mesh``: a local map like SExtractor/SEP: clipped statistics (see
 ``_box_stats``) in boxes of ``box`` px, a ``filter``×``filter`` median filter over the mesh, then
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MAX_SAMPLES = 1 << 16
+MAX_SAMPLES = 1 << 15
 
 
 @dataclass
@@ -36,23 +36,28 @@ class Background:
 
 
 def clipped_stats(
-    values: np.ndarray, nsigma: float = 3.0, max_iter: int = 10
+    values: np.ndarray, nsigma: float = 3.0, max_iter: int = 5
 ) -> tuple[float, float]:
-    """Sigma-clipped median and MAD-based sigma of a 1-D array of finite values."""
+    """Sigma-clipped median and MAD-based sigma of a 1-D array of finite values.
+
+    Clips at ``nsigma`` about the median until the median and sigma move by
+    less than 1e-3 sigma, or ``max_iter`` rounds.
+    """
     v = values
     med, sig = np.nan, np.nan
     for _ in range(max_iter):
         if v.size == 0:
             break
-        med = float(np.median(v))
-        sig = 1.4826 * float(np.median(np.abs(v - med)))
-        if sig == 0:
+        new_med = float(np.median(v))
+        new_sig = 1.4826 * float(np.median(np.abs(v - new_med)))
+        if new_sig == 0:
             # Quantised, nearly constant data: fall back to the standard deviation.
-            sig = float(np.std(v))
-        keep = np.abs(v - med) <= nsigma * sig if sig > 0 else np.ones(v.size, bool)
-        if keep.all():
+            new_sig = float(np.std(v))
+        converged = abs(new_med - med) < 1e-3 * new_sig and abs(new_sig - sig) < 1e-3 * new_sig
+        med, sig = new_med, new_sig
+        if converged or sig == 0:
             break
-        v = v[keep]
+        v = v[np.abs(v - med) <= nsigma * sig]
     return med, sig
 
 
