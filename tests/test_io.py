@@ -153,6 +153,20 @@ def test_tiff_12bit_in_16bit_container(tmp_path):
     assert out[0].saturation == 65535.0  # the container's range: pass --saturation to override
 
 
+@pytest.mark.parametrize("dtype", ["uint8", "uint16"])
+def test_lzw_tiff_from_opencv(tmp_path, dtype):
+    """OpenCV writes LZW TIFFs; tifffile needs imagecodecs for LZW, OpenCV decodes them."""
+    pages = [ramp((20, 30), dtype, seed=k) for k in range(3)]
+    assert cv2.imwritemulti(str(tmp_path / "lzw.tif"), pages)
+    with tifffile.TiffFile(tmp_path / "lzw.tif") as tif:
+        assert int(tif.pages[0].compression) == 5  # LZW
+    out = only_frames(frames_of([tmp_path / "lzw.tif"]))
+    assert [f.frame_in_file for f in out] == [0, 1, 2]
+    for f, p in zip(out, pages, strict=True):
+        assert np.array_equal(f.data, p.astype(np.float64))
+    assert out[0].saturation == full_scale(dtype)
+
+
 def test_tiff_rgb_converted_to_grey(tmp_path):
     rgb = ramp((6, 8, 3), "uint8", seed=7)
     tifffile.imwrite(tmp_path / "rgb.tif", rgb, photometric="rgb")

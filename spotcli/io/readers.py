@@ -397,6 +397,22 @@ def _unpack_bits_page(tif, page) -> np.ndarray:
     return (rows.reshape(h, w, bits).astype(np.uint16) * weights).sum(axis=2, dtype=np.uint16)
 
 
+def _cv2_tiff_page(path: str, k: int, page, i: int) -> tuple[np.ndarray, str | None]:
+    """Decode IFD ``k`` with OpenCV's libtiff when tifffile lacks the codec (LZW, ...)."""
+    import cv2
+
+    ok, mats = cv2.imreadmulti(path, start=k, count=1, flags=cv2.IMREAD_UNCHANGED)
+    if not ok or not mats:
+        codec = getattr(getattr(page, "compression", None), "name", "this")
+        raise ReadError(
+            f"TIFF page {i} uses {codec} compression, which needs the 'imagecodecs' package"
+        )
+    arr = mats[0]
+    if arr.ndim == 3 and arr.shape[2] >= 3:
+        return to_grey(arr, "BGR"), COLOUR_NOTICE
+    return (arr[..., 0] if arr.ndim == 3 else arr), None
+
+
 def _tiff_check_chain(tif, last, size: int, found: int) -> None:
     """Raise if the IFD chain points past the end of the file (truncated multi-page TIFF).
 
@@ -471,14 +487,18 @@ def tiff_planes(path: str, first_only: bool = False) -> Iterator[Plane]:
                 if getattr(page, "is_reduced", False):
                     continue
                 _tiff_check_page(page, i, size)
+                decoded = None
                 try:
                     arr = page.asarray()
                 except NotImplementedError:
                     arr = _unpack_bits_page(tif, page)  # packed 10/12/14-bit without imagecodecs
                 except Exception as exc:
-                    raise ReadError(f"corrupt TIFF page {i} ({one_line(exc, 200)})") from None
+                    if "imagecodecs" not in str(exc):
+                        raise ReadError(f"corrupt TIFF page {i} ({one_line(exc, 200)})") from None
+                    decoded = _cv2_tiff_page(path, k, page, i)  # e.g. LZW without imagecodecs
+                    arr = decoded[0]
             check_dtype(arr.dtype)
-            grey, notice = _tiff_page_grey(arr, page)
+            grey, notice = decoded if decoded is not None else _tiff_page_grey(arr, page)
             full, bits = _tiff_full_scale(tif, page, arr.dtype)
             if notice is not None and notice.startswith("palette"):
                 full = int_full_scale(page.colormap.dtype)  # grey is in colour-map units
