@@ -787,6 +787,13 @@ def test_atomic_write_stdout_and_mode(tmp_path, capsys):
     assert os.stat(tmp_path / "t.txt").st_mode & 0o777 == 0o666 & ~umask
 
 
+def test_unwritable_destination_is_an_input_error(tmp_path):
+    target = tmp_path / "nope" / "out.csv"
+    with pytest.raises(InputError) as err:
+        io.atomic_write_text(target, "x")
+    assert str(err.value) == f"{target}: cannot write: folder {tmp_path / 'nope'} does not exist"
+
+
 def test_write_json_numpy_types(tmp_path):
     obj = {
         "n": np.int64(3),

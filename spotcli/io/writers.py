@@ -2,7 +2,8 @@
 
 Every file is written to a temporary file in the destination folder and then
 moved into place with :func:`os.replace`, so a reader never sees half a file
-and an interrupted run leaves the old file intact. ``'-'`` means stdout.
+and an interrupted run leaves the old file intact. ``'-'`` means stdout. A destination
+that cannot be written (missing folder, no permission) raises :class:`InputError`.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from spotcli.io.errors import InputError
+
 
 def _umask() -> int:
     old = os.umask(0)
@@ -31,7 +34,12 @@ def _atomic_path(path: str | os.PathLike):
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     base = os.path.basename(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{base}.", suffix=".tmp", dir=folder)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{base}.", suffix=".tmp", dir=folder)
+    except OSError as exc:
+        if not os.path.isdir(folder):
+            raise InputError(path, f"cannot write: folder {folder} does not exist") from None
+        raise InputError(path, f"cannot write: {exc.strerror or exc}") from None
     os.close(fd)
     try:
         yield tmp
