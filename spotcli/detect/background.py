@@ -76,16 +76,18 @@ def _box_stats(img: np.ndarray, bad: np.ndarray | None, box: int) -> tuple[np.nd
     Start from the median and MAD of each box, then three rounds of 3σ clipping
     with the clipped mean and standard deviation (masked sums, no per-box
     medians). σ is corrected for the 3σ truncation (÷0.9866). Boxes of 32 px or
-    more are sampled every second pixel in each direction.
+    more (even) are sampled every second pixel in each direction.
     """
     h, w = img.shape
     ny, nx = -(-h // box), -(-w // box)
-    pad = np.full((ny * box, nx * box), np.nan)
-    valid = np.isfinite(img) if bad is None else np.isfinite(img) & ~bad
-    pad[:h, :w] = np.where(valid, img, np.nan)
-    step = 2 if box >= 32 else 1
-    cells = pad.reshape(ny, box, nx, box)[:, ::step, :, ::step]
-    cells = cells.transpose(0, 2, 1, 3).reshape(ny, nx, -1)
+    step = 2 if box >= 32 and box % 2 == 0 else 1
+    b = box // step
+    sub = img[::step, ::step]
+    valid = np.isfinite(sub) if bad is None else np.isfinite(sub) & ~bad[::step, ::step]
+    pad = np.full((ny * b, nx * b), np.nan)
+    sh, sw = sub.shape
+    pad[:sh, :sw] = np.where(valid, sub, np.nan)
+    cells = pad.reshape(ny, b, nx, b).transpose(0, 2, 1, 3).reshape(ny, nx, b * b)
     finite = np.isfinite(cells)
     if finite.all():
         med = np.median(cells, axis=2)

@@ -97,5 +97,5 @@ def detect(
         bbox=bbox,
         flux=flux[ids],
         flag=np.where(border, int(Flag.BORDER), 0).astype(np.int64),
-        threshold=float(np.median(t)),
+        threshold=float(t) if np.ndim(t) == 0 else threshold * background.global_rms,
     )
