@@ -245,3 +245,31 @@ def test_simulated_sweep_writes_positions(runner, tmp_path):
     assert np.allclose(pos.x_cmd, [10, 10, 10.25, 10.25, 10.5, 10.5]) and np.allclose(pos.y_cmd, 12)
     truth = pd.read_csv(sim / "truth.csv")
     assert np.allclose(truth.x_true, pos.x_cmd)
+
+
+class _FakeTTY(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_bar_only_on_a_terminal_and_not_when_quiet():
+    from spotcli.report import Reporter
+
+    with Reporter(stream=io.StringIO()).progress() as tick:
+        assert tick is None  # not a terminal
+    with Reporter(quiet=True, stream=_FakeTTY()).progress() as tick:
+        assert tick is None
+    stream = _FakeTTY()
+    with Reporter(stream=stream).progress() as tick:
+        assert callable(tick)
+        tick(3, 10)
+
+
+def test_detect_command_writes_peak_pixels(runner, tmp_path):
+    out = tmp_path / "d.csv"
+    r = invoke(runner, "detect", EXAMPLE, "-o", out, "-q")
+    assert r.exit_code == 0
+    t = pd.read_csv(out)
+    truth = pd.read_csv(os.path.join(EXAMPLE, "truth.csv"))
+    assert len(t) == len(truth) and (t.method == "detect").all()
+    assert np.all(t.x == np.round(t.x)) and {"bbox_w", "bbox_h"} <= set(t.columns)
