@@ -100,28 +100,25 @@ def templates(h: int, w: int, N: int, sigma: float, search: float, sampling: str
     return T, That, dx, dy
 
 
-def pcc(batch, sigma: float, N: int = 20, search: float = 1.0, sampling: str = "point"):
-    """(n, Ky, Kx) Pearson correlation (eq. 10) of every spot with every shifted template.
-
-    Also returns ``(dx, dy, vs)`` with ``vs = Σ (spot - mean)²`` over valid pixels.
-    Invalid pixels (``mask == False``) are left out of both spot and template sums.
-    """
+def _pcc_chunks(batch, sigma: float, N: int, search: float, sampling: str):
+    """Yield ``(idx, rho, vs)`` per chunk of spots: ``rho`` (m, K) eq. 10 for spots
+    ``idx``, ``vs = Σ (spot - mean)²``. Full spots: one product of normalised vectors;
+    spots with invalid pixels: the masked form (template sums over valid pixels)."""
     h, w = batch.shape
-    T, That, dx, dy = templates(h, w, int(N), float(sigma), float(search), sampling)
-    P, K = T.shape
+    T, That, _, _ = templates(h, w, int(N), float(sigma), float(search), sampling)
+    P, _ = T.shape
     s = batch.data.reshape(batch.n, P)
     m = batch.mask.reshape(batch.n, P)
-    rho = np.empty((batch.n, K))
-    vs = np.empty(batch.n)
     full = m.all(axis=1)
     idx_full = np.flatnonzero(full)
     for i in range(0, idx_full.size, _CHUNK):
         j = idx_full[i : i + _CHUNK]
         sc = s[j] - s[j].mean(axis=1, keepdims=True)
         v = (sc * sc).sum(axis=1)
-        vs[j] = v
-        with np.errstate(invalid="ignore", divide="ignore"):
-            rho[j] = (sc / np.sqrt(v)[:, None]) @ That
+        sc /= np.sqrt(np.where(v > 0, v, 1.0))[:, None]
+        rho = sc @ That
+        rho[v <= 0] = np.nan
+        yield j, rho, v
     idx_m = np.flatnonzero(~full)
     if idx_m.size:
         T2 = T * T
@@ -129,15 +126,33 @@ def pcc(batch, sigma: float, N: int = 20, search: float = 1.0, sampling: str = "
             j = idx_m[i : i + _CHUNK]
             mk = m[j].astype(np.float64)
             s0 = np.where(m[j], s[j], 0.0)
-            nv = mk.sum(axis=1)[:, None]
+            nv = np.maximum(mk.sum(axis=1), 1)[:, None]
             ss = s0.sum(axis=1)[:, None]
-            v = (s0 * s0).sum(axis=1)[:, None] - ss * ss / np.maximum(nv, 1)
+            v = (s0 * s0).sum(axis=1)[:, None] - ss * ss / nv
             st = mk @ T
-            vt = mk @ T2 - st * st / np.maximum(nv, 1)
-            cov = s0 @ T - ss * st / np.maximum(nv, 1)
-            vs[j] = v[:, 0]
+            vt = mk @ T2 - st * st / nv
+            cov = s0 @ T - ss * st / nv
             with np.errstate(invalid="ignore", divide="ignore"):
-                rho[j] = cov / np.sqrt(np.maximum(v * vt, 0.0))
+                rho = cov / np.sqrt(np.maximum(v * vt, 0.0))
+            rho[~np.isfinite(rho)] = -np.inf
+            rho[v[:, 0] <= 0] = np.nan
+            yield j, rho, v[:, 0]
+
+
+def pcc(batch, sigma: float, N: int = 20, search: float = 1.0, sampling: str = "point"):
+    """(n, Ky, Kx) Pearson correlation (eq. 10) of every spot with every shifted template.
+
+    Also returns ``(dx, dy, vs)`` with ``vs = Σ (spot - mean)²`` over valid pixels.
+    Invalid pixels (``mask == False``) are left out of both spot and template sums.
+    Holds all ``n × K`` coefficients: for inspection and tests; ``tc`` works per chunk.
+    """
+    h, w = batch.shape
+    _, _, dx, dy = templates(h, w, int(N), float(sigma), float(search), sampling)
+    rho = np.empty((batch.n, dy.size * dx.size))
+    vs = np.empty(batch.n)
+    for j, r, v in _pcc_chunks(batch, sigma, N, search, sampling):
+        rho[j] = r
+        vs[j] = v
     return rho.reshape(batch.n, dy.size, dx.size), dx, dy, vs
 
 
@@ -329,28 +344,39 @@ def tc(
     sigma = float(sigma)
     if not sigma > 0:
         raise ValueError(f"parameter 'sigma' must be > 0, got {sigma}")
-    rho, dx, dy, vs = pcc(batch, sigma, N, search, sampling)
-    n, Ky, Kx = rho.shape
-    flat = np.where(np.isfinite(rho), rho, -np.inf).reshape(n, -1)
-    k = flat.argmax(axis=1)
-    best = flat[np.arange(n), k]
-    iy, ix = np.divmod(k, Kx)
+    h, w = batch.shape
+    _, _, dx, dy = templates(h, w, N, sigma, float(search), sampling)
+    Ky, Kx = dy.size, dx.size
+    n = batch.n
+    best = np.full(n, np.nan)
+    vs = np.zeros(n)
+    iy = np.zeros(n, dtype=np.int64)
+    ix = np.zeros(n, dtype=np.int64)
     ox = np.zeros(n)
     oy = np.zeros(n)
+    for j, rho, v in _pcc_chunks(batch, sigma, N, float(search), sampling):
+        ok = v > 0
+        k = rho.argmax(axis=1)
+        rows = np.arange(j.size)
+        b = rho[rows, k]
+        ky, kx = np.divmod(k, Kx)
+        best[j] = np.where(ok & np.isfinite(b), b, np.nan)
+        vs[j] = v
+        iy[j], ix[j] = ky, kx
+        if refine:
+            inner = (kx > 0) & (kx < Kx - 1) & (ky > 0) & (ky < Ky - 1)
+            r = rows[inner]
+            kk = k[inner]
+            r0 = rho[r, kk]
+            for o, lo, hi in (
+                (ox, rho[r, kk - 1], rho[r, kk + 1]),
+                (oy, rho[r, kk - Kx], rho[r, kk + Kx]),
+            ):
+                den = lo - 2 * r0 + hi
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    val = np.where(den < 0, 0.5 * (lo - hi) / den, 0.0)
+                o[j[inner]] = np.clip(np.nan_to_num(val), -0.5, 0.5)
     edge = (ix == 0) | (ix == Kx - 1) | (iy == 0) | (iy == Ky - 1)
-    if refine:
-        inner = ~edge
-        j = np.flatnonzero(inner)
-        r0 = rho[j, iy[j], ix[j]]
-        for o, lo, hi in (
-            (ox, rho[j, iy[j], ix[j] - 1], rho[j, iy[j], ix[j] + 1]),
-            (oy, rho[j, iy[j] - 1, ix[j]], rho[j, iy[j] + 1, ix[j]]),
-        ):
-            den = lo - 2 * r0 + hi
-            with np.errstate(invalid="ignore", divide="ignore"):
-                v = np.where(den < 0, 0.5 * (lo - hi) / den, 0.0)
-            o[j] = np.clip(np.nan_to_num(v), -0.5, 0.5)
-    h, w = batch.shape
     x = (w - 1) / 2.0 + dx[ix] + ox / N + batch.x0
     y = (h - 1) / 2.0 + dy[iy] + oy / N + batch.y0
     fail = ~np.isfinite(best) | edge
