@@ -39,116 +39,64 @@ class WindowType(click.ParamType):
         return n
 
 
+def _opt(name, type_=None, default=None, help="", **kw):
+    """``click.option`` with ``show_default`` whenever there is a default."""
+    show = default is not None and not kw.get("is_flag")
+    return click.option(name, type=type_, default=default, show_default=show, help=help, **kw)
+
+
+POSITIVE = click.FloatRange(0, min_open=True)
+
+#: Options shared by every command that reads frames (detection and camera model).
+DETECTION_OPTIONS = [
+    _opt("--hdu", str, None, "FITS HDU (index or name); default: first image HDU."),
+    _opt("--invert", is_flag=True, help="Dark spots on a bright background."),
+    _opt("--dark", click.Path(dir_okay=False), None, "Dark frame, subtracted."),
+    _opt("--flat", click.Path(dir_okay=False), None, "Flat field, divided (normalised to mean 1)."),
+    _opt("--mask", click.Path(dir_okay=False), None, "Bad-pixel mask: non-zero = bad."),
+    _opt(
+        "--background",
+        click.Choice(["global", "mesh"]),
+        "global",
+        "Global clipped median, or a local mesh map like SExtractor.",
+    ),
+    _opt("--back-size", click.IntRange(4), 64, "Mesh box size (px)."),
+    _opt("--back-filter", click.IntRange(1), 3, "Median filter over the mesh (boxes)."),
+    _opt("--threshold", POSITIVE, 5.0, "Detection threshold in sigma above background."),
+    _opt(
+        "--threshold-adu",
+        float,
+        None,
+        "Absolute threshold in ADU above background (overrides --threshold).",
+    ),
+    _opt("--smooth", is_flag=True, help="Smooth with SExtractor's 3x3 kernel before thresholding."),
+    _opt("--min-area", click.IntRange(1), 5, "Minimum component area (px)."),
+    _opt("--max-area", click.IntRange(1), None, "Maximum component area (px)."),
+    _opt(
+        "--saturation",
+        float,
+        None,
+        "Saturation level (ADU); default: SATURATE header or dtype maximum.",
+    ),
+    _opt(
+        "--window",
+        WindowType(),
+        "auto",
+        "Cutout side N (odd), centred on the peak, or 'auto' (bounding box + margin).",
+    ),
+    _opt(
+        "--margin", click.IntRange(0), 2, "Margin (px) around the bounding box for --window auto."
+    ),
+    _opt("--gain", POSITIVE, 1.0, "Camera gain (e-/ADU)."),
+    _opt("--read-noise", click.FloatRange(0), 0.0, "Read noise (e- RMS)."),
+    _opt("--offset", float, 0.0, "Bias offset (ADU)."),
+    _opt("--pixel-size", float, None, "Pixel size (um), recorded with the results."),
+]
+
+
 def detection_options(f):
-    """Options shared by every command that reads frames."""
-    opts = [
-        click.option(
-            "--hdu", default=None, help="FITS HDU (index or name); default: first image HDU."
-        ),
-        click.option("--invert", is_flag=True, help="Dark spots on a bright background."),
-        click.option("--dark", type=click.Path(dir_okay=False), help="Dark frame, subtracted."),
-        click.option(
-            "--flat",
-            type=click.Path(dir_okay=False),
-            help="Flat field, divided (normalised to mean 1).",
-        ),
-        click.option(
-            "--mask", type=click.Path(dir_okay=False), help="Bad-pixel mask: non-zero = bad."
-        ),
-        click.option(
-            "--background",
-            type=click.Choice(["global", "mesh"]),
-            default="global",
-            show_default=True,
-            help="Global clipped median, or a local mesh map like SExtractor.",
-        ),
-        click.option(
-            "--back-size",
-            type=click.IntRange(4),
-            default=64,
-            show_default=True,
-            help="Mesh box size (px).",
-        ),
-        click.option(
-            "--back-filter",
-            type=click.IntRange(1),
-            default=3,
-            show_default=True,
-            help="Median filter over the mesh (boxes).",
-        ),
-        click.option(
-            "--threshold",
-            type=click.FloatRange(0, min_open=True),
-            default=5.0,
-            show_default=True,
-            help="Detection threshold in sigma above background.",
-        ),
-        click.option(
-            "--threshold-adu",
-            type=float,
-            default=None,
-            help="Absolute threshold in ADU above background (overrides --threshold).",
-        ),
-        click.option(
-            "--smooth",
-            is_flag=True,
-            help="Smooth with SExtractor's 3x3 kernel before thresholding.",
-        ),
-        click.option(
-            "--min-area",
-            type=click.IntRange(1),
-            default=5,
-            show_default=True,
-            help="Minimum component area (px).",
-        ),
-        click.option(
-            "--max-area", type=click.IntRange(1), default=None, help="Maximum component area (px)."
-        ),
-        click.option(
-            "--saturation",
-            type=float,
-            default=None,
-            help="Saturation level (ADU); default: SATURATE header or dtype maximum.",
-        ),
-        click.option(
-            "--window",
-            type=WindowType(),
-            default="auto",
-            show_default=True,
-            help="Cutout side N (odd), centred on the peak, or 'auto' (bounding box + margin).",
-        ),
-        click.option(
-            "--margin",
-            type=click.IntRange(0),
-            default=2,
-            show_default=True,
-            help="Margin (px) around the bounding box for --window auto.",
-        ),
-        click.option(
-            "--gain",
-            type=click.FloatRange(0, min_open=True),
-            default=1.0,
-            show_default=True,
-            help="Camera gain (e-/ADU).",
-        ),
-        click.option(
-            "--read-noise",
-            type=click.FloatRange(0),
-            default=0.0,
-            show_default=True,
-            help="Read noise (e- RMS).",
-        ),
-        click.option(
-            "--offset", type=float, default=0.0, show_default=True, help="Bias offset (ADU)."
-        ),
-        click.option(
-            "--pixel-size",
-            type=float,
-            default=None,
-            help="Pixel size (um), recorded with the results.",
-        ),
-    ]
-    for opt in reversed(opts):
+    """Decorate a command with :data:`DETECTION_OPTIONS`."""
+    for opt in reversed(DETECTION_OPTIONS):
         f = opt(f)
     return f
 
