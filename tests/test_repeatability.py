@@ -233,3 +233,12 @@ def test_add_tracks_keeps_columns():
     t = _static().assign(flux=1.0)
     out = add_tracks(t)
     assert list(out.columns) == [*t.columns, "track"]
+
+
+def test_short_tracks_dropped_with_allan():
+    t = _static(8)
+    short = pd.DataFrame({"frame": [0, 1], "spot": 9, "x": [60.0, 60.1], "y": [5.0, 5.0]})
+    t = pd.concat([short, t], ignore_index=True)  # a 2-frame track among 8-frame ones
+    linked, stats = repeatability(t, min_frames=3)
+    assert len(stats) == 3 and (stats["frames"] == 8).all()
+    assert stats["adev_x_1"].to_numpy() == pytest.approx(0.01 / np.sqrt(2))  # drift 0.01/frame

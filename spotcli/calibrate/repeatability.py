@@ -106,7 +106,7 @@ def track_stats(linked, min_frames: int = 2, taus=None):
         row = np.searchsorted(tracks, t["track"].to_numpy())
         keep = (row < tracks.size) & (tracks[np.minimum(row, tracks.size - 1)] == t["track"])
         row = row[keep]
-        col = (t["frame"].to_numpy() - out["first_frame"].to_numpy()[row])[keep]
+        col = t["frame"].to_numpy()[keep] - out["first_frame"].to_numpy()[row]
         L = int(span.max())
         for axis in ("x", "y"):
             dense = np.full((tracks.size, L), np.nan)
@@ -123,11 +123,17 @@ def track_stats(linked, min_frames: int = 2, taus=None):
     return out
 
 
-def repeatability(table, radius: float = 1.0, memory: int = 1, min_frames: int = 2):
-    """Link a single-method centroid table and return ``(linked, stats)``."""
+def repeatability(
+    table, radius: float = 1.0, memory: int = 1, min_frames: int = 2, on_merge: str = "error"
+):
+    """Link a single-method centroid table and return ``(linked, stats)``.
+
+    With ``on_merge="drop"`` merging tracks are left out (track -1) instead of
+    raising :class:`spotcli.calibrate.tracks.TrackMergeError`.
+    """
     from spotcli.calibrate.tracks import add_tracks
 
-    linked = add_tracks(usable(table), radius=radius, memory=memory)
+    linked = add_tracks(usable(table), radius=radius, memory=memory, on_merge=on_merge)
     return linked, track_stats(linked, min_frames=min_frames)
 
 

@@ -20,8 +20,14 @@ class TrackMergeError(ValueError):
     """Two tracks come within the link radius of each other."""
 
 
-def link_tracks(frame, x, y, radius: float = 1.0, memory: int = 1) -> np.ndarray:
+def link_tracks(
+    frame, x, y, radius: float = 1.0, memory: int = 1, on_merge: str = "error"
+) -> np.ndarray:
     """Track id (0, 1, ...) for every detection; -1 where x or y is NaN.
+
+    ``on_merge="error"`` raises :class:`TrackMergeError` on an ambiguous match;
+    ``"drop"`` gives every track involved (and the ambiguous detections) id -1
+    instead, so the other tracks of a real run can still be used.
 
     ``frame`` is the frame number of each detection (any integers; a missing
     frame number counts as a missed frame). A track last seen in frame ``f0``
@@ -35,6 +41,10 @@ def link_tracks(frame, x, y, radius: float = 1.0, memory: int = 1) -> np.ndarray
         raise ValueError(f"radius must be > 0, got {radius}")
     if memory < 0:
         raise ValueError(f"memory must be >= 0, got {memory}")
+    if on_merge not in ("error", "drop"):
+        raise ValueError(f"on_merge must be 'error' or 'drop', got '{on_merge}'")
+    drop = on_merge == "drop"
+    merged: set[int] = set()
     frame = np.asarray(frame, dtype=np.int64)
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
@@ -67,28 +77,38 @@ def link_tracks(frame, x, y, radius: float = 1.0, memory: int = 1) -> np.ndarray
             d = d.reshape(r.size, k)
             j = j.reshape(r.size, k)
             hit = np.isfinite(d[:, 0])
+            bad = np.zeros(r.size, dtype=bool)
             if k == 2:
                 two = np.flatnonzero(np.isfinite(d[:, 1]))
-                if two.size:
+                if two.size and not drop:
                     i = two[0]
                     _merge(
                         f, pts[i], pos[j[i, 0]], pos[j[i, 1]], tid[j[i, 0]], tid[j[i, 1]], radius
                     )
-            claimed = j[hit, 0]
-            counts = np.bincount(claimed, minlength=tid.size)
+                bad[two] = True
+                merged.update(tid[j[two, 0]].tolist() + tid[j[two, 1]].tolist())
+            counts = np.bincount(j[hit, 0], minlength=tid.size)
             if (counts > 1).any():
                 t = int(np.flatnonzero(counts > 1)[0])
                 both = np.flatnonzero(hit & (j[:, 0] == t))[:2]
-                raise TrackMergeError(
-                    f"tracks merge at frame {f}: spots at {_xy(pts[both[0]])} and "
-                    f"{_xy(pts[both[1]])} are both within --radius {radius:g} px of track "
-                    f"{tid[t]} at {_xy(pos[t])}; lower --radius (the spots are "
-                    f"{np.hypot(*(pts[both[0]] - pts[both[1]])):.2f} px apart)"
-                )
+                if not drop:
+                    raise TrackMergeError(
+                        f"tracks merge at frame {f}: spots at {_xy(pts[both[0]])} and "
+                        f"{_xy(pts[both[1]])} are both within --radius {radius:g} px of track "
+                        f"{tid[t]} at {_xy(pos[t])}; lower --radius (the spots are "
+                        f"{np.hypot(*(pts[both[0]] - pts[both[1]])):.2f} px apart)"
+                    )
+                multi = np.flatnonzero(counts > 1)
+                bad |= hit & np.isin(j[:, 0], multi)
+                merged.update(tid[multi].tolist())
+            hit &= ~bad
+            claimed = j[hit, 0]
             assign[hit] = tid[claimed]
             pos[claimed] = pts[hit]
             last[claimed] = f
         new = assign < 0
+        if tid.size:
+            new &= ~bad
         nn = int(new.sum())
         if nn:
             assign[new] = np.arange(next_id, next_id + nn)
@@ -97,6 +117,8 @@ def link_tracks(frame, x, y, radius: float = 1.0, memory: int = 1) -> np.ndarray
             tid = np.r_[tid, assign[new]]
             last = np.r_[last, np.full(nn, f)]
         ids[r] = assign
+    if merged:
+        ids[np.isin(ids, list(merged))] = -1
     return ids
 
 
@@ -112,12 +134,17 @@ def _merge(f, p, a, b, ta, tb, radius):
     )
 
 
-def add_tracks(table, radius: float = 1.0, memory: int = 1, column: str = "track"):
+def add_tracks(
+    table, radius: float = 1.0, memory: int = 1, column: str = "track", on_merge: str = "error"
+):
     """Copy of a centroid table with a ``track`` column (see :func:`link_tracks`).
 
     Rows with NaN x/y (``Flag.FAILED``) get track -1. Tracks are numbered in
     order of first appearance.
     """
     out = table.copy()
-    out[column] = link_tracks(out["frame"].to_numpy(), out["x"], out["y"], radius, memory)
+    ids = link_tracks(out["frame"].to_numpy(), out["x"], out["y"], radius, memory, on_merge)
+    out[column] = ids
+    finite = np.isfinite(out["x"].to_numpy(float)) & np.isfinite(out["y"].to_numpy(float))
+    out.attrs["dropped"] = int(((ids < 0) & finite).sum())  # detections of merged tracks
     return out
