@@ -42,8 +42,9 @@ def test_crlb_xy_units_and_batch():
     np.testing.assert_allclose(cx, ref, rtol=1e-9)
     assert np.all(cy > 0)
     # known width gives a smaller bound
-    kx, _ = crlb_xy(b, t.x, t.y, 1.0, 1.0, t.flux / cam.gain, 10 / cam.gain + cam.offset,
-                    fit_sigma=False)
+    kx, _ = crlb_xy(
+        b, t.x, t.y, 1.0, 1.0, t.flux / cam.gain, 10 / cam.gain + cam.offset, fit_sigma=False
+    )
     assert np.all(kx <= cx + 1e-15)
     bad, _ = crlb_xy(b, np.nan, t.y, 1.0, 1.0, 1.0, 0.0)
     assert np.all(np.isnan(bad))

@@ -64,8 +64,9 @@ def test_noise_free_point_gaussian_is_exact():
 
 def test_matches_slow_reference():
     cam = Camera(read_noise=8.0)
-    b, t = simulate_batch(60, (11, 11), sigma=0.8, flux=2e4, camera=cam, shot_noise=False,
-                          sampling="point", seed=1)
+    b, t = simulate_batch(
+        60, (11, 11), sigma=0.8, flux=2e4, camera=cam, shot_noise=False, sampling="point", seed=1
+    )
     o = run("fgf", b)
     I = b.subtracted()
     for k in range(b.n):
@@ -82,8 +83,16 @@ def test_close_to_gf_at_paper_settings():
     gain = 1000.0  # high-gain camera: noise is the paper's Gaussian noise
     cam = Camera(gain=gain, read_noise=0.001 * fs * gain)
     flux = 0.7 * fs * 2 * np.pi * 0.7**2
-    b, t = simulate_batch(400, (11, 11), sigma=0.7, flux=flux * gain, camera=cam,
-                          bit_depth=12, sampling="point", seed=2)
+    b, t = simulate_batch(
+        400,
+        (11, 11),
+        sigma=0.7,
+        flux=flux * gain,
+        camera=cam,
+        bit_depth=12,
+        sampling="point",
+        seed=2,
+    )
     f = run("fgf", b)
     g = run("gf", b, model="point")
     ef = np.sqrt(np.mean(np.r_[f["x"] - t.x, f["y"] - t.y] ** 2))
@@ -96,8 +105,16 @@ def test_saturation_excluded_and_flagged():
     gain = 1000.0
     cam = Camera(gain=gain, read_noise=0.001 * fs * gain)
     flux = 1.8 * fs * 2 * np.pi * 0.7**2
-    b, t = simulate_batch(200, (11, 11), sigma=0.7, flux=flux * gain, camera=cam,
-                          bit_depth=12, sampling="point", seed=3)
+    b, t = simulate_batch(
+        200,
+        (11, 11),
+        sigma=0.7,
+        flux=flux * gain,
+        camera=cam,
+        bit_depth=12,
+        sampling="point",
+        seed=3,
+    )
     o = run("fgf", b)
     assert np.all(o["flag"] & Flag.SATURATED)
     assert np.all(np.isfinite(o["x"]))
@@ -106,8 +123,7 @@ def test_saturation_excluded_and_flagged():
 
 @pytest.mark.parametrize("snr", ["residual", "noise"])
 def test_snr_modes_run(snr):
-    b, t = simulate_batch(50, (9, 9), sigma=1.0, flux=5000, background=10, seed=4,
-                          sampling="point")
+    b, t = simulate_batch(50, (9, 9), sigma=1.0, flux=5000, background=10, seed=4, sampling="point")
     o = run("fgf", b, snr=snr)
     assert np.all(np.isfinite(o["x"]))
     assert np.all(o["npix_fit"] >= 5)

@@ -73,8 +73,7 @@ def _lsq_reference(cut, model, start):
 @pytest.mark.parametrize("model", ["integrated", "point"])
 def test_gf_matches_scipy_least_squares(model):
     """Same model, same data: our batched LM and scipy's MINPACK LM agree."""
-    b, t = simulate_batch(25, (7, 7), sigma=1.0, flux=3000, background=20, seed=3,
-                          sampling=model)
+    b, t = simulate_batch(25, (7, 7), sigma=1.0, flux=3000, background=20, seed=3, sampling=model)
     o = run("gf", b, model=model)
     for k in range(b.n):
         start = [t.flux[k], t.x[k] - b.x0[k], t.y[k] - b.y0[k], 1.0, 1.0, 20.0]
@@ -100,8 +99,9 @@ def test_gf_matches_photutils_centroid_2dg():
     np.testing.assert_allclose(o["y"], ref[:, 1], atol=1e-5)
 
     cam = Camera(read_noise=5.0)
-    b, t = simulate_batch(40, (9, 9), sigma=1.0, flux=3000, camera=cam, shot_noise=False,
-                          sampling="point", seed=4)
+    b, t = simulate_batch(
+        40, (9, 9), sigma=1.0, flux=3000, camera=cam, shot_noise=False, sampling="point", seed=4
+    )
     o = run("gf", b, model="point")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -121,18 +121,17 @@ def test_mle_on_crlb_poisson_ci():
     assert r < 1.05 + 3 * s
     assert r > 0.9
     # the reported uncertainty is the Fisher-information one
-    np.testing.assert_allclose(np.sqrt(np.mean(o["err_x"] ** 2)), np.sqrt(np.mean(cx**2)),
-                               rtol=0.05)
-    np.testing.assert_allclose(np.median(o["background"]), 20 / cam.gain + cam.offset,
-                               atol=0.5)
+    np.testing.assert_allclose(
+        np.sqrt(np.mean(o["err_x"] ** 2)), np.sqrt(np.mean(cx**2)), rtol=0.05
+    )
+    np.testing.assert_allclose(np.median(o["background"]), 20 / cam.gain + cam.offset, atol=0.5)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("sigma", [0.5, 1.0, 2.0])
 def test_mle_on_crlb_full(sigma):
     cam = Camera(gain=1.0, read_noise=2.0)
-    b, t = simulate_batch(2000, (11, 11), sigma=sigma, flux=2000, background=10, camera=cam,
-                          seed=6)
+    b, t = simulate_batch(2000, (11, 11), sigma=sigma, flux=2000, background=10, camera=cam, seed=6)
     o = run("mle", b)
     cx, cy = crlb_xy(b, t.x, t.y, sigma, sigma, t.flux, 10)
     r, s = rms_ratio([o["x"] - t.x, o["y"] - t.y], [cx, cy])
@@ -141,15 +140,15 @@ def test_mle_on_crlb_full(sigma):
 
 def test_gf_gaussian_noise_on_crlb_ci():
     cam = Camera(read_noise=8.0)
-    b, t = simulate_batch(400, (9, 9), sigma=1.0, flux=3000, camera=cam, shot_noise=False,
-                          seed=7)
+    b, t = simulate_batch(400, (9, 9), sigma=1.0, flux=3000, camera=cam, shot_noise=False, seed=7)
     o = run("gf", b)
     cx, cy = crlb_xy(b, t.x, t.y, 1.0, 1.0, t.flux, 0.0, shot_noise=False)
     r, s = rms_ratio([o["x"] - t.x, o["y"] - t.y], [cx, cy])
     assert r < 1.10 + 3 * s
     # robust (HC2) uncertainty is calibrated within 10 %
-    np.testing.assert_allclose(np.sqrt(np.mean(o["err_x"] ** 2)),
-                               np.sqrt(np.mean((o["x"] - t.x) ** 2)), rtol=0.12)
+    np.testing.assert_allclose(
+        np.sqrt(np.mean(o["err_x"] ** 2)), np.sqrt(np.mean((o["x"] - t.x) ** 2)), rtol=0.12
+    )
 
 
 def test_photon_regime_ls_loses_4_3():
@@ -179,8 +178,9 @@ def test_undersampled_known_sigma_mle_on_crlb():
 def test_undersampled_free_sigma_no_collapse_blowup():
     """Free-σ fits at σ = 0.3: collapsed fits are detected, flagged and re-fitted
     with the batch median width; no spot is lost and the error stays bounded."""
-    b, t = simulate_batch(400, (7, 7), sigma=0.3, flux=3000, background=5, seed=10,
-                          offset_range=0.5)
+    b, t = simulate_batch(
+        400, (7, 7), sigma=0.3, flux=3000, background=5, seed=10, offset_range=0.5
+    )
     for method in ("gf", "mle"):
         o = run(method, b)
         assert np.all(np.isfinite(o["x"])), method
@@ -213,9 +213,15 @@ def test_iteration_cap_flags_not_converged():
     assert np.all(o["iterations"] == 1)
 
 
-@pytest.mark.parametrize("kw, name", [({"model": "gauss"}, "model"), ({"sigma": -1.0}, "sigma"),
-                                      ({"max_iter": 0}, "max_iter"),
-                                      ({"weights": "x"}, "weights")])
+@pytest.mark.parametrize(
+    "kw, name",
+    [
+        ({"model": "gauss"}, "model"),
+        ({"sigma": -1.0}, "sigma"),
+        ({"max_iter": 0}, "max_iter"),
+        ({"weights": "x"}, "weights"),
+    ],
+)
 def test_bad_parameters_raise_naming_parameter(kw, name):
     b, _ = simulate_batch(2, (7, 7), seed=0)
     with pytest.raises(ValueError, match=name):
@@ -256,11 +262,19 @@ def test_bad_input_nan_and_flag(method, case):
 def test_saturated_core_excluded(method):
     """Saturated pixels are excluded (paper 003 §2.4): the position stays accurate
     and the spot is flagged SATURATED."""
-    b, t = simulate_batch(100, (9, 9), sigma=1.0, flux=6e4, background=10, seed=13,
-                          sampling="point" if method == "fgf" else "integrated")
+    b, t = simulate_batch(
+        100,
+        (9, 9),
+        sigma=1.0,
+        flux=6e4,
+        background=10,
+        seed=13,
+        sampling="point" if method == "fgf" else "integrated",
+    )
     sat = 0.5 * b.data.max(axis=(1, 2)).min()
-    b2 = from_cutouts(np.minimum(b.data, sat), background=b.background, noise=b.noise,
-                      saturation=sat)
+    b2 = from_cutouts(
+        np.minimum(b.data, sat), background=b.background, noise=b.noise, saturation=sat
+    )
     kw = {} if method == "fgf" else {}
     o = run(method, b2, **kw)
     assert np.all(o["flag"] & Flag.SATURATED)

@@ -405,6 +405,7 @@ def lm_batch(
     p = np.zeros(6)
     pn = np.zeros(6)
     act = np.zeros(6, dtype=np.int64)
+    act2 = np.zeros(6, dtype=np.int64)
     var = np.zeros(6)
     lo = np.empty(6)
     hi = np.empty(6)
@@ -469,7 +470,19 @@ def lm_batch(
                 for j in range(i, 6):
                     Hd[i, j] = H[i, j]
                 Hd[i, i] = H[i, i] * (1.0 + lam) + 1e-30
-            if not _chol_solve(Hd, g, act, na, L, dp):
+            # projected LM: parameters on a bound whose gradient points outward
+            # are frozen for this step (clamping them would spoil the step)
+            nb = 0
+            for i in range(na):
+                j = act[i]
+                if (p[j] <= lo[j] and g[j] < 0.0) or (p[j] >= hi[j] and g[j] > 0.0):
+                    continue
+                act2[nb] = j
+                nb += 1
+            if nb == 0:
+                status = OK
+                break
+            if not _chol_solve(Hd, g, act2, nb, L, dp):
                 lam *= 10.0
                 if lam > 1e12:
                     status = FAILED
@@ -477,8 +490,8 @@ def lm_batch(
                 continue
             for i in range(6):
                 pn[i] = p[i]
-            for i in range(na):
-                pn[act[i]] = min(max(p[act[i]] + dp[i], lo[act[i]]), hi[act[i]])
+            for i in range(nb):
+                pn[act2[i]] = min(max(p[act2[i]] + dp[i], lo[act2[i]]), hi[act2[i]])
             cn = _eval(d, m, wt, pn, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, Hn, gn)
             if cn <= cost:
                 step = max(
@@ -490,11 +503,15 @@ def lm_batch(
                     g[i] = gn[i]
                     for j in range(i, 6):
                         H[i, j] = Hn[i, j]
+                dec = cost - cn
+                rel = dec / max(abs(cost), 1e-300)
                 cost = cn
-                lam = max(lam * 0.1, 1e-9)
-                if step < tol:
+                # a tiny step under heavy damping is not convergence, unless the
+                # cost no longer decreases either
+                if step < tol and (lam <= 1e-2 or rel < 1e-13):
                     status = OK
                     break
+                lam = max(lam * 0.1, 1e-9)
             else:
                 lam *= 10.0
                 if lam > 1e10:

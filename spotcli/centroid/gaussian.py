@@ -123,7 +123,9 @@ def fit_batch(
         sat_peak = np.where(any_sat, (sat_peak - cam.offset) * cam.gain + rn2, -np.inf)
         kmode = k.POISSON
         wts = np.ones((1, h, w))
-        b_lo = 1e-6
+        # λ = model + rn² >= b_lo: 0.01 e⁻ keeps the 1/λ Fisher weights of
+        # empty pixels finite when there is neither sky nor read noise
+        b_lo = 0.01
         to_e = cam.gain
     else:
         raise ValueError(f"mode must be 'ls' or 'poisson', got '{mode}'")
