@@ -145,20 +145,36 @@ def test_masked_pixel_far_from_spot_changes_little():
 def test_failures_are_nan_and_flagged():
     rng = np.random.default_rng(7)
     noise = rng.normal(100, 3, (20, 7, 7))
-    corner = np.stack([point_spot((7, 7), 0.3, 0.2, 1.2, bg=100) for _ in range(5)])
+    off = np.stack([point_spot((7, 7), -1.2, 3.0, 1.2, amp=2000, bg=100) for _ in range(3)])
+    corner = np.stack([point_spot((7, 7), 0.3, 0.2, 1.2, bg=100) for _ in range(3)])
     good, _ = simulate_batch(
         20, (7, 7), sigma=1.2, flux=5000, background=100, seed=8, camera=Camera(read_noise=3.0)
     )
-    b = from_cutouts(np.concatenate([noise, corner, good.data]), background=100.0, noise=3.0)
-    o = run("tc", b, sigma=1.25)
+    b = from_cutouts(np.concatenate([noise, off, corner, good.data]), background=100.0, noise=3.0)
+    o = run("tc", b, sigma=1.2, sampling="point", refine=True)
     assert (o["flag"][:20] & Flag.FAILED).all(), "no spot"
-    assert (o["flag"][20:25] & Flag.FAILED).all(), "spot outside the search range"
-    assert not (o["flag"][25:] & Flag.FAILED).any()
-    assert np.isnan(o["x"][:25]).all() and np.isfinite(o["x"][25:]).all()
+    assert (o["flag"][20:23] & Flag.FAILED).all(), "spot centre off the cutout"
+    # spot near the corner: its window reaches off the cutout → CLIPPED, masked PCC
+    assert (o["flag"][23:26] == Flag.CLIPPED).all()
+    np.testing.assert_allclose(o["x"][23:26], 0.3, atol=1e-3)
+    assert not (o["flag"][26:] & Flag.FAILED).any()
+    assert np.isnan(o["x"][:23]).all() and np.isfinite(o["x"][23:]).all()
     wrong = run("tc", good, sigma=2.5)  # template twice as wide as the spot
     assert (wrong["flag"] & Flag.FAILED).all() and np.isnan(wrong["x"]).all()
     const = from_cutouts(np.full((2, 7, 7), 5.0), background=5.0, noise=0.0)
     assert (run("tc", const, sigma=1.2)["flag"] & Flag.FAILED).all()
+
+
+def test_search_follows_the_peak_pixel_in_a_large_cutout():
+    """The spot images are centred on each spot's peak pixel, so a spot 4 px off the
+    centre of a 21 × 21 cutout is found as well as a central one."""
+    data = np.stack(
+        [point_spot((21, 21), 10.3, 9.8, 1.3, bg=5), point_spot((21, 21), 14.3, 5.8, 1.3, bg=5)]
+    )
+    o = run("tc", from_cutouts(data, background=5.0, noise=0.0), sigma=1.3, refine=True)
+    np.testing.assert_allclose(o["x"], [10.3, 14.3], atol=1e-3)
+    np.testing.assert_allclose(o["y"], [9.8, 5.8], atol=1e-3)
+    assert (o["flag"] == 0).all()
 
 
 def test_sigma_none_calibrates_on_the_batch():

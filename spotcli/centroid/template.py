@@ -100,15 +100,15 @@ def templates(h: int, w: int, N: int, sigma: float, search: float, sampling: str
     return T, That, dx, dy
 
 
-def _pcc_chunks(batch, sigma: float, N: int, search: float, sampling: str):
+def _pcc_chunks(data, mask, sigma: float, N: int, search: float, sampling: str):
     """Yield ``(idx, rho, vs)`` per chunk of spots: ``rho`` (m, K) eq. 10 for spots
     ``idx``, ``vs = Σ (spot - mean)²``. Full spots: one product of normalised vectors;
     spots with invalid pixels: the masked form (template sums over valid pixels)."""
-    h, w = batch.shape
+    n, h, w = data.shape
     T, That, _, _ = templates(h, w, int(N), float(sigma), float(search), sampling)
     P, _ = T.shape
-    s = batch.data.reshape(batch.n, P)
-    m = batch.mask.reshape(batch.n, P)
+    s = data.reshape(n, P)
+    m = mask.reshape(n, P)
     full = m.all(axis=1)
     idx_full = np.flatnonzero(full)
     for i in range(0, idx_full.size, _CHUNK):
@@ -150,7 +150,7 @@ def pcc(batch, sigma: float, N: int = 20, search: float = 1.0, sampling: str = "
     _, _, dx, dy = templates(h, w, int(N), float(sigma), float(search), sampling)
     rho = np.empty((batch.n, dy.size * dx.size))
     vs = np.empty(batch.n)
-    for j, r, v in _pcc_chunks(batch, sigma, N, search, sampling):
+    for j, r, v in _pcc_chunks(batch.data, batch.mask, sigma, N, search, sampling):
         rho[j] = r
         vs[j] = v
     return rho.reshape(batch.n, dy.size, dx.size), dx, dy, vs
@@ -289,9 +289,45 @@ def calibrate(batch, sampling="point", max_spots=64, **_) -> dict:
 
 
 # ----------------------------------------------------------------------------- method
-def _noise_var(batch) -> np.ndarray:
+def _extract(batch, sigma: float, size: int):
+    """Spot images for the PCC: ``size``² windows centred on each spot's peak pixel.
+
+    The peak is the maximum of the 3×3 box sum of the valid pixels (one hot pixel
+    does not win over a spot). ``size = 0``: ``2·ceil(3σ) + 1``; never larger than the
+    largest odd number <= the cutout side. Pixels outside the cutout are invalid.
+    Returns ``(data, mask, px, py, clipped)``; ``(px, py)`` are the window centres
+    (cutout pixels), ``clipped`` marks windows reaching outside the cutout.
+    """
+    n, h, w = batch.data.shape
+    lim = min(h, w) if min(h, w) % 2 else min(h, w) - 1
+    S = int(size) if size and size > 0 else 2 * int(np.ceil(3.0 * sigma)) + 1
+    S = max(1, min(S if S % 2 else S + 1, lim))
+    d = np.where(batch.mask, batch.data, 0.0)
+    p = np.pad(d, ((0, 0), (1, 1), (1, 1)))
+    box = sum(p[:, r : r + h, c : c + w] for r in range(3) for c in range(3))
+    box = np.where(batch.mask, box, -np.inf).reshape(n, -1)
+    py, px = np.divmod(box.argmax(axis=1), w)
+    a = S // 2
+    if S == h == w:  # the window is the cutout itself when the peak is central
+        central = (px == a) & (py == a)
+    else:
+        central = np.zeros(n, bool)
+    if central.all():
+        return batch.data, batch.mask, px, py, np.zeros(n, bool)
+    rr = py[:, None] + np.arange(-a, a + 1)[None, :]
+    cc = px[:, None] + np.arange(-a, a + 1)[None, :]
+    inside = ((rr >= 0) & (rr < h))[:, :, None] & ((cc >= 0) & (cc < w))[:, None, :]
+    ii = np.arange(n)[:, None, None]
+    r3 = np.clip(rr, 0, h - 1)[:, :, None]
+    c3 = np.clip(cc, 0, w - 1)[:, None, :]
+    data = np.where(inside, batch.data[ii, r3, c3], 0.0)
+    mask = inside & batch.mask[ii, r3, c3]
+    return data, mask, px, py, ~inside.all(axis=(1, 2))
+
+
+def _noise_var(batch, data) -> np.ndarray:
     """(n, h, w) expected pixel variance (ADU²): background noise + signal shot + 1/12."""
-    sig = np.clip(batch.data - batch.background[:, None, None], 0.0, None) / batch.camera.gain
+    sig = np.clip(data - batch.background[:, None, None], 0.0, None) / batch.camera.gain
     return batch.noise[:, None, None] ** 2 + sig + 1.0 / 12.0
 
 
@@ -303,7 +339,8 @@ def _noise_var(batch) -> np.ndarray:
     params=(
         Param("sigma", None, "template sigma in px (default: calibrated Gaussian-fit sigma)"),
         Param("N", 20, "subdivision: shifts on a 1/N px grid", int),
-        Param("search", 1.0, "search half-width in px around the cutout centre (0: eq. 11 range)"),
+        Param("search", 1.0, "search half-width in px around the peak pixel (0: eq. 11 range)"),
+        Param("size", 0, "spot image side in px (0: 2·ceil(3σ)+1, at most the cutout)", int),
         Param("refine", False, "parabola through the PCC peak (beyond the paper)", bool),
         Param(
             "sampling",
@@ -323,6 +360,7 @@ def tc(
     sigma=None,
     N=20,
     search=1.0,
+    size=0,
     refine=False,
     sampling="point",
     check=True,
@@ -340,21 +378,33 @@ def tc(
     if search < 0:
         raise ValueError(f"parameter 'search' must be >= 0, got {search}")
     if sigma is None:
-        sigma = calibrate(batch, sampling=sampling)["sigma"]
+        try:
+            sigma = calibrate(batch, sampling=sampling)["sigma"]
+        except ValueError:  # nothing fits: no spot in the batch → every spot fails
+            nan = np.full(batch.n, np.nan)
+            return {
+                "x": nan,
+                "y": nan,
+                "flag": np.full(batch.n, int(Flag.FAILED)),
+                "pcc": nan,
+                "snr": nan,
+                "sigma": nan,
+            }
     sigma = float(sigma)
     if not sigma > 0:
         raise ValueError(f"parameter 'sigma' must be > 0, got {sigma}")
     h, w = batch.shape
-    _, _, dx, dy = templates(h, w, N, sigma, float(search), sampling)
+    data, mask, px, py, clipped = _extract(batch, sigma, int(size))
+    n, S, _ = data.shape
+    _, _, dx, dy = templates(S, S, N, sigma, float(search), sampling)
     Ky, Kx = dy.size, dx.size
-    n = batch.n
     best = np.full(n, np.nan)
     vs = np.zeros(n)
     iy = np.zeros(n, dtype=np.int64)
     ix = np.zeros(n, dtype=np.int64)
     ox = np.zeros(n)
     oy = np.zeros(n)
-    for j, rho, v in _pcc_chunks(batch, sigma, N, float(search), sampling):
+    for j, rho, v in _pcc_chunks(data, mask, sigma, N, float(search), sampling):
         ok = v > 0
         k = rho.argmax(axis=1)
         rows = np.arange(j.size)
@@ -377,12 +427,16 @@ def tc(
                     val = np.where(den < 0, 0.5 * (lo - hi) / den, 0.0)
                 o[j[inner]] = np.clip(np.nan_to_num(val), -0.5, 0.5)
     edge = (ix == 0) | (ix == Kx - 1) | (iy == 0) | (iy == Ky - 1)
-    x = (w - 1) / 2.0 + dx[ix] + ox / N + batch.x0
-    y = (h - 1) / 2.0 + dy[iy] + oy / N + batch.y0
+    # sub-window centre = (px, py); shifts are measured from it
+    x = px + dx[ix] + ox / N + batch.x0
+    y = py + dy[iy] + oy / N + batch.y0
     fail = ~np.isfinite(best) | edge
-    m = batch.mask.reshape(n, -1)
+    # a centre beyond the outer pixel edges of the cutout: the spot is off the frame
+    lx, ly = x - batch.x0, y - batch.y0
+    fail |= (lx < -0.5) | (lx > w - 0.5) | (ly < -0.5) | (ly > h - 0.5)
+    m = mask.reshape(n, -1)
     nv = m.sum(axis=1)
-    var = np.where(m, _noise_var(batch).reshape(n, -1), 0.0)
+    var = np.where(m, _noise_var(batch, data).reshape(n, -1), 0.0)
     mean_var = var.sum(axis=1) / np.maximum(nv, 1)
     rb = np.clip(np.where(np.isfinite(best), best, 0.0), 0.0, 1.0)
     snr = rb * np.sqrt(np.maximum(vs, 0.0) / np.maximum(mean_var, 1e-300))
@@ -394,7 +448,7 @@ def tc(
         expect = mean_var * dof + 5.0 * mean_var * np.sqrt(2.0 * dof)
         mismatch = rss > expect + shape * np.maximum(vs, 0.0)
         fail |= mismatch | (snr < min_snr)
-    flag = np.where(fail, int(Flag.FAILED), 0)
+    flag = np.where(fail, int(Flag.FAILED), 0) | np.where(clipped, int(Flag.CLIPPED), 0)
     return {
         "x": np.where(fail, np.nan, x),
         "y": np.where(fail, np.nan, y),
