@@ -24,17 +24,7 @@ from spotcli.simulate import spot_fraction
 METHODS = sorted(methods())
 
 #: methods that legitimately violate a property: {property: {method: reason}}
-XFAIL: dict[str, dict[str, str]] = {
-    "finite": {
-        "tc": "tc calibrates its template sigma from the batch and raises ValueError "
-        "when no spot of a junk batch can be fitted (issue 4's design: bad-argument tier)",
-    },
-    "inside": {},
-    "shift": {
-        "tc": "tc (issue 4) is not shift-equivariant: the same spot moved by one pixel "
-        "gets a different PCC (0.9986 vs 0.9870 on seed 0) and FAILED; reported to the lead",
-    },
-}
+XFAIL: dict[str, dict[str, str]] = {"finite": {}, "inside": {}, "shift": {}}
 
 SETTINGS = settings(
     max_examples=15,
