@@ -541,6 +541,71 @@ def paper002(frames: int, seed: int = 2) -> dict:
                 "rms": float(np.std(v)),
             }
         )
+    # wlc's fluctuation depends on the sub-pixel position: the half-level pixel and the
+    # re-centring pixel flip between frames for some positions (window jitter)
+    pos = []
+    per = max(frames // 10, 20)
+    for _ in range(12):
+        x0, y0 = 120 + rng.uniform(-0.5, 0.5), 250 + rng.uniform(-0.5, 0.5)
+        v = {"background": [], "raw": [], "sub": []}
+        hs = {"background": set(), "raw": set()}
+        for _ in range(per):
+            img = p2_frame(P2_NS_100PW, rng, x0=x0, y0=y0)
+            for k in ("background", "raw"):
+                x, _, info = wlc_frame(img, halfmax=k)
+                v[k].append(x)
+                hs[k].add(info["half"])
+            v["sub"].append(wlc_frame(img, subtract=True)[0])
+        pos.append(
+            {
+                "x0": x0,
+                "y0": y0,
+                "frames": per,
+                **{f"rms_{k}": float(np.nanstd(a)) for k, a in v.items()},
+                **{f"offset_{k}": float(np.nanmean(a) - x0) for k, a in v.items()},
+                "halves_background": "/".join(map(str, sorted(hs["background"]))),
+                "halves_raw": "/".join(map(str, sorted(hs["raw"]))),
+            }
+        )
+    write_csv("seeds_002_positions", pos)
+    table(
+        f"Paper 002: wlc at 12 random sub-pixel positions (100 pW, {per} frames each)",
+        [
+            "x0",
+            "y0",
+            "RMS (halfmax=background)",
+            "RMS (raw)",
+            "RMS (subtract)",
+            "offset (background)",
+            "offset (subtract)",
+            "half-widths bg/raw",
+        ],
+        [
+            [
+                r["x0"],
+                r["y0"],
+                r["rms_background"],
+                r["rms_raw"],
+                r["rms_sub"],
+                r["offset_background"],
+                r["offset_sub"],
+                f"{r['halves_background']} / {r['halves_raw']}",
+            ]
+            for r in pos
+        ]
+        + [
+            [
+                "mean",
+                "",
+                float(np.mean([r["rms_background"] for r in pos])),
+                float(np.mean([r["rms_raw"] for r in pos])),
+                float(np.mean([r["rms_sub"] for r in pos])),
+                float(np.mean([abs(r["offset_background"]) for r in pos])),
+                float(np.mean([abs(r["offset_sub"]) for r in pos])),
+                "",
+            ]
+        ],
+    )
     write_csv("seeds_002", rows)
     write_csv("seeds_002_eq6", fig4)
     table(
