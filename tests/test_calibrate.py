@@ -282,3 +282,17 @@ def test_mixed_methods_need_method():
         S.calibrate_sweep(both, c)
     calib, _ = S.calibrate_sweep(both, c, method="cgt")
     assert calib["method"] == "cgt"
+
+
+def test_pixel_locking_is_refused():
+    """iwcog at sigma 0.3 reports only the middle of each pixel (measured-phase
+    gap > 0.5 px although the sweep covers every phase)."""
+    t, _, c = sweep("iwcog", START_A, 1, noise=False, K=1)
+    with pytest.raises(S.CalibrationError, match=r"never fall in 0.\d+ of the pixel \(-0.5 \|[#.]+\| 0.5\).*locks to pixel centres"):
+        S.calibrate_sweep(t, c)
+
+
+def test_strong_s_curve_warns_about_gap():
+    t, _, c = sweep("iwcog", START_A, 1, noise=False, K=1, sigma=0.4)
+    calib, _ = S.calibrate_sweep(t, c)
+    assert any("pulls positions towards pixel centres" in w for w in calib["axes"]["x"]["warnings"])

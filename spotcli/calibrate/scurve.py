@@ -422,7 +422,14 @@ def fit_axis(
         }
 
     warn = []
-    if max_phase_gap(phi) > 0.25:
+    gap = max_phase_gap(phi)
+    if gap > 0.5:
+        raise CalibrationError(
+            f"the {axis} positions this method measures never fall in {gap:.2f} of the pixel "
+            f"({coverage_bar(phi)}) although the sweep covers it: the method locks to pixel "
+            "centres, which no phase correction can undo; use a method with a smaller S-curve"
+        )
+    if gap > 0.25:
         warn.append(
             f"{axis}: measured phases leave a gap of {max_phase_gap(phi):.2f} px "
             f"({coverage_bar(phi)}): the estimator pulls positions towards pixel centres; "
