@@ -112,7 +112,7 @@ def main(argv=None) -> int:
     k = eiwa_mod._kernel()
     sub = np.ascontiguousarray(b.subtracted())
     thr = 3.0 * b.noise
-    dt = best_time(lambda: k(sub, b.mask, thr, 1.0, 0.0, 0.0005, 0.005, 50), a.repeat)
+    dt = best_time(lambda: k(sub, b.mask, thr, 1.0, 0.0, 0.0005, 0.005, 50, False), a.repeat)
     rows.append(
         {
             "case": "eiwa bare numba kernel",

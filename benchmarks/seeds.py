@@ -261,8 +261,9 @@ PAPER_P1 = {
 }
 
 
-def p1_batches(trials, positions, rng):
-    """One batch per sub-pixel position: x across one pixel, y a fixed random offset."""
+def p1_batches(trials, positions, rng, background=0.0):
+    """One batch per sub-pixel position: x across one pixel, y a fixed random offset.
+    ``background`` (e⁻ = LSB, Poisson) is 0 in the paper's setting."""
     cam = Camera(gain=1.0, read_noise=P1_READ)
     c = (P1_SIZE - 1) / 2
     out = []
@@ -270,7 +271,15 @@ def p1_batches(trials, positions, rng):
         x = c - 0.5 + (k + 0.5) / positions
         y = c + rng.uniform(-0.5, 0.5)
         b, t = simulate_batch(
-            trials, (P1_SIZE, P1_SIZE), sigma=P1_SIGMA, flux=P1_FLUX, camera=cam, x=x, y=y, rng=rng
+            trials,
+            (P1_SIZE, P1_SIZE),
+            sigma=P1_SIGMA,
+            flux=P1_FLUX,
+            background=background,
+            camera=cam,
+            x=x,
+            y=y,
+            rng=rng,
         )
         out.append((b, t))
     return out
@@ -318,6 +327,8 @@ def paper001(trials: int, positions: int = 20, seed: int = 1) -> dict:
         ("eiwa (W0: T=6)", "eiwa", {"threshold": P1_T}),
         ("eiwa (W0: 3·noise)", "eiwa", {}),
         ("eiwa (W0: all > 0)", "eiwa", {"threshold": 0.0}),
+        ("eiwa skip (W0: 3·noise)", "eiwa", {"skip": True}),
+        ("eiwa skip cap 10 (W0: 3·noise)", "eiwa", {"skip": True, "max_iter": 10}),
         ("cg (whole 9×9)", "cg", {}),
         ("iwcog", "iwcog", {}),
     ]
@@ -341,14 +352,35 @@ def paper001(trials: int, positions: int = 20, seed: int = 1) -> dict:
         rng=rng,
     )
     tim = {}
-    for name, kw in (("cgt", {"threshold": P1_T}), ("eiwa", {}), ("iwcog", {})):
+    for key, name, kw in (
+        ("cgt", "cgt", {"threshold": P1_T}),
+        ("eiwa", "eiwa", {}),
+        ("eiwa skip", "eiwa", {"skip": True}),
+        ("iwcog", "iwcog", {}),
+    ):
         run(name, b, **kw)
         best = np.inf
         for _ in range(7):
             t0 = time.perf_counter()
             o = run(name, b, **kw)
             best = min(best, time.perf_counter() - t0)
-        tim[name] = (best, float(np.mean(o.get("iterations", 0))))
+        tim[key] = (best, float(np.mean(o.get("iterations", 0))))
+    # sensitivity (not in the paper): a 2 LSB Poisson background, threshold 6 on the raw
+    # values (= 4 above the background), the regime where the T = 6 window flickers
+    bgdata = p1_batches(trials, positions, rng, background=2.0)
+    for label, name, kw in (
+        ("bg 2 LSB: threshold CG raw T=6", "eiwa", {"threshold": 4.0, "max_iter": 0}),
+        ("bg 2 LSB: eiwa (W0: raw T=6)", "eiwa", {"threshold": 4.0}),
+        ("bg 2 LSB: eiwa (W0: 3·noise)", "eiwa", {}),
+        ("bg 2 LSB: threshold CG 3·noise", "eiwa", {"max_iter": 0}),
+    ):
+        est, its = [], []
+        for b, _ in bgdata:
+            o = run(name, b, **kw)
+            est.append((o["x"], o["y"]))
+            its.append(o["iterations"])
+        m = p1_metrics(est, [t for _, t in bgdata])
+        rows.append({"case": label, "method": name, **m, "iterations": float(np.mean(its))})
     write_csv("seeds_001", rows)
     write_csv(
         "seeds_001_timing",
@@ -387,8 +419,10 @@ def paper001(trials: int, positions: int = 20, seed: int = 1) -> dict:
             ["EIWA RMS (px)", PAPER_P1["rms_eiwa"], eiw],
             ["improvement", "33.9%", f"{100 * (thr - eiw) / thr:.1f}%"],
             ["time eiwa / cgt", PAPER_P1["t_eiwa"], tim["eiwa"][0] / tim["cgt"][0]],
+            ["time eiwa skip / cgt", "-", tim["eiwa skip"][0] / tim["cgt"][0]],
             ["time iwcog / cgt", PAPER_P1["t_iwcog"], tim["iwcog"][0] / tim["cgt"][0]],
             ["iterations eiwa", PAPER_P1["it_eiwa"], f"{tim['eiwa'][1]:.2f}"],
+            ["iterations eiwa skip", "-", f"{tim['eiwa skip'][1]:.2f}"],
             ["iterations iwcog", PAPER_P1["it_iwcog"], f"{tim['iwcog'][1]:.2f}"],
             [
                 "ms per 1000 spots cgt/eiwa/iwcog",
@@ -400,7 +434,7 @@ def paper001(trials: int, positions: int = 20, seed: int = 1) -> dict:
     plt = plt_or_none()
     if plt:
         fig, ax = plt.subplots(figsize=(7, 4))
-        for label, name, kw in cases[:2] + cases[4:6] + cases[8:9]:
+        for label, name, kw in cases[:2] + cases[4:6] + cases[7:8] + cases[10:11]:
             per = []
             for b, _t in data:
                 o = run(name, b, **kw)

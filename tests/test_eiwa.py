@@ -12,7 +12,7 @@ from spotcli.flags import Flag
 from spotcli.simulate import simulate_batch, spot_fraction
 
 
-def reference(img, T, K, alpha0=0.0, beta=0.0005, eps=0.005, max_iter=50):
+def reference(img, T, K, alpha0=0.0, beta=0.0005, eps=0.005, max_iter=50, skip=False):
     """Obvious per-pixel implementation of the paper's loop (background-subtracted img)."""
     h, w = img.shape
     W = {(r, c) for r in range(h) for c in range(w) if img[r, c] > T}
@@ -38,20 +38,26 @@ def reference(img, T, K, alpha0=0.0, beta=0.0005, eps=0.005, max_iter=50):
             break
         nx, ny = cg(Wn)
         shift = np.hypot(nx - cx, ny - cy)
+        changed = Wn != W
         W, cx, cy = Wn, nx, ny
+        if skip and not changed:
+            continue
         if shift <= eps:
             break
     return cx, cy, k
 
 
-@pytest.mark.parametrize("gain,alpha0", [(1.0, 0.0), (4.0, 0.01), (0.5, 0.003)])
-def test_kernel_matches_reference(gain, alpha0):
+@pytest.mark.parametrize(
+    "gain,alpha0,skip",
+    [(1.0, 0.0, False), (4.0, 0.01, False), (0.5, 0.003, False), (1.0, 0.0, True)],
+)
+def test_kernel_matches_reference(gain, alpha0, skip):
     cam = Camera(gain=gain, read_noise=gain)
     b, _ = simulate_batch(40, (7, 7), sigma=0.6, flux=2000 * gain, camera=cam, seed=11)
-    o = run("eiwa", b, threshold=3.0, alpha0=alpha0)
+    o = run("eiwa", b, threshold=3.0, alpha0=alpha0, skip=skip, max_iter=30)
     sub = b.subtracted()
     for s in range(b.n):
-        x, y, k = reference(sub[s], 3.0, gain, alpha0=alpha0)
+        x, y, k = reference(sub[s], 3.0, gain, alpha0=alpha0, skip=skip, max_iter=30)
         assert o["x"][s] == pytest.approx(x, abs=1e-12)
         assert o["y"][s] == pytest.approx(y, abs=1e-12)
         assert o["iterations"][s] == k

@@ -25,7 +25,11 @@ Interpretations of the paper (also in docs/seeds.md):
   ``α_1 = β``. Windows only shrink (``W_{n+1} ⊆ W_n``). If a step would empty the
   window the previous window is kept and the spot counts as converged.
 * The stopping rule is read literally: ``|c_{n+1} - c_n| <= ε`` (2-D shift),
-  including the case where the window did not change.
+  including the case where the window did not change. With ``α_0 = 0`` this stops
+  at the first iteration unless some W0 pixel has an influence below ``β``, so
+  EIWA then equals the W0 window CG. ``skip=True`` is the other reading: an
+  iteration that removed no pixel does not count for the ε test, α keeps rising
+  until the window changes and the change is ``<= ε`` (or the cap).
 
 Flags: empty ``W0`` (no spot) → NaN + FAILED; cap reached → NOT_CONVERGED; final
 window touching the cutout edge or a masked pixel → CLIPPED (position kept).
@@ -50,7 +54,7 @@ def _kernel():
     from numba import njit
 
     @njit(cache=True, nogil=True)
-    def eiwa_kernel(data, mask, thr, gain, alpha0, beta, eps, max_iter):
+    def eiwa_kernel(data, mask, thr, gain, alpha0, beta, eps, max_iter, skip):
         n, h, w = data.shape
         xo = np.full(n, np.nan)
         yo = np.full(n, np.nan)
@@ -115,12 +119,16 @@ def _kernel():
                 nx = nsx / nsw
                 ny = nsy / nsw
                 shift = np.sqrt((nx - cx) ** 2 + (ny - cy) ** 2)
+                changed = ncnt != cnt  # windows only shrink
                 cx = nx
                 cy = ny
                 sw = nsw
                 cnt = ncnt
-                if shift <= eps:
-                    conv = True
+                if skip and not changed:
+                    conv = True  # stable so far; keep raising α
+                    continue
+                conv = shift <= eps
+                if conv:
                     break
             it[s] = k
             xo[s] = cx
@@ -162,9 +170,10 @@ def _kernel():
         Param("alpha0", 0.0, "initial control threshold α_0 (px)"),
         Param("eps", 0.005, "stop when the centroid moves by <= eps (px)"),
         Param("max_iter", 50, "iteration cap", int),
+        Param("skip", False, "don't test ε on iterations that left the window unchanged", bool),
     ),
 )
-def eiwa(batch, threshold=None, k=3.0, beta=0.0005, alpha0=0.0, eps=0.005, max_iter=50):
+def eiwa(batch, threshold=None, k=3.0, beta=0.0005, alpha0=0.0, eps=0.005, max_iter=50, skip=False):
     """EIWA centroid (paper 001 eq. 41, 47-49); see the module docstring."""
     if beta < 0:
         raise ValueError(f"parameter 'beta' must be >= 0, got {beta}")
@@ -189,6 +198,7 @@ def eiwa(batch, threshold=None, k=3.0, beta=0.0005, alpha0=0.0, eps=0.005, max_i
         float(beta),
         float(eps),
         int(max_iter),
+        bool(skip),
     )
     flag = (
         np.where(status == 1, int(Flag.FAILED), 0)
