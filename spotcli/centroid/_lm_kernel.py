@@ -74,17 +74,25 @@ def _axis(n, c, s, integrated, E, dEc, dEs):
 
 @numba.njit(cache=True)
 def _eval(d, m, wt, p, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, H, g):
-    """Cost, normal matrix ``H`` (upper triangle) and gradient ``g`` at ``p``."""
+    """Cost, normal matrix ``H`` (upper triangle) and gradient ``g`` at ``p``.
+
+    LS/WLS: ``H = Σ q J Jᵀ``, ``g = Σ q r J`` (Gauss–Newton). POISSON: Fisher
+    scoring, ``q = 1/λ``, ``r = z - λ``, cost = ``Σ λ - z ln λ``. The 27 sums
+    are kept in scalars (registers), not in the arrays, inside the pixel loop.
+    """
     h, w = d.shape
     A = p[0]
     b = p[5]
     _axis(w, p[1], p[3], integrated, Ex, dEx, dSx)
     _axis(h, p[2], p[4], integrated, Ey, dEy, dSy)
-    for i in range(6):
-        g[i] = 0.0
-        for j in range(6):
-            H[i, j] = 0.0
     cost = 0.0
+    g0 = g1 = g2 = g3 = g4 = g5 = 0.0
+    h00 = h01 = h02 = h03 = h04 = h05 = 0.0
+    h11 = h12 = h13 = h14 = h15 = 0.0
+    h22 = h23 = h24 = h25 = 0.0
+    h33 = h34 = h35 = 0.0
+    h44 = h45 = 0.0
+    h55 = 0.0
     for r in range(h):
         ey = Ey[r]
         aey = A * ey
@@ -93,12 +101,13 @@ def _eval(d, m, wt, p, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, H, g):
         for c in range(w):
             if not m[r, c]:
                 continue
-            j0 = Ex[c] * ey
+            ex = Ex[c]
+            j0 = ex * ey
             mu = A * j0 + b
             j1 = aey * dEx[c]
-            j2 = ady * Ex[c]
+            j2 = ady * ex
             j3 = aey * dSx[c]
-            j4 = ads * Ex[c]
+            j4 = ads * ex
             z = d[r, c]
             if mode == POISSON:
                 lam = mu if mu > 1e-9 else 1e-9
@@ -113,38 +122,65 @@ def _eval(d, m, wt, p, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, H, g):
                 res = z - mu
                 cost += q * res * res
             qr = q * res
-            g[0] += qr * j0
-            g[1] += qr * j1
-            g[2] += qr * j2
-            g[3] += qr * j3
-            g[4] += qr * j4
-            g[5] += qr
+            g0 += qr * j0
+            g1 += qr * j1
+            g2 += qr * j2
+            g3 += qr * j3
+            g4 += qr * j4
+            g5 += qr
             q0 = q * j0
             q1 = q * j1
             q2 = q * j2
             q3 = q * j3
             q4 = q * j4
-            H[0, 0] += q0 * j0
-            H[0, 1] += q0 * j1
-            H[0, 2] += q0 * j2
-            H[0, 3] += q0 * j3
-            H[0, 4] += q0 * j4
-            H[0, 5] += q0
-            H[1, 1] += q1 * j1
-            H[1, 2] += q1 * j2
-            H[1, 3] += q1 * j3
-            H[1, 4] += q1 * j4
-            H[1, 5] += q1
-            H[2, 2] += q2 * j2
-            H[2, 3] += q2 * j3
-            H[2, 4] += q2 * j4
-            H[2, 5] += q2
-            H[3, 3] += q3 * j3
-            H[3, 4] += q3 * j4
-            H[3, 5] += q3
-            H[4, 4] += q4 * j4
-            H[4, 5] += q4
-            H[5, 5] += q
+            h00 += q0 * j0
+            h01 += q0 * j1
+            h02 += q0 * j2
+            h03 += q0 * j3
+            h04 += q0 * j4
+            h05 += q0
+            h11 += q1 * j1
+            h12 += q1 * j2
+            h13 += q1 * j3
+            h14 += q1 * j4
+            h15 += q1
+            h22 += q2 * j2
+            h23 += q2 * j3
+            h24 += q2 * j4
+            h25 += q2
+            h33 += q3 * j3
+            h34 += q3 * j4
+            h35 += q3
+            h44 += q4 * j4
+            h45 += q4
+            h55 += q
+    g[0] = g0
+    g[1] = g1
+    g[2] = g2
+    g[3] = g3
+    g[4] = g4
+    g[5] = g5
+    H[0, 0] = h00
+    H[0, 1] = h01
+    H[0, 2] = h02
+    H[0, 3] = h03
+    H[0, 4] = h04
+    H[0, 5] = h05
+    H[1, 1] = h11
+    H[1, 2] = h12
+    H[1, 3] = h13
+    H[1, 4] = h14
+    H[1, 5] = h15
+    H[2, 2] = h22
+    H[2, 3] = h23
+    H[2, 4] = h24
+    H[2, 5] = h25
+    H[3, 3] = h33
+    H[3, 4] = h34
+    H[3, 5] = h35
+    H[4, 4] = h44
+    H[4, 5] = h45
+    H[5, 5] = h55
     return cost
 
 
@@ -176,13 +212,31 @@ def _sandwich(d, m, p, integrated, act, na, H, L, Ex, dEx, dSx, Ey, dEy, dSy, ou
     h, w = d.shape
     Hi = np.zeros((6, 6))
     col = np.zeros(6)
-    e = np.zeros(6)
+    # factor once, then na forward/back substitutions for the inverse
+    for i in range(na):
+        for j in range(i + 1):
+            ii = act[i]
+            jj = act[j]
+            s = H[jj, ii] if jj <= ii else H[ii, jj]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if not s > 0.0:
+                    return False
+                L[i, i] = math.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
     for t in range(na):
-        for i in range(6):
-            e[i] = 0.0
-        e[act[t]] = 1.0
-        if not _chol_solve(H, e, act, na, L, col):
-            return False
+        for i in range(na):
+            s = 1.0 if i == t else 0.0
+            for k in range(i):
+                s -= L[i, k] * col[k]
+            col[i] = s / L[i, i]
+        for i in range(na - 1, -1, -1):
+            s = col[i]
+            for k in range(i + 1, na):
+                s -= L[k, i] * col[k]
+            col[i] = s / L[i, i]
         for i in range(na):
             Hi[i, t] = col[i]
     _axis(w, p[1], p[3], integrated, Ex, dEx, dSx)
@@ -205,12 +259,18 @@ def _sandwich(d, m, p, integrated, act, na, H, L, Ex, dEx, dSx, Ey, dEy, dSy, ou
                 Ja[i] = J[act[i]]
             lev = 0.0
             for i in range(na):
+                t = 0.0
                 for j in range(na):
-                    lev += Ja[i] * Hi[i, j] * Ja[j]
+                    t += Hi[i, j] * Ja[j]
+                lev += Ja[i] * t
             r2 = res * res / max(1.0 - lev, 1e-3)
             for i in range(na):
-                for j in range(na):
-                    B[i, j] += r2 * Ja[i] * Ja[j]
+                ri = r2 * Ja[i]
+                for j in range(i + 1):
+                    B[i, j] += ri * Ja[j]
+    for a in range(na):
+        for b in range(a):
+            B[b, a] = B[a, b]
     for i in range(na):
         s = 0.0
         for a in range(na):

@@ -1,0 +1,142 @@
+"""Speed of the Gaussian family: spots/s per method, one core.
+
+7x7 and 11x11 cutouts, 1e4 and 1e5 spots (σ = 1, 3000 e⁻, background 10 e⁻,
+read noise 2 e⁻), each method timed on the whole batch after a warm-up call
+(numba compilation and cache load excluded). ``photutils.centroids.centroid_2dg``
+runs on a subset of the same cutouts in the same run; the ratios are printed.
+
+``python benchmarks/bench_fit.py [--quick] [--all] [--photutils N]``; writes
+``benchmarks/results/bench_fit.csv`` and ``bench_fit.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from spotcli.batch import Camera  # noqa: E402
+from spotcli.centroid import methods, run  # noqa: E402
+from spotcli.simulate import simulate_batch  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+CASES = {
+    "cg": ("cg", {}),
+    "wcg": ("wcg", {}),
+    "ga": ("ga", {}),
+    "fgf": ("fgf", {}),
+    "gf": ("gf", {}),
+    "gf model=point": ("gf", {"model": "point"}),
+    "gf sigma=1": ("gf", {"sigma": 1.0}),
+    "gf weights=camera": ("gf", {"weights": "camera"}),
+    "mle": ("mle", {}),
+}
+
+
+def timed(name, kw, batch, repeat):
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        o = run(name, batch, **kw)
+        best = min(best, time.perf_counter() - t0)
+    return best, o
+
+
+def photutils_rate(batch, n):
+    from photutils.centroids import centroid_2dg
+
+    sub = batch.subtracted()[:n]
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for c in sub:
+            centroid_2dg(c)
+    return n / (time.perf_counter() - t0)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="1e4 spots only, 7x7 and 11x11")
+    ap.add_argument("--all", action="store_true", help="also time every other registered method")
+    ap.add_argument("--photutils", type=int, default=300, help="spots for centroid_2dg")
+    args = ap.parse_args(argv)
+    cases = dict(CASES)
+    if args.all:
+        for m in methods():
+            if m not in {v[0] for v in cases.values()}:
+                cases[m] = (m, {})
+    sizes = (10_000,) if args.quick else (10_000, 100_000)
+    cam = Camera(gain=1.0, read_noise=2.0)
+    warm = simulate_batch(50, (7, 7), sigma=1.0, flux=3000, background=10, camera=cam, seed=0)[0]
+    for name, kw in cases.values():
+        try:
+            run(name, warm, **kw)
+        except ValueError:
+            pass
+    rows = []
+    for shape in ((7, 7), (11, 11)):
+        for n in sizes:
+            b, t = simulate_batch(n, shape, sigma=1.0, flux=3000, background=10, camera=cam, seed=1)
+            rate = {}
+            iters = {}
+            for label, (name, kw) in cases.items():
+                try:
+                    dt, o = timed(name, kw, b, 1 if n >= 100_000 else 3)
+                except ValueError as e:  # e.g. a method needing calibration parameters
+                    print(f"skip {label}: {e}")
+                    continue
+                rate[label] = n / dt
+                iters[label] = float(np.mean(o["iterations"])) if "iterations" in o else np.nan
+            pu = photutils_rate(b, min(args.photutils, n))
+            rate["photutils centroid_2dg"] = pu
+            for label, r in rate.items():
+                rows.append(
+                    (
+                        f"{shape[0]}x{shape[1]}",
+                        n,
+                        label,
+                        r,
+                        iters.get(label, np.nan),
+                        r / pu,
+                        r / rate["gf"],
+                    )
+                )
+            print(
+                f"{shape} n={n}: gf {rate['gf']:.0f}/s, fgf {rate['fgf']:.0f}/s, "
+                f"mle {rate['mle']:.0f}/s, photutils {pu:.0f}/s"
+            )
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    with open(RESULTS / "bench_fit.csv", "w") as f:
+        f.write("cutout,n,method,spots_per_s,mean_iterations,x_photutils,x_gf\n")
+        for r in rows:
+            f.write(f"{r[0]},{r[1]},{r[2]},{r[3]:.0f},{r[4]:.2f},{r[5]:.1f},{r[6]:.2f}\n")
+    md = [
+        "| cutout | spots | method | spots/s | iterations | × photutils | × gf |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        it = "" if np.isnan(r[4]) else f"{r[4]:.1f}"
+        md.append(f"| {r[0]} | {r[1]:,} | {r[2]} | {r[3]:,.0f} | {it} | {r[5]:,.1f} | {r[6]:.2f} |")
+    text = (
+        "## Fit speed, one core (`OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1`)\n\n"
+        + "\n".join(md)
+        + "\n"
+    )
+    (RESULTS / "bench_fit.md").write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
