@@ -133,7 +133,8 @@ def main() -> None:
             continue
         lines.append(
             f"| {m} | {s:g} | {cell(nf, 'amplitude')} | {cell(nf, 'rms_before')} → "
-            f"{cell(nf, 'rms_after')} | {cell(nf, 'reduction_pct', '{:.1f} %')} | "
+            f"{cell(nf, 'rms_after')} | "
+            f"{cell(nf, 'reduction_pct', '{:.1f} %') if nf['rms_before'] > 1e-4 else '–'} | "
             f"{cell(nz, 'rms_before')} → {cell(nz, 'rms_after')} | {cell(nz, 'expected_after')} |"
         )
     md = "\n".join(lines) + "\n"

@@ -288,7 +288,10 @@ def test_pixel_locking_is_refused():
     """iwcog at sigma 0.3 reports only the middle of each pixel (measured-phase
     gap > 0.5 px although the sweep covers every phase)."""
     t, _, c = sweep("iwcog", START_A, 1, noise=False, K=1)
-    with pytest.raises(S.CalibrationError, match=r"never fall in 0.\d+ of the pixel \(-0.5 \|[#.]+\| 0.5\).*locks to pixel centres"):
+    with pytest.raises(
+        S.CalibrationError,
+        match=r"never fall in 0.\d+ of the pixel \(-0.5 \|[#.]+\| 0.5\).*locks to pixel centres",
+    ):
         S.calibrate_sweep(t, c)
 
 

@@ -51,16 +51,17 @@ def plot_repeatability(linked: dict, stats: dict, path) -> None:
     right: std against mean flux per method (log-log)."""
     plt = _plt()
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4.5))
-    for name, t in linked.items():
+    for i, (name, t) in enumerate(linked.items()):
         s = stats[name]
+        col = f"C{i % 10}"
         t = t[t["track"].isin(s["track"])]
         dx = t["x"] - t.groupby("track")["x"].transform("mean")
         dy = t["y"] - t.groupby("track")["y"].transform("mean")
-        a1.plot(dx, dy, ".", ms=2, alpha=0.5, label=name)
+        a1.plot(dx, dy, ".", ms=2, alpha=0.5, color=col, label=name)
         flux = s["flux_mean"].to_numpy(float)
         if np.isfinite(flux).any():
-            a2.loglog(flux, s["std_x"], "o", ms=4, label=f"{name} x")
-            a2.loglog(flux, s["std_y"], "^", ms=4, mfc="none", label=f"{name} y")
+            a2.loglog(flux, s["std_x"], "o", ms=4, color=col, label=f"{name} x")
+            a2.loglog(flux, s["std_y"], "^", ms=4, mfc="none", color=col, label=f"{name} y")
     a1.set_xlabel("x - mean (px)")
     a1.set_ylabel("y - mean (px)")
     a1.set_aspect("equal", adjustable="datalim")

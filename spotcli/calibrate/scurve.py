@@ -450,8 +450,15 @@ def fit_axis(
         after[name] = _resid_stats(c - A @ _lstsq(A, c))
     floor = float(np.sqrt(np.nanmean(sem**2))) if np.isfinite(sem).any() else None
     chi2 = None
-    if floor and np.all(sem > 0) and dof > 0:
-        chi2 = float(np.sum((e / sem) ** 2) / dof)
+    ok = np.isfinite(sem) & (sem > 0)
+    if floor and ok.sum() > n // 2 and dof > 0:
+        chi2 = float(np.mean((e[ok] / sem[ok]) ** 2) * n / dof)
+        if chi2 > 10:
+            warn.append(
+                f"{axis}: the harmonic fit leaves {np.sqrt(np.mean(e * e)):.4f} px RMS, "
+                f"{np.sqrt(chi2):.1f}x the noise floor: the error is not a smooth function of "
+                "the pixel phase (raise --order, try --model lut, or check the sweep)"
+            )
     amp_err = float(np.sqrt(np.sum(herr[:order] ** 2))) if np.isfinite(s2) else None
     out = {
         "positions": int(n),
