@@ -659,7 +659,11 @@ def _fgf_solve(I, LI, R, C, pix, npx, rc, cc, M, v, L, th, res):
         a2 = i * X
         a3 = i * Y
         a4 = i
-        tt = -i * LI[t]
+        li = LI[t]
+        if li != li:
+            li = math.log(i)
+            LI[t] = li
+        tt = -i * li
         v[0] += a0 * tt
         v[1] += a1 * tt
         v[2] += a2 * tt
@@ -714,7 +718,7 @@ def _spans3(R, C, pix, npx, rows, cols):
 
 
 @numba.njit(cache=True)
-def fgf_batch(data, mask, bg, sat, T, min_pix, noise, out):
+def fgf_batch(data, mask, bg, sat, T, min_pix, noise, floor, out):
     """Paper 003 §2.4 two-pass fast Gaussian fit for every spot.
 
     ``data`` (n, h, w) ADU, ``mask`` valid pixels, ``bg`` (n,) background,
@@ -727,7 +731,8 @@ def fgf_batch(data, mask, bg, sat, T, min_pix, noise, out):
     columns, or the fit has no maximum, the next brightest pixel is added.
     Pass 2 uses U = {SNR > T}; while it has fewer than ``min_pix`` pixels,
     spans fewer than 3 rows/columns or has no maximum, the pixel of next
-    highest SNR is added.
+    highest SNR is added. Added pixels must have ``I > floor[k]``; when none
+    is left the spot fails (a log fit through pure-noise pixels is garbage).
     """
     n, h, w = data.shape
     npx_max = h * w
@@ -747,6 +752,7 @@ def fgf_batch(data, mask, bg, sat, T, min_pix, noise, out):
     v = np.zeros(5)
     th = np.zeros(5)
     res = np.zeros(5)
+    res1 = np.zeros(5)
     for k in range(n):
         for i in range(8):
             out[k, i] = np.nan
@@ -768,7 +774,7 @@ def fgf_batch(data, mask, bg, sat, T, min_pix, noise, out):
                 val -= b
                 if val > 0.0:
                     I[nu] = val
-                    LI[nu] = math.log(val)
+                    LI[nu] = np.nan  # log computed lazily (only selected pixels)
                     R[nu] = r
                     C[nu] = c
                     nu += 1
@@ -787,6 +793,8 @@ def fgf_batch(data, mask, bg, sat, T, min_pix, noise, out):
                 if not used[j] and I[j] > bv:
                     bv = I[j]
                     best = j
+            if npx >= 5 and not bv > floor[k]:
+                break  # only noise left to add: give up rather than fit noise
             used[best] = True
             pix[npx] = best
             npx += 1
@@ -801,6 +809,9 @@ def fgf_batch(data, mask, bg, sat, T, min_pix, noise, out):
                 break
         if not good:
             continue
+        for j in range(5):
+            res1[j] = res[j]
+        n1 = npx
         # (2)(iii): eq. 18-20, SNR_i = S_i / |N_i| with N_i = I_i - S_i
         for c in range(w):
             X = c - res[0]
@@ -831,14 +842,19 @@ def fgf_batch(data, mask, bg, sat, T, min_pix, noise, out):
             best = -1
             bv = -np.inf
             for j in range(nu):
-                if not used[j] and snr[j] > bv:
+                if not used[j] and snr[j] > bv and I[j] > floor[k]:
                     bv = snr[j]
                     best = j
+            if best < 0:
+                break
             used[best] = True
             pix[npx] = best
             npx += 1
         if not good:
-            continue
+            # pass 2 cannot be made solvable without noise pixels: keep pass 1
+            for j in range(5):
+                res[j] = res1[j]
+            npx = n1
         out[k, 0] = res[0]
         out[k, 1] = res[1]
         out[k, 2] = 1.0 / math.sqrt(2.0 * res[2])

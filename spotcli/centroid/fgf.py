@@ -27,7 +27,15 @@ Interpretations (the paper leaves these open):
   model fits well, which includes bright pixels but is a per-pixel random
   draw, not a noise-level threshold.
 * §3.2 requires ``|U| ≥ 5`` but does not say what happens otherwise; we then
-  take the 5 usable pixels of highest SNR.
+  add usable pixels in decreasing SNR order.
+* The paper does not notice that eq. 15 is singular when U spans fewer than
+  3 distinct columns or rows (``X² = X`` on two columns): an undersampled
+  spot (σ ≈ 0.5) centred between two columns has exactly that as its five
+  brightest pixels. Both passes therefore add pixels (pass 1 by brightness,
+  pass 2 by SNR) until U spans 3 rows and 3 columns and the fit has a maximum
+  (m, n > 0). Only pixels above ``T x batch.noise`` may be added; if none is
+  left the spot fails (NaN + ``FAILED``) instead of returning a log fit
+  through pure noise (which gave ~1 % errors of ~1 px in the noise sweep).
 * Coordinates are taken relative to the brightest pixel before building the
   normal equations (same solution in exact arithmetic, better conditioning).
 * The model is point-sampled (eq. 4 at pixel centres), as in the paper; on
@@ -62,9 +70,10 @@ from spotcli.flags import Flag
             str,
             ("residual", "noise"),
         ),
+        Param("grow_k", 3.0, "pixels added to make eq. 15 solvable must exceed grow_k x noise"),
     ),
 )
-def fgf(batch, T=3.0, min_pixels=5, snr="residual"):
+def fgf(batch, T=3.0, min_pixels=5, snr="residual", grow_k=3.0):
     """Paper 003's two-pass FGF star centroiding (eq. 12–21); see module docstring."""
     from spotcli.centroid import _lm_kernel as k
 
@@ -84,6 +93,7 @@ def fgf(batch, T=3.0, min_pixels=5, snr="residual"):
         float(T),
         int(min_pixels),
         np.ascontiguousarray(noise, dtype=np.float64),
+        np.ascontiguousarray(float(grow_k) * batch.noise, dtype=np.float64),
         out,
     )
     ok = out[:, 6] == k.OK
