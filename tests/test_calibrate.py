@@ -299,3 +299,32 @@ def test_strong_s_curve_warns_about_gap():
     t, _, c = sweep("iwcog", START_A, 1, noise=False, K=1, sigma=0.4)
     calib, _ = S.calibrate_sweep(t, c)
     assert any("pulls positions towards pixel centres" in w for w in calib["axes"]["x"]["warnings"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "method,sigma,order,start_b",
+    [
+        ("cg", 0.3, 4, START_B),
+        # cgt's threshold couples the axes (the x error depends on the y phase
+        # too), so a per-axis calibration only transfers fully to a sweep with
+        # the same x/y phase relation; with another one it leaves ~0.0005 px
+        ("cgt", 0.4, 8, (START_A[0] + 30, START_A[1] + 40)),
+    ],
+)
+def test_noise_floor_monte_carlo(method, sigma, order, start_b):
+    """Over many independent A/B pairs the residual after correction averages
+    the derived floor sqrt(floor_B² + calibration_error²) (mean square ratio 1
+    within its standard error), not just below a bound."""
+    ratios = []
+    for seed in range(12):
+        tA, _, cA = sweep(method, START_A, 100 + seed, sigma=sigma)
+        calib, _ = S.calibrate_sweep(tA, cA, order=order)
+        tB, trB, cB = sweep(method, start_b, 200 + seed, sigma=sigma)
+        out = S.apply_calibration(tB, calib)
+        for axis in ("x", "y"):
+            after, floor_b = per_position_error(out, trB, cB, f"{axis}_corr")
+            expected2 = floor_b**2 + calib["axes"][axis]["calibration_error"] ** 2
+            ratios.append(np.mean(after**2) / expected2)
+    r = np.asarray(ratios)
+    assert r.mean() == pytest.approx(1.0, abs=4 * r.std(ddof=1) / np.sqrt(r.size))

@@ -383,3 +383,28 @@ def test_calibrate_mixed_methods(sweep_files, tmp_path):
     )
     assert code == 0, out
     assert (tmp_path / "c_cg.json").exists() and (tmp_path / "c_gf.json").exists()
+
+
+def test_every_lab_option_is_documented():
+    """docs/lab.md names every option of the three commands (detection options
+    are documented with 'spotcli centroid')."""
+    from pathlib import Path
+
+    import click
+
+    from spotcli.cli import detection_options
+
+    doc = (Path(__file__).parents[1] / "docs" / "lab.md").read_text(encoding="utf-8")
+
+    @detection_options
+    def probe(**kw):
+        pass
+
+    shared = {o for p in probe.__click_params__ for o in p.opts}
+    for name in ("repeatability", "calibrate", "apply"):
+        assert f"spotcli {name}" in doc
+        for p in cli.commands[name].params:
+            if isinstance(p, click.Option):
+                for o in p.opts:
+                    if o.startswith("--") and o not in shared:
+                        assert o in doc, f"{name} {o} is not in docs/lab.md"
