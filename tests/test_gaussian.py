@@ -280,3 +280,13 @@ def test_saturated_core_excluded(method):
     assert np.all(o["flag"] & Flag.SATURATED)
     assert np.all(np.isfinite(o["x"]))
     assert np.sqrt(np.mean((o["x"] - t.x) ** 2)) < 0.05
+
+
+@pytest.mark.parametrize("method", ["cg", "cgt", "wcg"])
+def test_moment_err_propagation_calibrated(method):
+    """err_x of the moment family (first-order propagation) matches the scatter."""
+    cam = Camera(gain=1.0, read_noise=2.0)
+    b, t = simulate_batch(1000, (9, 9), sigma=1.0, flux=5000, background=10, camera=cam, seed=14)
+    o = run(method, b)
+    e = o["x"] - t.x
+    np.testing.assert_allclose(np.sqrt(np.mean(o["err_x"] ** 2)), np.std(e), rtol=0.1)

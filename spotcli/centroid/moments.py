@@ -33,6 +33,30 @@ def weighted_centroid(weights: np.ndarray, batch) -> dict[str, np.ndarray]:
     return {"x": x, "y": y, "flag": flag, "flux": s}
 
 
+def add_moment_errors(out: dict, dw: np.ndarray, weights: np.ndarray, batch) -> dict:
+    """Add ``err_x``, ``err_y``: first-order error propagation of a weighted centroid.
+
+    ``∂x/∂I_i = (dw_i/dI_i)·(c_i - x_c) / Σ w`` with ``dw`` = dw/dI per pixel,
+    and per-pixel variance ``noise² + max(I - b, 0) / gain`` (ADU²: the
+    background + read noise of detection plus the spot's own shot noise under
+    ``batch.camera``). The threshold / weights are treated as fixed.
+    """
+    m = batch.mask
+    w = np.where(m, weights, 0.0)
+    s = w.sum(axis=(1, 2))
+    xx, yy = batch.grid()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        xc = (out["x"] - batch.x0)[:, None, None]
+        yc = (out["y"] - batch.y0)[:, None, None]
+        var = batch.noise[:, None, None] ** 2 + np.clip(batch.subtracted(), 0.0, None) / (
+            batch.camera.gain
+        )
+        g = np.where(m, dw, 0.0) ** 2 * var / (s**2)[:, None, None]
+        out["err_x"] = np.sqrt((g * (xx - xc) ** 2).sum(axis=(1, 2)))
+        out["err_y"] = np.sqrt((g * (yy - yc) ** 2).sum(axis=(1, 2)))
+    return out
+
+
 def threshold_level(batch, threshold: float | None, k: float) -> np.ndarray:
     """Per-spot threshold in ADU: ``threshold`` if given, else background + k·noise."""
     if threshold is not None:
@@ -51,7 +75,8 @@ def cg(batch):
 
     Negative pixels are kept, as in ``photutils.centroids.centroid_com``.
     """
-    return weighted_centroid(batch.subtracted(), batch)
+    s = batch.subtracted()
+    return add_moment_errors(weighted_centroid(s, batch), np.ones_like(s), s, batch)
 
 
 @register(
@@ -67,7 +92,8 @@ def cg(batch):
 def cgt(batch, threshold=None, k=3.0):
     """CG of ``I - T`` over pixels with ``I > T``; T is subtracted (paper 001 eq. 2)."""
     t = threshold_level(batch, threshold, k)[:, None, None]
-    return weighted_centroid(np.clip(batch.data - t, 0.0, None), batch)
+    w = np.clip(batch.data - t, 0.0, None)
+    return add_moment_errors(weighted_centroid(w, batch), (w > 0).astype(float), w, batch)
 
 
 @register(
@@ -82,7 +108,7 @@ def wcg(batch):
     s = np.clip(batch.subtracted(), 0.0, None)
     out = weighted_centroid(s * s, batch)
     out["flux"] = s.sum(axis=(1, 2))
-    return out
+    return add_moment_errors(out, 2.0 * s, s * s, batch)
 
 
 @register(
