@@ -79,9 +79,11 @@ def _tables_by_method(paths, method, method_list):
     out: dict[str, tuple] = {}
     for path in paths:
         df = _read_centroids(path)
-        present = (
-            [str(m) for m in df["method"].dropna().unique()] if "method" in df.columns else ["?"]
-        )
+        if "method" not in df.columns:  # a CSV from elsewhere: name it after the file
+            import os
+
+            df = df.assign(method=os.path.splitext(os.path.basename(path))[0])
+        present = [str(m) for m in df["method"].dropna().unique()]
         if not wanted and len(present) > 1:
             raise click.ClickException(
                 f"{path}: contains several methods ({', '.join(sorted(present))}); pick one "
@@ -94,8 +96,7 @@ def _tables_by_method(paths, method, method_list):
                 raise click.ClickException(
                     f"{path}: method '{m}' is also in {out[m][1]}; give each method once"
                 )
-            sub = df[df["method"] == m] if "method" in df.columns else df
-            out[m] = (sub, path)
+            out[m] = (df[df["method"] == m], path)
     missing = [m for m in wanted if m not in out]
     if missing:
         raise click.ClickException(f"{', '.join(paths)}: no rows of method '{missing[0]}'")

@@ -328,3 +328,24 @@ def test_noise_floor_monte_carlo(method, sigma, order, start_b):
             ratios.append(np.mean(after**2) / expected2)
     r = np.asarray(ratios)
     assert r.mean() == pytest.approx(1.0, abs=4 * r.std(ddof=1) / np.sqrt(r.size))
+
+
+def test_settle_drops_first_frames_of_each_position():
+    """A turntable still ringing in the first frame after each move: --settle 1."""
+    t, tr, c = sweep("cg", START_A, 1, noise=False, K=3)
+    first = (t["frame"] % 3) == 0
+    t.loc[first, "x"] += 0.2
+    bad, _ = S.calibrate_sweep(t, c)
+    good, _ = S.calibrate_sweep(t, S.commanded_from_step(t["frame"], STEP, 3, settle=1))
+    assert good["conditions"]["frames_used"] == 2 * NPOS
+    ref, _ = S.calibrate_sweep(*sweep("cg", START_A, 1, noise=False, K=1)[::2])
+    assert good["axes"]["x"]["harmonic"]["sin"] == pytest.approx(
+        ref["axes"]["x"]["harmonic"]["sin"], abs=1e-6
+    )
+    assert bad["axes"]["x"]["affine"]["offset"][0] != pytest.approx(
+        good["axes"]["x"]["affine"]["offset"][0], abs=0.01
+    )
+    # the same through a positions table (rank within each position)
+    sw = pd.DataFrame({"frame": c["frame"], "position": c["position"], "x_cmd": c["cmd_0"]})
+    via_csv, _ = S.calibrate_sweep(t, S.commanded_from_table(sw), settle=1)
+    assert via_csv["conditions"]["frames_used"] == 2 * NPOS

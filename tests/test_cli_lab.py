@@ -408,3 +408,12 @@ def test_every_lab_option_is_documented():
                 for o in p.opts:
                     if o.startswith("--") and o not in shared:
                         assert o in doc, f"{name} {o} is not in docs/lab.md"
+
+
+def test_csv_without_method_column_named_after_file(static_files, tmp_path):
+    p = tmp_path / "other_tool.csv"
+    pd.read_csv(static_files / "cg.csv")[["frame", "x", "y"]].to_csv(p, index=False)
+    out = tmp_path / "t.csv"
+    code, text = run(["repeatability", str(p), "-o", str(out), "-q"])
+    assert code == 0, text
+    assert set(pd.read_csv(out)["method"]) == {"other_tool"}

@@ -15,13 +15,23 @@ frames per position. Steps:
    them (eq. 50), fitted as hat functions in the same joint least squares;
 5. correct with ``x̂ = x̃ - δ(φ(x̃))`` (eq. 51).
 
+Safeguards: if the harmonic terms together are not significant (chi-square
+test with the fit covariance, ``null_p``) the model is set to zero, so a method
+without S-curve calibrates to the identity and adds no error; a method whose
+measured phases leave more than half a pixel empty although the sweep covers it
+(pixel locking) is refused, since no phase correction can undo it.
+
 Interpretations (the paper leaves these open):
 
 * eq. 29 gives ``ε_s`` as a function of the true phase ``x_0``; the correction
   has to be a function of the measured phase. At σ = 0.3 px the S-curve slope
   is ~0.3, so the difference matters (~0.02 px). The fit uses the measured
   phase directly, which models the inverse map; its harmonics beyond k = 2 are
-  why ``order`` is selectable.
+  why ``order`` is selectable and defaults to 3 (at σ = 0.3 order 2 leaves
+  0.0016 px of a 0.054 px S-curve, order 3 leaves 0.0005 px).
+* the correction is per axis (δ_x depends on φ_x only), as eq. 29. A
+  thresholded CG under noise is not separable (the threshold couples the axes);
+  what that leaves is documented in docs/lab.md.
 * a constant offset is not observable (unknown turntable zero): the harmonic
   model has no constant term and the table is constrained to mean zero.
 * eq. 50 interpolates between consecutive measured points; we interpolate
