@@ -12,7 +12,7 @@ from click.testing import CliRunner
 from spotcli.cli import cli
 from spotcli.io import write_frames
 
-EXAMPLE = os.path.join(os.path.dirname(__file__), "..", "examples", "stars")
+EXAMPLE = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "examples", "stars"))
 
 
 @pytest.fixture
@@ -163,13 +163,12 @@ def test_config_typos_are_errors(runner, tmp_path):
     )
 
 
-def test_spotcli_toml_in_working_folder_is_used(runner, tmp_path):
-    with runner.isolated_filesystem(temp_dir=tmp_path):
-        with open("spotcli.toml", "w") as fh:
-            fh.write("[centroid]\nthreshold = 7.5\n")
-        r = invoke(runner, "centroid", os.path.abspath(EXAMPLE), "-o", "r.csv", "-q")
-        assert r.exit_code == 0
-        assert json.load(open("r.meta.json"))["settings"]["threshold"] == 7.5
+def test_spotcli_toml_in_working_folder_is_used(runner, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "spotcli.toml").write_text("[centroid]\nthreshold = 7.5\n")
+    r = invoke(runner, "centroid", os.path.abspath(EXAMPLE), "-o", "r.csv", "-q")
+    assert r.exit_code == 0
+    assert json.loads((tmp_path / "r.meta.json").read_text())["settings"]["threshold"] == 7.5
 
 
 def test_methods_lists_every_registered_method(runner):
