@@ -350,7 +350,8 @@ def _start(d, m, valid, sat_peak, fixed_sx, fixed_sy, lo, hi, p):
 
     ``b`` = median of the valid border ring; peak over all valid pixels (also
     saturated ones); centre = CG of ``d - t`` over fit pixels above
-    ``t = b + 0.25 (peak - b)``; width from ``flux = 2 pi s^2 (peak - b)``.
+    ``t = b + 0.25 (peak_fit - b)`` (``peak_fit`` = brightest unsaturated
+    pixel); width from ``flux = 2 pi s^2 (peak - b)``.
     """
     h, w = d.shape
     ring = np.empty(2 * (h + w))
@@ -383,7 +384,13 @@ def _start(d, m, valid, sat_peak, fixed_sx, fixed_sy, lo, hi, p):
     amp = npk - b
     if not (amp > 0.0) or not (npk > 0.0):
         return False
-    t = b + 0.25 * amp
+    # threshold from the brightest *fitted* pixel (saturated ones are excluded)
+    fpk = -np.inf
+    for r in range(h):
+        for c in range(w):
+            if m[r, c] and d[r, c] > fpk:
+                fpk = d[r, c]
+    t = b + 0.25 * min(amp, fpk - b)
     t10 = b + 0.1 * amp
     s0 = 0.0
     sx = 0.0
