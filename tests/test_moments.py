@@ -92,7 +92,9 @@ def test_cg_agrees_with_photutils_centroid_com(noisy):
 def test_cg_scatter_matches_analytic_noise_propagation():
     """Linearised CG variance: var(x) = Σ (x_i - x)² var(I_i) / F² (Poisson + read noise)."""
     n, shape, sigma, flux, bg = 3000, (9, 9), 1.2, 2e4, 30.0
-    batch, truth = simulate_batch(n, shape, sigma=sigma, flux=flux, background=bg, offset_range=0.0, seed=11)
+    batch, truth = simulate_batch(
+        n, shape, sigma=sigma, flux=flux, background=bg, offset_range=0.0, seed=11
+    )
     out = run("cg", batch)
     err = out["x"] - truth.x
     frac = spot_fraction(truth.x[:1], truth.y[:1], sigma, sigma, shape)[0]
@@ -138,3 +140,13 @@ def test_failures_are_nan_and_flagged(method):
     assert (out["flag"][:2] & Flag.FAILED).all()
     if method != "fcg":  # a lone hot pixel is what the median filter removes
         assert out["x"][2] == pytest.approx(3.0) and not out["flag"][2] & Flag.FAILED
+
+
+def test_iwcog_default_weight_does_not_pixel_lock_undersampled_spots():
+    """With a weight as narrow as a sigma-0.4 spot the iteration locks to the pixel centre
+    (errors up to 0.27 px); the default 1 px floor keeps the noise-free error below 0.1 px."""
+    batch, truth = simulate_batch(
+        500, (9, 9), sigma=0.4, flux=2e4, background=10, shot_noise=False, seed=1
+    )
+    out = run("iwcog", batch)
+    assert np.max(np.abs(out["x"] - truth.x)) < 0.1

@@ -144,7 +144,9 @@ def fcg(batch, size=3, k=3.0, threshold=None):
     paper="Baker & Moallem 2007 (cited in papers 001, 002)",
     equation="x_{k+1} = Σ I·W_k·x / Σ I·W_k, W_k = exp(-r_k²/2s²)",
     params=(
-        Param("sigma", None, "weight sigma in px (default: from second moments)"),
+        Param(
+            "sigma", None, "weight sigma in px (default: RMS width from second moments, >= 1 px)"
+        ),
         Param("tol", 1e-4, "stop when the shift is below this (px)"),
         Param("max_iter", 50, "iteration cap", int),
     ),
@@ -153,7 +155,7 @@ def iwcog(batch, sigma=None, tol=1e-4, max_iter=50):
     """Iteratively weighted centre of gravity (Baker & Moallem 2007).
 
     The weight is a Gaussian of width ``sigma`` (default: the spot's RMS width
-    from clipped second moments, at least 0.5 px) re-centred on the current
+    from clipped second moments, at least 1 px) re-centred on the current
     estimate each iteration, starting from the CG. All spots iterate together;
     each stops when its shift falls below ``tol``.
     """
@@ -168,7 +170,10 @@ def iwcog(batch, sigma=None, tol=1e-4, max_iter=50):
     if sigma is None:
         tot = np.maximum(s.sum(axis=(1, 2)), 1e-300)
         r2 = (xx - cx[:, None, None]) ** 2 + (yy - cy[:, None, None]) ** 2
-        sig = np.sqrt(np.maximum((s * r2).sum(axis=(1, 2)) / tot / 2.0, 0.25))
+        # The 1 px floor avoids pixel locking: with a weight as narrow as an
+        # undersampled spot (sigma 0.3-0.4 px) the iteration is drawn to the
+        # brightest pixel's centre by up to 0.29 px; with 1 px it stays < 0.1 px.
+        sig = np.sqrt(np.maximum((s * r2).sum(axis=(1, 2)) / tot / 2.0, 1.0))
     else:
         sig = np.full(batch.n, float(sigma))
     inv2s2 = 1.0 / (2.0 * sig**2)
