@@ -84,6 +84,12 @@ def fit_batch(
     clipped at 0. Fisher scoring makes the LM normal matrix the Fisher
     information, so ``err_x`` is the CRLB-type covariance at the solution.
     ``start`` (n, 6) optional start (A, x0, y0, sx, sy, b) in local px / data units.
+
+    ``err_x``/``err_y``: unweighted LS → robust HC2 sandwich covariance (valid
+    for any per-pixel noise; plain ``s² (JᵀJ)⁻¹`` is ~20 % low for Poisson
+    noise on 7x7); ``weights="camera"`` → ``(JᵀWJ)⁻¹``; Poisson → inverse
+    Fisher information. ``chi2``: LS → ``Σ r² / noise²`` (``batch.noise``),
+    weighted → ``Σ w r²``, Poisson → Pearson ``Σ (z-λ)²/λ``.
     """
     k = _kernel()
     if model not in ("integrated", "point"):
