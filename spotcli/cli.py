@@ -286,14 +286,25 @@ def centroid(ctx, inputs, method, params, crlb, calibration, force, calibration_
     if calibration:
         from spotcli.calibrate import load_calibration
 
-        calib = load_calibration(calibration)
+        try:
+            calib = load_calibration(calibration)
+        except OSError as exc:
+            raise click.UsageError(f"{calibration}: {exc.strerror.lower()}") from None
+        except ValueError as exc:
+            raise click.UsageError(f"{calibration}: {exc}") from None
+        made_for = calib.get("method")
+        if made_for not in (None, method) and not force:
+            raise click.UsageError(
+                f"{calibration}: calibration was made for method '{made_for}', not '{method}';"
+                " recalibrate, or use --force to apply anyway"
+            )
     result, reporter = _run(
         ctx, inputs, method, parsed, kwargs, crlb, list(calibration_frames) or None
     )
     if calib is not None:
         from spotcli.calibrate import apply_calibration
 
-        result.table = apply_calibration(result.table, calib, force=force)
+        result.table = apply_calibration(result.table, calib, force=True)
     _finish(ctx, result, reporter, kwargs["output"], {"calibration": calibration})
 
 

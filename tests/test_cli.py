@@ -272,3 +272,22 @@ def test_detect_command_writes_peak_pixels(runner, tmp_path):
     truth = pd.read_csv(os.path.join(EXAMPLE, "truth.csv"))
     assert len(t) == len(truth) and (t.method == "detect").all()
     assert np.all(t.x == np.round(t.x)) and {"bbox_w", "bbox_h"} <= set(t.columns)
+
+
+def test_calibration_for_another_method_is_refused_before_the_run(runner, tmp_path):
+    cal = tmp_path / "cal.json"
+    axes = {"x": {"harmonic": {"sin": [0.0]}}}
+    cal.write_text(json.dumps({"format": "spotcli-calibration", "method": "gf", "axes": axes}))
+    r = runner.invoke(
+        cli,
+        ["centroid", EXAMPLE, "-m", "cg", "--calibration", str(cal), "-o", str(tmp_path / "o.csv")],
+    )
+    assert r.exit_code == 2
+    assert r.stderr.strip() == (
+        f"Error: {cal}: calibration was made for method 'gf', not 'cg'; recalibrate, or use --force to apply anyway"
+    )
+    assert not (tmp_path / "o.csv").exists()
+
+    r = runner.invoke(cli, ["centroid", EXAMPLE, "--calibration", str(tmp_path / "none.json")])
+    assert r.exit_code == 2
+    assert r.stderr.strip() == f"Error: {tmp_path / 'none.json'}: no such file or directory"
