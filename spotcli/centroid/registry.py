@@ -72,6 +72,9 @@ class Method:
 
 REGISTRY: dict[str, Method] = {}
 
+#: Spots per call of a method's function: larger batches are run in chunks of this size.
+CHUNK = 4096
+
 
 def register(
     name: str,
@@ -146,7 +149,17 @@ def run(name: str, batch, **params) -> dict[str, np.ndarray]:
     if n == 0:
         return {"x": np.empty(0), "y": np.empty(0), "flag": np.empty(0, dtype=np.int64)}
     with np.errstate(all="ignore"):
-        out = dict(method.func(batch, **kwargs))
+        if n <= CHUNK:
+            out = dict(method.func(batch, **kwargs))
+        else:
+            # Spots are independent: chunks keep the temporaries in cache and bounded.
+            parts = [
+                method.func(batch.take(slice(i, i + CHUNK)), **kwargs) for i in range(0, n, CHUNK)
+            ]
+            out = {
+                k: np.concatenate([np.broadcast_to(p[k], (len(p["x"]),)) for p in parts])
+                for k in parts[0]
+            }
     x = np.asarray(out["x"], dtype=np.float64).copy()
     y = np.asarray(out["y"], dtype=np.float64).copy()
     flag = np.asarray(out.get("flag", 0), dtype=np.int64) | batch.flag
