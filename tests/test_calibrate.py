@@ -285,9 +285,9 @@ def test_mixed_methods_need_method():
 
 
 def test_pixel_locking_is_refused():
-    """iwcog at sigma 0.3 reports only the middle of each pixel (measured-phase
-    gap > 0.5 px although the sweep covers every phase)."""
-    t, _, c = sweep("iwcog", START_A, 1, noise=False, K=1)
+    """iwcog with a weight as narrow as a sigma-0.3 spot reports only the middle of
+    each pixel (measured-phase gap > 0.5 px although the sweep covers every phase)."""
+    t, _, c = sweep("iwcog", START_A, 1, noise=False, K=1, params={"sigma": 0.5})
     with pytest.raises(
         S.CalibrationError,
         match=r"never fall in 0.\d+ of the pixel \(-0.5 \|[#.]+\| 0.5\).*locks to pixel centres",
@@ -296,7 +296,7 @@ def test_pixel_locking_is_refused():
 
 
 def test_strong_s_curve_warns_about_gap():
-    t, _, c = sweep("iwcog", START_A, 1, noise=False, K=1, sigma=0.4)
+    t, _, c = sweep("iwcog", START_A, 1, noise=False, K=1, sigma=0.4, params={"sigma": 0.55})
     calib, _ = S.calibrate_sweep(t, c)
     assert any("pulls positions towards pixel centres" in w for w in calib["axes"]["x"]["warnings"])
 
