@@ -2,7 +2,9 @@
 
 7x7 and 11x11 cutouts, 1e4 and 1e5 spots (σ = 1, 3000 e⁻, background 10 e⁻,
 read noise 2 e⁻), each method timed on the whole batch after a warm-up call
-(numba compilation and cache load excluded). ``photutils.centroids.centroid_2dg``
+(numba compilation and cache load excluded). Times are process CPU time
+(``time.process_time``, single-threaded), best of 2-3 runs, so that other
+jobs on a shared machine distort them less than wall time. ``photutils.centroids.centroid_2dg``
 runs on a subset of the same cutouts in the same run; the ratios are printed.
 
 ``python benchmarks/bench_fit.py [--quick] [--all] [--photutils N]``; writes
@@ -48,9 +50,9 @@ CASES = {
 def timed(name, kw, batch, repeat):
     best = np.inf
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         o = run(name, batch, **kw)
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return best, o
 
 
@@ -58,12 +60,12 @@ def photutils_rate(batch, n):
     from photutils.centroids import centroid_2dg
 
     sub = batch.subtracted()[:n]
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for c in sub:
             centroid_2dg(c)
-    return n / (time.perf_counter() - t0)
+    return n / (time.process_time() - t0)
 
 
 def main(argv=None):
@@ -93,7 +95,7 @@ def main(argv=None):
             iters = {}
             for label, (name, kw) in cases.items():
                 try:
-                    dt, o = timed(name, kw, b, 1 if n >= 100_000 else 3)
+                    dt, o = timed(name, kw, b, 2 if n >= 100_000 else 3)
                 except ValueError as e:  # e.g. a method needing calibration parameters
                     print(f"skip {label}: {e}")
                     continue
@@ -130,7 +132,7 @@ def main(argv=None):
         it = "" if np.isnan(r[4]) else f"{r[4]:.1f}"
         md.append(f"| {r[0]} | {r[1]:,} | {r[2]} | {r[3]:,.0f} | {it} | {r[5]:,.1f} | {r[6]:.2f} |")
     text = (
-        "## Fit speed, one core (`OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1`)\n\n"
+        "## Fit speed, one core (`OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1`, process CPU time)\n\n"
         + "\n".join(md)
         + "\n"
     )

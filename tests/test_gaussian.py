@@ -313,3 +313,16 @@ def test_heavily_saturated_paper_case(method):
     assert np.all(np.isfinite(o["x"]))
     assert np.all(o["flag"] & Flag.SATURATED)
     assert np.sqrt(np.mean((o["x"] - t.x) ** 2)) < 0.01
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sigma", [0.5, 1.0, 2.0])
+def test_gf_gaussian_noise_on_crlb_full(sigma):
+    cam = Camera(read_noise=8.0)
+    b, t = simulate_batch(
+        2000, (15, 15), sigma=sigma, flux=5000, camera=cam, shot_noise=False, seed=16
+    )
+    o = run("gf", b)
+    cx, cy = crlb_xy(b, t.x, t.y, sigma, sigma, t.flux, 0.0, shot_noise=False)
+    r, s = rms_ratio([o["x"] - t.x, o["y"] - t.y], [cx, cy])
+    assert r < 1.10 + 2 * s
