@@ -15,7 +15,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import erf
 
 from spotcli.batch import Camera, SpotBatch, from_cutouts
 
@@ -28,6 +27,8 @@ def axis_profile(centre, sigma, n: int, sampling: str = "integrated") -> np.ndar
     s = np.atleast_1d(np.asarray(sigma, dtype=np.float64))[:, None]
     edges = np.arange(n, dtype=np.float64)[None, :]
     if sampling == "integrated":
+        from scipy.special import erf
+
         return 0.5 * (erf((edges + 0.5 - c) / (_SQRT2 * s)) - erf((edges - 0.5 - c) / (_SQRT2 * s)))
     if sampling == "point":
         return np.exp(-0.5 * ((edges - c) / s) ** 2) / (np.sqrt(2 * np.pi) * s)
