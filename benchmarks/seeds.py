@@ -26,6 +26,7 @@ from spotcli.batch import Camera, from_cutouts  # noqa: E402
 from spotcli.centroid import methods, run  # noqa: E402
 from spotcli.centroid.template import calibrate as tc_calibrate  # noqa: E402
 from spotcli.centroid.wlc import wlc_frame  # noqa: E402
+from spotcli.flags import Flag  # noqa: E402
 from spotcli.simulate import render_frame, simulate_batch, spot_fraction  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results"
@@ -100,11 +101,11 @@ def p0_images(n, noise, sp, rng):
 
 def p0_cutouts(img, size=P0_CUT):
     """Spot extraction for tc/gf: ``size``² cutout centred on the maximum of the
-    3×3-median-filtered image (so a salt pixel is not taken for the spot)."""
-    from scipy.ndimage import median_filter
-
+    3×3 box sum (the rule ``tc`` uses inside a cutout; a lone salt pixel of 255
+    does not beat the ~1500 of a spot's 3×3 core)."""
     n, h, w = img.shape
-    f = median_filter(img, size=(1, 3, 3), mode="nearest")
+    p = np.pad(img, ((0, 0), (1, 1), (1, 1)))
+    f = sum(p[:, r : r + h, c : c + w] for r in range(3) for c in range(3))
     k = f.reshape(n, -1).argmax(axis=1)
     py, px = np.divmod(k, w)
     half = size // 2
@@ -137,7 +138,7 @@ def p0_run(n, noise, sp, sigma_tc, rng, chunk=500, fine=False):
         o = run("tc", b, sigma=sigma_tc, N=P0_N, check=False, refine=True)
         errs["tc_refine"].append(np.hypot(o["x"] - x, o["y"] - y))
         o = run("tc", b, sigma=sigma_tc, N=P0_N, check=True)
-        errs["tc_flagged"].append((o["flag"] != 0).astype(float))
+        errs["tc_flagged"].append(((o["flag"] & Flag.FAILED) != 0).astype(float))
         if fine:
             o = run("tc", b, sigma=sigma_tc, N=100, check=False)
             errs["tc_N100"].append(np.hypot(o["x"] - x, o["y"] - y))
@@ -360,7 +361,7 @@ def paper001(trials: int, positions: int = 20, seed: int = 1) -> dict:
     ):
         run(name, b, **kw)
         best = np.inf
-        for _ in range(7):
+        for _ in range(40):  # best of 40: the machine is shared
             t0 = time.perf_counter()
             o = run(name, b, **kw)
             best = min(best, time.perf_counter() - t0)
@@ -626,6 +627,14 @@ def paper002(frames: int, seed: int = 2) -> dict:
                 f"{r['halves_background']} / {r['halves_raw']}",
             ]
             for r in pos
+        ]
+        + [
+            ["median", ""]
+            + [
+                float(np.median([abs(r[k]) for r in pos]))
+                for k in ("rms_background", "rms_raw", "rms_sub", "offset_background", "offset_sub")
+            ]
+            + [""]
         ]
         + [
             [
