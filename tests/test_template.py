@@ -224,3 +224,42 @@ def test_paper000_table1_small():
 @pytest.mark.slow
 def test_paper000_table1_full():
     _check_table1(*_table1(2000))
+
+
+def test_pipeline_calibrates_sigma_on_the_first_frame(tmp_path):
+    """End to end: ``run_centroid(..., "tc")`` without sigma fills it from the first
+    frame's spots through the registered ``calibrate`` hook and records it."""
+    import pandas as pd
+
+    from spotcli.pipeline import run_centroid
+    from spotcli.simulate import simulate_sequence
+
+    simulate_sequence(
+        tmp_path,
+        frames=2,
+        shape=(96, 96),
+        spots=6,
+        min_sep=16,
+        sigma_x=1.25,
+        flux=3e4,
+        background=50.0,
+        seed=3,
+    )
+    res = run_centroid([str(tmp_path)], "tc", {"refine": True})
+    assert res.method_params["sigma"] == pytest.approx(np.sqrt(1.25**2 + 1 / 12), rel=0.03)
+    truth = pd.read_csv(tmp_path / "truth.csv")
+    t = res.table
+    ok = (t.flag.astype(int) & int(Flag.FAILED)) == 0
+    assert ok.mean() > 0.9
+    d = np.hypot(
+        t.x.values[ok, None] - truth.x_true.values[None],
+        t.y.values[ok, None] - truth.y_true.values[None],
+    ).min(axis=1)
+    assert np.median(d) < 0.05
+
+
+def test_calibrate_on_junk_returns_nan_and_tc_fails_cleanly():
+    junk = from_cutouts(np.zeros((3, 7, 7)), background=0.0, noise=1.0)
+    assert np.isnan(calibrate(junk)["sigma"])
+    o = run("tc", junk)
+    assert (o["flag"] & Flag.FAILED).all() and np.isnan(o["x"]).all()

@@ -270,7 +270,8 @@ def calibrate(batch, sampling="point", max_spots=64, **_) -> dict:
 
     Paper 000 §II-B fits several collimator spots and averages the radii; the
     median is used here so that a few blended or hot-pixel spots do not pull it.
-    Raises ``ValueError`` when no spot can be fitted.
+    Returns ``{"sigma": nan}`` when no spot can be fitted (the pipeline then
+    reports that the parameter could not be calibrated).
     """
     clean = (batch.flag & (Flag.SATURATED | Flag.NEIGHBOR | Flag.FAILED | Flag.BORDER)) == 0
     idx = np.flatnonzero(clean)
@@ -278,13 +279,11 @@ def calibrate(batch, sampling="point", max_spots=64, **_) -> dict:
         idx = np.arange(batch.n)
     idx = idx[np.argsort(-(batch.peak[idx] - batch.background[idx]), kind="stable")][:max_spots]
     if idx.size == 0:
-        raise ValueError("tc: no spots to estimate the template sigma; pass --param sigma=...")
+        return {"sigma": float("nan")}
     fit = fit_gaussian(batch.data[idx], batch.mask[idx], sampling=sampling)
     good = fit["ok"]
     if not good.any():
-        raise ValueError(
-            "tc: Gaussian fits of the calibration spots failed; pass --param sigma=..."
-        )
+        return {"sigma": float("nan")}
     return {"sigma": float(np.median(fit["sigma"][good]))}
 
 
@@ -378,9 +377,8 @@ def tc(
     if search < 0:
         raise ValueError(f"parameter 'search' must be >= 0, got {search}")
     if sigma is None:
-        try:
-            sigma = calibrate(batch, sampling=sampling)["sigma"]
-        except ValueError:  # nothing fits: no spot in the batch → every spot fails
+        sigma = calibrate(batch, sampling=sampling)["sigma"]
+        if not np.isfinite(sigma):  # nothing fits: no spot in the batch → every spot fails
             nan = np.full(batch.n, np.nan)
             return {
                 "x": nan,
