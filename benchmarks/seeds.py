@@ -80,14 +80,14 @@ PAPER_T1 = {  # Table I: mean, std of the eq.-12 error (px)
 }
 
 
-def p0_images(n, noise, sp, rng):
+def p0_images(n, noise, sp, rng, x=None, y=None):
     """51×51 gray images: pixel-integrated Gaussian of peak I0 (eq. 1-7), zero-mean
     Gaussian noise of std ``noise``, rounded to integer gray levels (not clipped),
     then salt (255) and pepper (0) at density ``sp``. Centres uniform over the
     central pixel (paper: 25.5 … 26.5 in 1-based coordinates)."""
     c = (P0_SIZE - 1) / 2
-    x = c + rng.uniform(-0.5, 0.5, n)
-    y = c + rng.uniform(-0.5, 0.5, n)
+    x = c + rng.uniform(-0.5, 0.5, n) if x is None else np.asarray(x, dtype=np.float64)
+    y = c + rng.uniform(-0.5, 0.5, n) if y is None else np.asarray(y, dtype=np.float64)
     flux = 2 * np.pi * P0_SIGMA**2 * P0_I0
     img = flux * spot_fraction(x, y, P0_SIGMA, P0_SIGMA, (P0_SIZE, P0_SIZE))
     if noise > 0:
@@ -186,6 +186,50 @@ def paper000(trials: int, seed: int = 0) -> dict:
             continue
         pm, ps = PAPER_T1.get(k, ("", ""))
         body.append([k, pm, float(np.nanmean(e[k])), ps, float(np.nanstd(e[k]))])
+    # the paper's 144 = 12 × 12 positions (its Table IV): 25.5 … 26.5 in steps of 1/11
+    # (1-based); with N = 22 every position lies on the template grid
+    g = (P0_SIZE - 1) / 2 - 0.5 + np.arange(12) / 11
+    gx, gy = (a.ravel() for a in np.meshgrid(g, g))
+    img, _, _ = p0_images(gx.size, 0.0, 0.0, rng, x=gx, y=gy)
+    cut, cx0, cy0 = p0_cutouts(img)
+    bg = from_cutouts(cut, x0=cx0, y0=cy0, background=0.0, noise=0.0)
+    grid_rows = {}
+    for label, name, kw in (
+        ("cgt", "cgt", {}),
+        ("gf", "gf", {}),
+        ("tc N=22", "tc", {"sigma": sigma_tc, "N": 22, "check": False}),
+        ("tc N=22 + parabola", "tc", {"sigma": sigma_tc, "N": 22, "check": False, "refine": True}),
+    ):
+        if name not in methods():
+            continue
+        src = from_cutouts(img, background=0.0, noise=0.0) if name == "cgt" else bg
+        o = run(name, src, **kw)
+        err = np.hypot(o["x"] - gx, o["y"] - gy)
+        grid_rows[label] = err
+        body.append(
+            [
+                f"{label} (144 grid positions)",
+                PAPER_T1.get(label.split()[0], ("",))[0],
+                float(np.nanmean(err)),
+                PAPER_T1.get(label.split()[0], ("", ""))[1],
+                float(np.nanstd(err)),
+            ]
+        )
+        rows.append(
+            {
+                "experiment": "table1_grid144",
+                "noise_std": 0.0,
+                "salt_pepper": 0.0,
+                "method": label,
+                "mean_err": float(np.nanmean(err)),
+                "std_err": float(np.nanstd(err)),
+                "median_err": float(np.nanmedian(err)),
+                "failed": int(np.sum(~np.isfinite(err))),
+                "tc_check_flagged": "",
+                "trials": gx.size,
+            }
+        )
+    write_csv("seeds_000", rows)
     table(
         f"Paper 000 Table I (ideal spot, {trials} trials)",
         ["method", "paper mean", "ours mean", "paper std", "ours std"],
