@@ -4,7 +4,8 @@
     python benchmarks/seeds.py --quick    # small version (a minute or so)
     python benchmarks/seeds.py --only 000,002
 
-Writes ``benchmarks/results/seeds_*.csv`` and ``seeds_*.png`` and prints each
+Writes ``benchmarks/results/seeds_*.csv`` and ``seeds_*.png`` (``seeds_quick_*``
+with ``--quick``, so a quick run never overwrites the full results) and prints each
 paper's numbers beside ours. Every simulation choice the papers leave open is
 listed in ``docs/seeds.md``; the constants below are where they are set.
 """
@@ -30,6 +31,7 @@ from spotcli.flags import Flag  # noqa: E402
 from spotcli.simulate import render_frame, simulate_batch, spot_fraction  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results"
+PREFIX = "seeds"  #: output name prefix; ``--quick`` writes ``seeds_quick_*`` instead
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -178,7 +180,7 @@ def paper000(trials: int, seed: int = 0) -> dict:
                     "trials": trials,
                 }
             )
-    write_csv("seeds_000", rows)
+    write_csv(PREFIX + "_000", rows)
     e = res[("table1", 0.0, 0.0)]
     body = []
     for k in ("cgt", "fcg", "gf", "tc", "tc_refine", "tc_N100"):
@@ -229,7 +231,7 @@ def paper000(trials: int, seed: int = 0) -> dict:
                 "trials": gx.size,
             }
         )
-    write_csv("seeds_000", rows)
+    write_csv(PREFIX + "_000", rows)
     table(
         f"Paper 000 Table I (ideal spot, {trials} trials)",
         ["method", "paper mean", "ours mean", "paper std", "ours std"],
@@ -285,7 +287,7 @@ def paper000(trials: int, seed: int = 0) -> dict:
                 a.grid(alpha=0.3)
             ax[0, col].legend(fontsize=8)
         fig.tight_layout()
-        fig.savefig(OUT / "seeds_000.png", dpi=110)
+        fig.savefig(OUT / f"{PREFIX}_000.png", dpi=110)
         plt.close(fig)
     return res
 
@@ -426,9 +428,9 @@ def paper001(trials: int, positions: int = 20, seed: int = 1) -> dict:
             its.append(o["iterations"])
         m = p1_metrics(est, [t for _, t in bgdata])
         rows.append({"case": label, "method": name, **m, "iterations": float(np.mean(its))})
-    write_csv("seeds_001", rows)
+    write_csv(PREFIX + "_001", rows)
     write_csv(
-        "seeds_001_timing",
+        PREFIX + "_001_timing",
         [
             {
                 "method": k,
@@ -492,7 +494,7 @@ def paper001(trials: int, positions: int = 20, seed: int = 1) -> dict:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
         fig.tight_layout()
-        fig.savefig(OUT / "seeds_001.png", dpi=110)
+        fig.savefig(OUT / f"{PREFIX}_001.png", dpi=110)
         plt.close(fig)
     return {"rows": rows, "timing": tim}
 
@@ -646,7 +648,7 @@ def paper002(frames: int, seed: int = 2) -> dict:
                 "halves_raw": "/".join(map(str, sorted(hs["raw"]))),
             }
         )
-    write_csv("seeds_002_positions", pos)
+    write_csv(PREFIX + "_002_positions", pos)
     table(
         f"Paper 002: wlc at 12 random sub-pixel positions (100 pW, {per} frames each)",
         [
@@ -693,8 +695,8 @@ def paper002(frames: int, seed: int = 2) -> dict:
             ]
         ],
     )
-    write_csv("seeds_002", rows)
-    write_csv("seeds_002_eq6", fig4)
+    write_csv(PREFIX + "_002", rows)
+    write_csv(PREFIX + "_002_eq6", fig4)
     table(
         f"Paper 002 (640×512, μ=1.5e5 e⁻, σ=4.5e3 e⁻, spot σ={P2_SIGMA} px, {frames} frames)",
         [
@@ -796,7 +798,7 @@ def paper002(frames: int, seed: int = 2) -> dict:
         ax[2].legend(fontsize=6)
         ax[2].grid(alpha=0.3)
         fig.tight_layout()
-        fig.savefig(OUT / "seeds_002.png", dpi=110)
+        fig.savefig(OUT / f"{PREFIX}_002.png", dpi=110)
         plt.close(fig)
     return {"rows": rows, "eq6": fig4}
 
@@ -809,6 +811,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     todo = set(a.only.split(","))
+    global PREFIX
+    PREFIX = "seeds_quick" if a.quick else "seeds"
     t0 = time.perf_counter()
     if "000" in todo:
         paper000(200 if a.quick else 2000)
