@@ -9,15 +9,21 @@ with the largest PCC is the answer (eq. 11).
 
 Interpretations of the paper (also in docs/seeds.md):
 
+* **Spot image.** The paper extracts an ``m × n`` spot image from the frame. Here
+  it is a square of side ``size`` (default ``2·ceil(3σ)+1``, at most the cutout
+  side) centred on the maximum of the 3 × 3 box sum inside the cutout, so a hot
+  pixel does not win and an integer shift of the spot shifts the answer exactly.
+  Pixels of that square outside the cutout are invalid (masked PCC) and the spot
+  gets ``Flag.CLIPPED``.
 * **Shift grid.** Eq. 11 (``Δ = (ind - m·N/2)/N``, ``ind = 0 … m·N-1``) spans the
-  whole cutout, i.e. ``(m·N)²`` candidates; the paper's FPGA trace shows about
-  40 × 40 for a 5 × 5 spot (N = 8). Shifts are measured from the cutout centre
-  ``((w-1)/2, (h-1)/2)`` and lie on the grid ``k/N``, which contains the integer
-  pixel positions of an odd cutout. ``search`` limits the grid to
-  ``|Δ| <= search`` px (default 1 px: detection centres a cutout on its peak
-  pixel, so the spot centre is within ~0.5 px of the centre); ``search=0``
-  gives the paper's full range. An argmax on the edge of the searched range
-  means the spot lies outside it: NaN + ``Flag.FAILED``.
+  whole spot image, i.e. ``(m·N)²`` candidates; the paper's FPGA trace shows
+  about 40 × 40 for a 5 × 5 spot (N = 8). Shifts are measured from the centre of
+  the spot image and lie on the grid ``k/N`` (the integer pixel positions are on
+  it). ``search`` limits the grid to ``|Δ| <= search`` px (default 1 px = 41 × 41
+  shifts at N = 20: the centre of a spot is within ~0.5 px of its peak pixel);
+  ``search=0`` gives the paper's full range. An argmax on the edge of the
+  searched range, or a centre beyond the cutout's outer pixel edges, means the
+  spot lies outside: NaN + ``Flag.FAILED``.
 * **Template sampling.** "Sampling the template every N pixels" is read as point
   samples of the continuous Gaussian (``sampling="point"``, default); the
   pixel-integrated template of eq. 3-5 (``sampling="integrated"``) is offered
@@ -28,7 +34,7 @@ Interpretations of the paper (also in docs/seeds.md):
   point-sampled template gets the point-sampled fit sigma, ≈ sqrt(σ² + 1/12)
   for a pixel-integrated spot). It is registered as ``calibrate=`` and called by
   the pipeline when ``sigma`` is unset; calling ``tc`` directly with
-  ``sigma=None`` calibrates on the batch itself.
+  ``sigma=None`` calibrates on the batch itself (no fit → every spot FAILED).
 * **Batching.** PCCs of all spots against all shifts are one matrix product of
   zero-mean unit-norm vectors (``(n, P) @ (P, K)``); spots with masked pixels use
   the masked form of eq. 10 (three products, template statistics over the valid
