@@ -72,6 +72,10 @@ class RunResult:
     failed: int = 0  #: spots with Flag.FAILED
     frame_stats: list = field(default_factory=list)  #: per-frame background/noise/threshold
     method_params: dict = field(default_factory=dict)  #: parameters actually used
+    calibrated: dict = field(
+        default_factory=dict
+    )  #: parameters fixed by the method's calibrate hook
+    calibrated_on: str | None = None  #: where they were measured
     settings: dict = field(default_factory=dict)
 
 
@@ -180,7 +184,8 @@ def run_centroid(
     first_shape = None
     pending_calibration = m is not None and m.calibrate is not None
     if pending_calibration and calibration_inputs:
-        _calibrate(m, params, _collect_batches(calibration_inputs, s, cal))
+        result.calibrated = _calibrate(m, params, _collect_batches(calibration_inputs, s, cal))
+        result.calibrated_on = "calibration frames " + ", ".join(calibration_inputs)
         pending_calibration = False
     done = 0
     for item in io.iter_frames(paths, hdu=s.hdu, invert=s.invert, notify=notify):
@@ -200,7 +205,8 @@ def run_centroid(
             sat = s.saturation if s.saturation is not None else frame.saturation
             bg, det, batches = frame_batches(data, bad, s, sat)
             if pending_calibration and det.n:
-                _calibrate(m, params, [b for _, b in batches])
+                result.calibrated = _calibrate(m, params, [b for _, b in batches])
+                result.calibrated_on = f"{frame.file} frame {frame.frame_in_file} ({det.n} spots)"
                 pending_calibration = False
             cols = centroid_frame(batches, det, method, params, s)
         except io.InputError:
@@ -246,12 +252,13 @@ def run_centroid(
     return result
 
 
-def _calibrate(method, params: dict, batches: list) -> None:
-    """Fill the parameters the user left unset from ``method.calibrate``."""
+def _calibrate(method, params: dict, batches: list) -> dict:
+    """Fill the parameters the user left unset from ``method.calibrate``; return them."""
     if not batches:
         raise ValueError(f"no spots found to calibrate method '{method.name}'")
     kwargs = {**method.defaults(), **params}
     values: dict[str, list] = {}
+    fixed: dict = {}
     for batch in batches:
         for k, v in method.calibrate(batch, **kwargs).items():
             values.setdefault(k, []).append((v, batch.n))
@@ -262,7 +269,8 @@ def _calibrate(method, params: dict, batches: list) -> None:
             ok = np.isfinite(v)
             if not ok.any():
                 raise ValueError(f"could not calibrate parameter '{k}' of method '{method.name}'")
-            params[k] = float(np.sum(v[ok] * w[ok]) / np.sum(w[ok]))
+            params[k] = fixed[k] = float(np.sum(v[ok] * w[ok]) / np.sum(w[ok]))
+    return fixed
 
 
 def _collect_batches(inputs, s: Settings, cal) -> list:

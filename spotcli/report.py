@@ -73,6 +73,9 @@ class Reporter:
         t.add_row("spots", str(result.spots))
         t.add_row("failed spots", str(result.failed))
         t.add_row("skipped", f"{len(result.skipped)}")
+        if result.calibrated:
+            vals = ", ".join(f"{k} = {v:.4g}" for k, v in result.calibrated.items())
+            t.add_row("calibrated", f"{vals} (from {result.calibrated_on})")
         if result.frame_stats:
             import numpy as np
 
@@ -107,6 +110,7 @@ def sidecar(result, **extra) -> dict:
             "command": sys.argv,
             "method": str(result.table["method"].iloc[0]) if len(result.table) else None,
             "method_params": result.method_params,
+            "calibrated": {"params": result.calibrated, "on": result.calibrated_on},
             "settings": result.settings,
             "frames": result.frames,
             "spots": result.spots,

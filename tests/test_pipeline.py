@@ -162,4 +162,5 @@ def test_tc_style_calibration_hook_fills_unset_params(tmp_path, monkeypatch):
     simulate_sequence(tmp_path, frames=3, shape=(64, 64), spots=3, sigma_x=1.25, seed=1)
     res = run_centroid([str(tmp_path)], "iwcog")
     assert sum(seen) == 3  # the spots of the first frame only, whatever their window sizes
-    assert res.method_params["sigma"] == 1.25
+    assert res.method_params["sigma"] == 1.25 and res.calibrated == {"sigma": 1.25}
+    assert res.calibrated_on.endswith("frame 0 (3 spots)")
