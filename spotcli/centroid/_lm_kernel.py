@@ -184,6 +184,56 @@ def _eval(d, m, wt, p, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, H, g):
     return cost
 
 
+@numba.njit(cache=True, inline="always")
+def _chol_factor(M, act, na, L):
+    """Cholesky factor ``L Lᵀ = M[act][:, act]`` (upper triangle of M used); False if not PD."""
+    for i in range(na):
+        for j in range(i + 1):
+            ii = act[i]
+            jj = act[j]
+            s = M[jj, ii] if jj <= ii else M[ii, jj]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if not s > 0.0:
+                    return False
+                L[i, i] = math.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    return True
+
+
+@numba.njit(cache=True, inline="always")
+def _chol_subst(L, na, x):
+    """Overwrite the right-hand side ``x[:na]`` with the solution of ``L Lᵀ x = rhs``."""
+    for i in range(na):
+        s = x[i]
+        for k in range(i):
+            s -= L[i, k] * x[k]
+        x[i] = s / L[i, i]
+    for i in range(na - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, na):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+
+
+@numba.njit(cache=True, inline="always")
+def _chol_inverse(M, act, na, L, Mi):
+    """``Mi[:na, :na] = inv(M[act][:, act])``: factor once, then ``na``
+    forward/back substitutions; False if not PD."""
+    if not _chol_factor(M, act, na, L):
+        return False
+    col = np.zeros(6)
+    for t in range(na):
+        for i in range(na):
+            col[i] = 1.0 if i == t else 0.0
+        _chol_subst(L, na, col)
+        for i in range(na):
+            Mi[i, t] = col[i]
+    return True
+
+
 @numba.njit(cache=True)
 def _pearson(d, m, p, integrated, Ex, dEx, dSx, Ey, dEy, dSy):
     """Pearson chi^2 ``sum (z - lam)^2 / lam`` of the Poisson fit at ``p``."""
@@ -211,34 +261,8 @@ def _sandwich(d, m, p, integrated, act, na, H, L, Ex, dEx, dSx, Ey, dEy, dSy, ou
     """
     h, w = d.shape
     Hi = np.zeros((6, 6))
-    col = np.zeros(6)
-    # factor once, then na forward/back substitutions for the inverse
-    for i in range(na):
-        for j in range(i + 1):
-            ii = act[i]
-            jj = act[j]
-            s = H[jj, ii] if jj <= ii else H[ii, jj]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            if i == j:
-                if not s > 0.0:
-                    return False
-                L[i, i] = math.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
-    for t in range(na):
-        for i in range(na):
-            s = 1.0 if i == t else 0.0
-            for k in range(i):
-                s -= L[i, k] * col[k]
-            col[i] = s / L[i, i]
-        for i in range(na - 1, -1, -1):
-            s = col[i]
-            for k in range(i + 1, na):
-                s -= L[k, i] * col[k]
-            col[i] = s / L[i, i]
-        for i in range(na):
-            Hi[i, t] = col[i]
+    if not _chol_inverse(H, act, na, L, Hi):
+        return False
     _axis(w, p[1], p[3], integrated, Ex, dEx, dSx)
     _axis(h, p[2], p[4], integrated, Ey, dEy, dSy)
     B = np.zeros((6, 6))
@@ -283,64 +307,22 @@ def _sandwich(d, m, p, integrated, act, na, H, L, Ex, dEx, dSx, Ey, dEy, dSy, ou
 @numba.njit(cache=True)
 def _chol_solve(M, rhs, act, na, L, x):
     """Solve ``M[act][:, act] x = rhs[act]`` (upper triangle of M used); False if not PD."""
+    if not _chol_factor(M, act, na, L):
+        return False
     for i in range(na):
-        for j in range(i + 1):
-            ii = act[i]
-            jj = act[j]
-            s = M[jj, ii] if jj <= ii else M[ii, jj]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            if i == j:
-                if not s > 0.0:
-                    return False
-                L[i, i] = math.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
-    for i in range(na):
-        s = rhs[act[i]]
-        for k in range(i):
-            s -= L[i, k] * x[k]
-        x[i] = s / L[i, i]
-    for i in range(na - 1, -1, -1):
-        s = x[i]
-        for k in range(i + 1, na):
-            s -= L[k, i] * x[k]
-        x[i] = s / L[i, i]
+        x[i] = rhs[act[i]]
+    _chol_subst(L, na, x)
     return True
 
 
 @numba.njit(cache=True)
 def _inv_diag(M, act, na, L, out):
     """Diagonal of ``inv(M[act][:, act])`` via Cholesky; False if not PD."""
-    e = np.zeros(6)
-    x = np.zeros(6)
-    for i in range(na):
-        for j in range(i + 1):
-            ii = act[i]
-            jj = act[j]
-            s = M[jj, ii] if jj <= ii else M[ii, jj]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            if i == j:
-                if not s > 0.0:
-                    return False
-                L[i, i] = math.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
+    Mi = np.zeros((6, 6))
+    if not _chol_inverse(M, act, na, L, Mi):
+        return False
     for t in range(na):
-        for i in range(na):
-            e[i] = 1.0 if i == t else 0.0
-        for i in range(na):
-            s = e[i]
-            for k in range(i):
-                s -= L[i, k] * x[k]
-            x[i] = s / L[i, i]
-        for i in range(na - 1, -1, -1):
-            s = x[i]
-            for k in range(i + 1, na):
-                s -= L[k, i] * x[k]
-            x[i] = s / L[i, i]
-        out[act[t]] = x[t]
+        out[act[t]] = Mi[t, t]
     return True
 
 
