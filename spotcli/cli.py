@@ -39,13 +39,44 @@ class WindowType(click.ParamType):
         return n
 
 
-def _opt(name, type_=None, default=None, help="", **kw):
-    """``click.option`` with ``show_default`` whenever there is a default."""
-    show = default is not None and not kw.get("is_flag")
-    return click.option(name, type=type_, default=default, show_default=show, help=help, **kw)
+def _opt(name, type_=None, default=None, help=None, **kw):
+    """``click.option`` with ``show_default`` whenever there is a default.
+
+    ``name`` is one declaration or a tuple of them (``("-o", "--output")``).
+    """
+    decls = (name,) if isinstance(name, str) else name
+    kw.setdefault("show_default", default is not None and not kw.get("is_flag"))
+    return click.option(*decls, type=type_, default=default, help=help, **kw)
 
 
 POSITIVE = click.FloatRange(0, min_open=True)
+
+#: Options several commands share (here and in :mod:`spotcli.cli_lab`): the
+#: declarations, type and default once; each command gives its own help.
+SHARED_OPTIONS = {
+    "method": (("-m", "--method"), {}),
+    "methods": ("--methods", {"metavar": "M1,M2,..."}),
+    "param": (("-p", "--param", "params"), {"multiple": True, "metavar": "KEY=VALUE"}),
+    "radius": ("--radius", {"type_": POSITIVE, "default": 1.0}),
+    "plot": ("--plot", {}),
+    "model": ("--model", {"type_": click.Choice(["harmonic", "lut"])}),
+    "force": (
+        "--force",
+        {"is_flag": True, "default": False, "help": "Apply a calibration made for another method."},
+    ),
+    "quiet": (("--quiet", "-q"), {"is_flag": True, "default": False}),
+    "output": (("-o", "--output"), {}),
+}
+
+
+def shared_option(key, help=None, **kw):
+    """The :data:`SHARED_OPTIONS` entry ``key`` as a ``click.option`` (``kw`` overrides)."""
+    name, attrs = SHARED_OPTIONS[key]
+    attrs = {**attrs, **kw}
+    if help is not None:
+        attrs["help"] = help
+    return _opt(name, **attrs)
+
 
 #: Options shared by every command that reads frames (detection and camera model).
 DETECTION_OPTIONS = [
@@ -101,12 +132,14 @@ def detection_options(f):
     return f
 
 
+def output_csv_option():
+    """``-o/--output``: a CSV, ``-`` (the default) = stdout."""
+    return shared_option("output", "Output CSV ('-' = stdout).", default="-")
+
+
 def output_options(f):
-    f = click.option("--quiet", "-q", is_flag=True, help="No progress bar or summary.")(f)
-    f = click.option(
-        "-o", "--output", default="-", show_default=True, help="Output CSV ('-' = stdout)."
-    )(f)
-    return f
+    f = shared_option("quiet", "No progress bar or summary.")(f)
+    return output_csv_option()(f)
 
 
 DETECTION_KEYS = (
@@ -237,14 +270,7 @@ def _finish(ctx, result, reporter, output, extra_meta=None):
     show_default=True,
     help="Centroid algorithm (see 'spotcli methods').",
 )
-@click.option(
-    "-p",
-    "--param",
-    "params",
-    multiple=True,
-    metavar="KEY=VALUE",
-    help="Method parameter, repeatable.",
-)
+@shared_option("param", "Method parameter, repeatable.")
 @click.option(
     "--crlb",
     is_flag=True,
@@ -256,7 +282,7 @@ def _finish(ctx, result, reporter, output, extra_meta=None):
     default=None,
     help="S-curve calibration JSON from 'spotcli calibrate'; adds x_corr, y_corr.",
 )
-@click.option("--force", is_flag=True, help="Apply a calibration made for another method.")
+@shared_option("force")
 @click.option(
     "--calibration-frames",
     multiple=True,
@@ -343,98 +369,35 @@ def _size(ctx, param, value):
 
 @cli.command()
 @click.argument("outdir", type=click.Path(file_okay=False))
-@click.option("--frames", type=click.IntRange(1), default=10, show_default=True)
-@click.option("--size", default="256x256", show_default=True, callback=_size, help="WIDTHxHEIGHT.")
-@click.option(
-    "--spots", type=click.IntRange(1), default=10, show_default=True, help="Spots per frame."
+@_opt("--frames", click.IntRange(1), 10)
+@_opt("--size", None, "256x256", "WIDTHxHEIGHT.", callback=_size)
+@_opt("--spots", click.IntRange(1), 10, "Spots per frame.")
+@_opt("--min-sep", click.FloatRange(0), 15.0, "Minimum spot separation (px).")
+@_opt("--sigma", POSITIVE, 1.2, "Gaussian sigma (px).")
+@_opt("--sigma-x", POSITIVE, None, "Sigma along x (overrides --sigma).")
+@_opt("--sigma-y", POSITIVE, None, "Sigma along y (default: sigma x).")
+@_opt("--flux", click.FloatRange(0), 2e4, "Total signal per spot (e-).")
+@_opt("--peak", click.FloatRange(0), None, "Peak amplitude (e-); overrides --flux.")
+@_opt(("--sky", "background"), click.FloatRange(0), 100.0, "Background (e-/px).")
+@_opt("--gain", POSITIVE, 1.0, "e-/ADU.")
+@_opt("--read-noise", click.FloatRange(0), 5.0, "e- RMS.")
+@_opt("--offset", float, 100.0, "Bias (ADU).")
+@_opt("--no-shot-noise", is_flag=True, default=False, help="Disable Poisson noise.")
+@_opt("--bit-depth", click.IntRange(0, 32), 16, "ADC bits (0 = float output, no clipping).")
+@_opt("--salt-pepper", click.FloatRange(0, 1), 0.0, "Salt-and-pepper pixel density.")
+@_opt("--sampling", click.Choice(["integrated", "point"]), "integrated")
+@_opt(("--format", "fmt"), click.Choice(["fits", "tiff"]), "fits")
+@_opt(
+    "--cube",
+    is_flag=True,
+    default=False,
+    help="One multi-frame file instead of one file per frame.",
 )
-@click.option(
-    "--min-sep",
-    type=click.FloatRange(0),
-    default=15.0,
-    show_default=True,
-    help="Minimum spot separation (px).",
-)
-@click.option(
-    "--sigma",
-    type=click.FloatRange(0, min_open=True),
-    default=1.2,
-    show_default=True,
-    help="Gaussian sigma (px).",
-)
-@click.option(
-    "--sigma-x",
-    type=click.FloatRange(0, min_open=True),
-    default=None,
-    help="Sigma along x (overrides --sigma).",
-)
-@click.option(
-    "--sigma-y",
-    type=click.FloatRange(0, min_open=True),
-    default=None,
-    help="Sigma along y (default: sigma x).",
-)
-@click.option(
-    "--flux",
-    type=click.FloatRange(0),
-    default=2e4,
-    show_default=True,
-    help="Total signal per spot (e-).",
-)
-@click.option(
-    "--peak", type=click.FloatRange(0), default=None, help="Peak amplitude (e-); overrides --flux."
-)
-@click.option(
-    "--sky",
-    "background",
-    type=click.FloatRange(0),
-    default=100.0,
-    show_default=True,
-    help="Background (e-/px).",
-)
-@click.option(
-    "--gain",
-    type=click.FloatRange(0, min_open=True),
-    default=1.0,
-    show_default=True,
-    help="e-/ADU.",
-)
-@click.option(
-    "--read-noise", type=click.FloatRange(0), default=5.0, show_default=True, help="e- RMS."
-)
-@click.option("--offset", type=float, default=100.0, show_default=True, help="Bias (ADU).")
-@click.option("--no-shot-noise", is_flag=True, help="Disable Poisson noise.")
-@click.option(
-    "--bit-depth",
-    type=click.IntRange(0, 32),
-    default=16,
-    show_default=True,
-    help="ADC bits (0 = float output, no clipping).",
-)
-@click.option(
-    "--salt-pepper",
-    type=click.FloatRange(0, 1),
-    default=0.0,
-    show_default=True,
-    help="Salt-and-pepper pixel density.",
-)
-@click.option(
-    "--sampling",
-    type=click.Choice(["integrated", "point"]),
-    default="integrated",
-    show_default=True,
-)
-@click.option(
-    "--format", "fmt", type=click.Choice(["fits", "tiff"]), default="fits", show_default=True
-)
-@click.option("--cube", is_flag=True, help="One multi-frame file instead of one file per frame.")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--step-x", type=float, default=0.0, help="Sweep: px moved along x per position.")
-@click.option("--step-y", type=float, default=0.0, help="Sweep: px moved along y per position.")
-@click.option("--frames-per-position", type=click.IntRange(1), default=1, show_default=True)
-@click.option(
-    "--start", nargs=2, type=float, default=None, help="Sweep start X Y of a single spot."
-)
+@_opt("--seed", int, 0)
+@_opt("--step-x", float, 0.0, "Sweep: px moved along x per position.", show_default=False)
+@_opt("--step-y", float, 0.0, "Sweep: px moved along y per position.", show_default=False)
+@_opt("--frames-per-position", click.IntRange(1), 1)
+@_opt("--start", float, None, "Sweep start X Y of a single spot.", nargs=2)
 @library_errors
 def simulate(
     outdir,

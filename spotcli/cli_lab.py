@@ -11,19 +11,16 @@ import sys
 
 import click
 
+from spotcli.cli import (
+    POSITIVE,
+    _opt,
+    detection_options,
+    library_errors,
+    output_csv_option,
+    shared_option,
+)
+
 CENTROID_COLUMNS = ("frame", "x", "y")
-
-
-def _detection_options(f):
-    from spotcli.cli import detection_options
-
-    return detection_options(f)
-
-
-def _library_errors(f):
-    from spotcli.cli import library_errors
-
-    return library_errors(f)
 
 
 def _console():
@@ -153,55 +150,29 @@ def _fmt(v, digits=4):
 
 @click.command("repeatability")
 @click.argument("inputs", nargs=-1, required=True)
-@click.option("-m", "--method", default=None, help="Method to use (picks it from a mixed CSV).")
-@click.option(
-    "--methods",
-    default=None,
-    metavar="M1,M2,...",
-    help="Compare several methods (from the CSVs, or run each on the frames).",
-)
-@click.option(
-    "-p", "--param", "params", multiple=True, metavar="KEY=VALUE", help="Method parameter."
-)
-@click.option(
-    "--radius",
-    type=click.FloatRange(min=0, min_open=True),
-    default=1.0,
-    show_default=True,
-    help="Link radius (px): a detection joins the nearest track within it.",
-)
-@click.option(
-    "--memory",
-    type=click.IntRange(0),
-    default=1,
-    show_default=True,
-    help="Frames a spot may be missing without breaking its track.",
-)
-@click.option(
-    "--min-frames",
-    type=click.IntRange(2),
-    default=3,
-    show_default=True,
-    help="Drop tracks seen in fewer frames.",
-)
-@click.option(
+@shared_option("method", "Method to use (picks it from a mixed CSV).")
+@shared_option("methods", "Compare several methods (from the CSVs, or run each on the frames).")
+@shared_option("param", "Method parameter.")
+@shared_option("radius", "Link radius (px): a detection joins the nearest track within it.")
+@_opt("--memory", click.IntRange(0), 1, "Frames a spot may be missing without breaking its track.")
+@_opt("--min-frames", click.IntRange(2), 3, "Drop tracks seen in fewer frames.")
+@_opt(
     "--drop-merged",
     is_flag=True,
+    default=False,
     help="Leave out tracks that merge (default: stop with an error).",
 )
-@click.option("-o", "--output", default=None, help="Per-track statistics CSV ('-' = stdout).")
-@click.option(
-    "--compare",
-    "compare_out",
-    default=None,
+@shared_option("output", "Per-track statistics CSV ('-' = stdout).")
+@_opt(
+    ("--compare", "compare_out"),
     help="Per-method comparison CSV (std x/y per track, one column per method).",
 )
-@click.option("--plot", default=None, help="PNG: scatter about the track means, std vs flux.")
-@click.option("--max-rows", type=click.IntRange(0), default=25, show_default=True)
-@click.option("--quiet", "-q", is_flag=True, help="No terminal table.")
-@_detection_options
+@shared_option("plot", "PNG: scatter about the track means, std vs flux.")
+@_opt("--max-rows", click.IntRange(0), 25)
+@shared_option("quiet", "No terminal table.")
+@detection_options
 @click.pass_context
-@_library_errors
+@library_errors
 def repeatability(
     ctx,
     inputs,
@@ -348,84 +319,52 @@ def _print_repeatability(stats, wide, summary, max_rows):
 
 @click.command("calibrate")
 @click.argument("centroids", type=click.Path(dir_okay=False))
-@click.option(
+@_opt(
     "--positions",
-    type=click.Path(dir_okay=False),
-    default=None,
+    click.Path(dir_okay=False),
     help="CSV: frame (or file) -> commanded x_cmd, y_cmd in px (e.g. positions.csv of "
     "'spotcli simulate').",
 )
-@click.option(
+@_opt(
     "--angles",
-    type=click.Path(dir_okay=False),
-    default=None,
+    click.Path(dir_okay=False),
     help="CSV: frame (or file) -> turntable angle_x, angle_y; needs --focal-length-mm, --pixel-um.",
 )
-@click.option("--focal-length-mm", type=click.FloatRange(min=0, min_open=True), default=None)
-@click.option("--pixel-um", type=click.FloatRange(min=0, min_open=True), default=None)
-@click.option(
-    "--angle-unit", type=click.Choice(["deg", "arcsec", "rad"]), default="deg", show_default=True
-)
-@click.option("--step", type=float, default=None, help="Even sweep: commanded step (px).")
-@click.option("--frames-per-position", type=click.IntRange(1), default=None, help="Even sweep: K.")
-@click.option("-m", "--method", default=None, help="Method to calibrate (from a mixed CSV).")
-@click.option(
-    "--methods",
-    default=None,
-    metavar="M1,M2,...",
-    help="Calibrate several methods; -o must contain {method}.",
-)
-@click.option(
+@_opt("--focal-length-mm", POSITIVE)
+@_opt("--pixel-um", POSITIVE)
+@_opt("--angle-unit", click.Choice(["deg", "arcsec", "rad"]), "deg")
+@_opt("--step", float, help="Even sweep: commanded step (px).")
+@_opt("--frames-per-position", click.IntRange(1), help="Even sweep: K.")
+@shared_option("method", "Method to calibrate (from a mixed CSV).")
+@shared_option("methods", "Calibrate several methods; -o must contain {method}.")
+@_opt(
     "--order",
-    type=click.IntRange(1, 20),
-    default=3,
-    show_default=True,
-    help="Harmonics: sin(2πkφ), k=1..order (eq. 28-29 are k=1,2).",
+    click.IntRange(1, 20),
+    3,
+    "Harmonics: sin(2πkφ), k=1..order (eq. 28-29 are k=1,2).",
 )
-@click.option("--cos", is_flag=True, help="Also fit cos(2πkφ) terms (asymmetric PSFs).")
-@click.option(
-    "--lut-bins", type=click.IntRange(2, 1000), default=16, show_default=True, help="Table nodes."
-)
-@click.option(
-    "--model",
-    type=click.Choice(["harmonic", "lut"]),
-    default="harmonic",
-    show_default=True,
-    help="Model 'apply' uses by default (both are stored).",
-)
-@click.option(
+@_opt("--cos", is_flag=True, default=False, help="Also fit cos(2πkφ) terms (asymmetric PSFs).")
+@_opt("--lut-bins", click.IntRange(2, 1000), 16, "Table nodes.")
+@shared_option("model", "Model 'apply' uses by default (both are stored).", default="harmonic")
+@_opt(
     "--axes",
-    type=click.Choice(["auto", "x", "y", "xy"]),
-    default="auto",
-    show_default=True,
-    help="Axes to calibrate (auto: those that move at least 0.5 px).",
+    click.Choice(["auto", "x", "y", "xy"]),
+    "auto",
+    "Axes to calibrate (auto: those that move at least 0.5 px).",
 )
-@click.option(
-    "--settle",
-    type=click.IntRange(0),
-    default=0,
-    show_default=True,
-    help="Drop the first N frames at every position.",
-)
-@click.option(
-    "--radius",
-    type=click.FloatRange(min=0, min_open=True),
-    default=1.0,
-    show_default=True,
-    help="Link radius (px) when frames hold several spots.",
-)
-@click.option(
+@_opt("--settle", click.IntRange(0), 0, "Drop the first N frames at every position.")
+@shared_option("radius", "Link radius (px) when frames hold several spots.")
+@_opt(
     "--null-p",
-    type=click.FloatRange(0, 1),
-    default=1e-3,
-    show_default=True,
-    help="Zero the harmonic model when its terms are not significant at this p-value (0: never).",
+    click.FloatRange(0, 1),
+    1e-3,
+    "Zero the harmonic model when its terms are not significant at this p-value (0: never).",
 )
-@click.option("-o", "--output", required=True, help="Calibration JSON to write.")
-@click.option("--points", default=None, help="CSV of the S-curve points (per position).")
-@click.option("--plot", default=None, help="PNG: S-curve points, model, residual after.")
-@click.option("--quiet", "-q", is_flag=True)
-@_library_errors
+@shared_option("output", "Calibration JSON to write.", required=True)
+@_opt("--points", help="CSV of the S-curve points (per position).")
+@shared_option("plot", "PNG: S-curve points, model, residual after.")
+@shared_option("quiet")
+@library_errors
 def calibrate(
     centroids,
     positions,
@@ -596,22 +535,16 @@ def _print_calibration(calib, path):
 
 @click.command("apply")
 @click.argument("centroids", type=click.Path(dir_okay=False))
-@click.option(
-    "-c",
-    "--calibration",
-    type=click.Path(dir_okay=False),
+@_opt(
+    ("-c", "--calibration"),
+    click.Path(dir_okay=False),
     required=True,
     help="Calibration JSON from 'spotcli calibrate'.",
 )
-@click.option("--force", is_flag=True, help="Apply a calibration made for another method.")
-@click.option(
-    "--model",
-    type=click.Choice(["harmonic", "lut"]),
-    default=None,
-    help="Override the calibration's model.",
-)
-@click.option("-o", "--output", default="-", show_default=True, help="Output CSV ('-' = stdout).")
-@_library_errors
+@shared_option("force")
+@shared_option("model", "Override the calibration's model.")
+@output_csv_option()
+@library_errors
 def apply_cmd(centroids, calibration, force, model, output):
     """Correct x/y with an S-curve calibration (paper 001 eq. 51); adds x_corr, y_corr.
 
