@@ -27,47 +27,25 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from spotcli.batch import Camera  # noqa: E402
 from spotcli.calibrate import scurve as S  # noqa: E402
-from spotcli.calibrate.sim import simulate_table, sweep_truth  # noqa: E402
+from spotcli.calibrate.sim import per_position_error, simulate_sweep  # noqa: E402
 from spotcli.centroid.registry import methods  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 OUT = os.path.join(HERE, "results")
-STEP, NPOS = 1 / 15, 46
-
-
-def sweep(method, start, seed, noise, sigma, K):
-    f, _, x, y = sweep_truth(start, (1.0, 0.55), STEP, NPOS, K, scale=1.003)
-    t, tr = simulate_table(
-        method,
-        x,
-        y,
-        f,
-        sigma=sigma,
-        flux=2e4,
-        background=20.0 if noise else 0.0,
-        camera=Camera(read_noise=5.0 if noise else 0.0),
-        shot_noise=noise,
-        seed=seed,
-    )
-    return t, tr, S.commanded_from_step(f, STEP, K)
 
 
 def per_position(table, truth, cmd, col):
-    pos = cmd.set_index("frame").loc[table["frame"], "position"].to_numpy()
-    e = pd.Series(table[col].to_numpy() - truth[col[0] + "_true"].to_numpy())
-    g = e.groupby(pos)
-    m = g.mean()
-    m = m - m.mean()
-    sem = np.sqrt(np.nanmean(g.var(ddof=1) / g.size())) if g.size().min() > 1 else 0.0
-    return float(np.sqrt(np.mean(m**2))), float(sem)
+    """RMS over positions of the per-position mean error, and the noise floor."""
+    m, floor = per_position_error(table, truth, cmd, col)
+    return float(np.sqrt(np.nanmean(m**2))), float(floor)
 
 
 def one(method, sigma, noise):
     K = 20 if noise else 1
-    tA, _, cA = sweep(method, (20.13, 30.41), 1 + 10 * noise, noise, sigma, K)
-    tB, trB, cB = sweep(method, (50.62, 70.87), 2 + 10 * noise, noise, sigma, K)
+    kw = {"noise": noise, "sigma": sigma, "frames_per_position": K}
+    tA, _, cA = simulate_sweep(method, (20.13, 30.41), 1 + 10 * noise, **kw)
+    tB, trB, cB = simulate_sweep(method, (50.62, 70.87), 2 + 10 * noise, **kw)
     row = {"method": method, "sigma": sigma, "noise": noise, "K": K}
     try:
         calib, _ = S.calibrate_sweep(tA, cA)

@@ -31,22 +31,13 @@ from scipy.stats import chi2  # noqa: E402
 
 from spotcli.batch import Camera  # noqa: E402
 from spotcli.calibrate.repeatability import repeatability  # noqa: E402
-from spotcli.calibrate.sim import simulate_table  # noqa: E402
-from spotcli.simulate import simulate_batch, spot_fraction  # noqa: E402
+from spotcli.calibrate.sim import cg_scatter_eq9, simulate_static, simulate_table  # noqa: E402
+from spotcli.simulate import simulate_batch  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 OUT = os.path.join(HERE, "results")
 SIGMA, SKY, RN, SHAPE = 1.0, 20.0, 5.0, (11, 11)
 FLUX = np.array([2e3, 5e3, 1e4, 2e4, 5e4, 1e5])
-
-
-def eq9(xc, yc, flux):
-    g = flux * spot_fraction(xc, yc, SIGMA, SIGMA, SHAPE)[0]
-    var = g + SKY + RN**2
-    yy, xx = np.mgrid[0 : SHAPE[0], 0 : SHAPE[1]]
-    s = g.sum()
-    xb = (g * xx).sum() / s
-    return np.sqrt(((xx - xb) ** 2 * var).sum()) / s
 
 
 def crlb(xc, yc, flux):
@@ -81,14 +72,13 @@ def main() -> None:
     keep = rng.random(k * n) > 0.02
     rows = []
     for method in a.methods.split(","):
-        t, _ = simulate_table(
+        t, _ = simulate_static(
             method,
-            np.tile(px, n),
-            np.tile(py, n),
-            np.repeat(np.arange(n), k),
-            np.tile(np.arange(k), n),
+            px,
+            py,
+            n,
+            FLUX,
             sigma=SIGMA,
-            flux=np.tile(FLUX, n),
             background=SKY,
             camera=Camera(read_noise=RN),
             seed=11,
@@ -122,7 +112,7 @@ def main() -> None:
                 "mean_minus_truth_x": r["x_mean"] - px[i],
             }
             if method == "cg":
-                row["eq9_std_x"] = eq9(xc[i], yc[i], FLUX[i])
+                row["eq9_std_x"] = cg_scatter_eq9(xc[i], yc[i], SIGMA, FLUX[i], SKY, RN, SHAPE)[0]
             if method in ("gf", "mle"):
                 row["crlb_x"] = crlb(xc[i], yc[i], FLUX[i])
             rows.append(row)

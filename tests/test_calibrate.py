@@ -9,9 +9,8 @@ import pandas as pd
 import pytest
 from scipy.stats import chi2
 
-from spotcli.batch import Camera
 from spotcli.calibrate import scurve as S
-from spotcli.calibrate.sim import simulate_table, sweep_truth
+from spotcli.calibrate.sim import per_position_error, simulate_sweep, simulate_table, sweep_truth
 from spotcli.centroid.registry import methods
 from spotcli.flags import Flag
 
@@ -24,30 +23,19 @@ SCALE = 1.003  # plate scale unknown to the calibration
 
 
 def sweep(method, start, seed, noise=True, sigma=0.3, K=20, npos=NPOS, params=None, step=STEP):
-    f, c, x, y = sweep_truth(start, DIRECTION, step, npos, K, scale=SCALE)
-    table, truth = simulate_table(
+    return simulate_sweep(
         method,
-        x,
-        y,
-        f,
+        start,
+        seed,
+        noise=noise,
         sigma=sigma,
-        flux=2e4,
-        background=20.0 if noise else 0.0,
-        camera=Camera(read_noise=5.0 if noise else 0.0),
-        shot_noise=noise,
-        seed=seed,
+        frames_per_position=K,
+        positions=npos,
+        step=step,
+        direction=DIRECTION,
+        scale=SCALE,
         params=params,
     )
-    return table, truth, S.commanded_from_step(f, step, K)
-
-
-def per_position_error(table, truth, cmd, col):
-    """Per-position mean error against truth, mean removed, and its std error."""
-    pos = cmd.set_index("frame").loc[table["frame"], "position"].to_numpy()
-    e = pd.Series(table[col].to_numpy() - truth[col[0] + "_true"].to_numpy())
-    g = e.groupby(pos)
-    m = g.mean()
-    return (m - m.mean()).to_numpy(), np.sqrt(np.mean(g.var(ddof=1) / g.size()))
 
 
 def eq28_amplitude(sigma, terms=20):

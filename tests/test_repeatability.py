@@ -18,10 +18,9 @@ from spotcli.calibrate.repeatability import (
     track_stats,
     usable,
 )
-from spotcli.calibrate.sim import simulate_table
+from spotcli.calibrate.sim import cg_scatter_eq9, simulate_static, simulate_table
 from spotcli.calibrate.tracks import TrackMergeError, add_tracks, link_tracks
 from spotcli.flags import Flag
-from spotcli.simulate import spot_fraction
 
 TRACKPY = Path("/work/shared/data/real/trackpy/expected_link_crop.csv")
 
@@ -128,33 +127,18 @@ def test_failed_rows_ignored():
     assert len(usable(t)) == len(t) - 1
 
 
-def cg_scatter_eq9(xc, yc, sigma, flux, background, read_noise, shape=(11, 11)):
-    """Per-frame std of the CG from the linear error model, paper 001 eq. 8-9:
-    var(x) = Σ (x_k - x̄)² var(i_k) / (Σ g_k)², gain 1."""
-    g = flux * spot_fraction(xc, yc, sigma, sigma, shape)[0]
-    var = g + background + read_noise**2
-    yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]]
-    s = g.sum()
-    xb, yb = (g * xx).sum() / s, (g * yy).sum() / s
-    return (
-        np.sqrt(((xx - xb) ** 2 * var).sum()) / s,
-        np.sqrt(((yy - yb) ** 2 * var).sum()) / s,
-    )
-
-
 def _static_run(method, n_frames, seed, fluxes, sigma=0.8, rn=5.0, bg=20.0):
     rng = np.random.default_rng(seed)
     k = len(fluxes)
     px = 20 + 30 * np.arange(k) + rng.uniform(-0.5, 0.5, k)
     py = 50 + rng.uniform(-0.5, 0.5, k)
-    table, truth = simulate_table(
+    table, truth = simulate_static(
         method,
-        np.tile(px, n_frames),
-        np.tile(py, n_frames),
-        np.repeat(np.arange(n_frames), k),
-        np.tile(np.arange(k), n_frames),
+        px,
+        py,
+        n_frames,
+        fluxes,
         sigma=sigma,
-        flux=np.tile(fluxes, n_frames),
         background=bg,
         camera=Camera(read_noise=rn),
         seed=seed,
