@@ -26,13 +26,11 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_
 
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from _lab import OUT, write_markdown  # noqa: E402
 
 from spotcli.calibrate import scurve as S  # noqa: E402
 from spotcli.calibrate.sim import per_position_error, simulate_sweep  # noqa: E402
 from spotcli.centroid.registry import methods  # noqa: E402
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-OUT = os.path.join(HERE, "results")
 
 
 def per_position(table, truth, cmd, col):
@@ -115,10 +113,7 @@ def main() -> None:
             f"{cell(nf, 'reduction_pct', '{:.1f} %') if nf['rms_before'] > 1e-4 else '–'} | "
             f"{cell(nz, 'rms_before')} → {cell(nz, 'rms_after')} | {cell(nz, 'expected_after')} |"
         )
-    md = "\n".join(lines) + "\n"
-    with open(os.path.join(OUT, "lab_scurve.md"), "w", encoding="utf-8") as fh:
-        fh.write(md)
-    print(md)
+    write_markdown("lab_scurve.md", lines)
 
 
 if __name__ == "__main__":

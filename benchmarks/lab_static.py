@@ -27,6 +27,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_
 
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from _lab import OUT, write_markdown  # noqa: E402
 from scipy.stats import chi2  # noqa: E402
 
 from spotcli.batch import Camera  # noqa: E402
@@ -34,8 +35,6 @@ from spotcli.calibrate.repeatability import repeatability  # noqa: E402
 from spotcli.calibrate.sim import cg_scatter_eq9, simulate_static, simulate_table  # noqa: E402
 from spotcli.simulate import simulate_batch  # noqa: E402
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-OUT = os.path.join(HERE, "results")
 SIGMA, SKY, RN, SHAPE = 1.0, 20.0, 5.0, (11, 11)
 FLUX = np.array([2e3, 5e3, 1e4, 2e4, 5e4, 1e5])
 
@@ -146,10 +145,7 @@ def main() -> None:
             f"| {r['method']} | {r['flux']:.0f} | {r['std_x']:.5f} | {ref:.5f} | {name} | "
             f"{ratio:.3f} | {'yes' if inside else 'no'} | {crs if np.isfinite(cr) else '– | –'} |"
         )
-    md = "\n".join(lines) + "\n"
-    with open(os.path.join(OUT, "lab_static.md"), "w", encoding="utf-8") as fh:
-        fh.write(md)
-    print(md)
+    write_markdown("lab_static.md", lines)
 
 
 if __name__ == "__main__":

@@ -21,14 +21,13 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_
 
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from _lab import OUT, write_markdown  # noqa: E402
 
 from spotcli.calibrate.repeatability import compare_methods, repeatability  # noqa: E402
 from spotcli.centroid.registry import methods  # noqa: E402
 from spotcli.pipeline import run_centroid  # noqa: E402
 
 STUCK = "/work/shared/data/real/trackpy/stuck.tif"
-HERE = os.path.dirname(os.path.abspath(__file__))
-OUT = os.path.join(HERE, "results")
 
 
 def main() -> None:
@@ -71,10 +70,7 @@ def main() -> None:
             f"{r['std_y_median']:.3f} | {r['rms_radius_median']:.3f} | "
             f"{r['std_x_bright_median']:.3f} | {r['std_y_bright_median']:.3f} |"
         )
-    md = "\n".join(lines) + "\n"
-    with open(os.path.join(OUT, "lab_stuck.md"), "w", encoding="utf-8") as fh:
-        fh.write(md)
-    print(md)
+    write_markdown("lab_stuck.md", lines)
     # frame-to-frame common motion: is the whole field moving (stage drift)?
     cg = stats.get("cg")
     if cg is not None:
