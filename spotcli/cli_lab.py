@@ -204,9 +204,9 @@ def repeatability(
     """
     import pandas as pd
 
-    from spotcli.calibrate._io import atomic_write_csv
     from spotcli.calibrate.repeatability import compare_methods, method_summary, repeatability
     from spotcli.calibrate.tracks import TrackMergeError
+    from spotcli.io import atomic_write_csv
 
     names = _split_methods(methods)
     if method and names:
@@ -478,7 +478,7 @@ def calibrate(
         out = output.replace("{method}", str(calib["method"]))
         S.save_calibration(out, calib)
         if points:
-            from spotcli.calibrate._io import atomic_write_csv
+            from spotcli.io import atomic_write_csv
 
             atomic_write_csv(pts, points.replace("{method}", str(calib["method"])))
         if plot:
@@ -553,8 +553,8 @@ def apply_cmd(centroids, calibration, force, model, output):
       spotcli apply run.csv -c cal.json -o run_corr.csv
       spotcli apply run_gf.csv -c cal_cg.json --force -o -
     """
-    from spotcli.calibrate._io import atomic_write_csv
     from spotcli.calibrate.scurve import apply_calibration, load_calibration
+    from spotcli.io import atomic_write_csv
 
     table = _read_centroids(centroids)
     try:

@@ -810,3 +810,10 @@ def test_write_json_numpy_types(tmp_path):
     back = json.loads(text)
     assert back == {"n": 3, "x": 0.5, "ok": True, "arr": [0, 1, 2], "path": str(tmp_path),
                     "sat": float("inf"), "t": [1, 2]}  # fmt: skip
+
+
+def test_to_jsonable_finite_turns_non_finite_into_none():
+    obj = {"a": np.float64(np.nan), "b": (1.0, np.inf), 3: np.float32(-np.inf), "c": np.int64(2)}
+    assert io.to_jsonable(obj, finite=True) == {"a": None, "b": [1.0, None], "3": None, "c": 2}
+    kept = io.to_jsonable(obj)
+    assert np.isnan(kept["a"]) and kept["b"] == [1.0, np.inf] and kept["3"] == -np.inf

@@ -723,10 +723,10 @@ def _check(calib: dict) -> None:
 
 
 def save_calibration(path, calib: dict) -> None:
-    """Write the calibration JSON atomically."""
-    from spotcli.calibrate._io import write_json
+    """Write the calibration JSON atomically (non-finite numbers as ``null``)."""
+    from spotcli.io import to_jsonable, write_json
 
-    write_json(path, _jsonable(calib))
+    write_json(path, to_jsonable(calib, finite=True))
 
 
 def load_calibration(path) -> dict:
@@ -740,15 +740,3 @@ def load_calibration(path) -> dict:
         raise ValueError(f"not valid JSON ({exc.msg}, line {exc.lineno})") from None
     _check(calib)
     return calib
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj

@@ -8,7 +8,8 @@ inside the functions that need them.
   unreadable file); :func:`count_frames` counts frames from headers only.
 - :func:`read_image` and :class:`Calibration` handle ``--dark/--flat/--mask``.
 - :func:`atomic_write_text`, :func:`atomic_write_csv`, :func:`write_json`,
-  :func:`write_frames` write files atomically.
+  :func:`write_frames` write files atomically; :func:`to_jsonable` makes plain
+  JSON types of numpy values, paths and dataclasses.
 
 Colour to grey: ``Y = 0.299 R + 0.587 G + 0.114 B`` (ITU-R BT.601, as OpenCV's
 ``cvtColor``), in float64, alpha ignored.
@@ -19,7 +20,13 @@ from spotcli.io.errors import Frame, InputError, Skipped
 from spotcli.io.frames import MIN_SIDE, count_frames, iter_frames, read_image
 from spotcli.io.paths import IMAGE_EXTENSIONS, expand_inputs, natural_key
 from spotcli.io.readers import GREY_WEIGHTS
-from spotcli.io.writers import atomic_write_csv, atomic_write_text, write_frames, write_json
+from spotcli.io.writers import (
+    atomic_write_csv,
+    atomic_write_text,
+    to_jsonable,
+    write_frames,
+    write_json,
+)
 
 __all__ = [
     "GREY_WEIGHTS",
@@ -36,6 +43,7 @@ __all__ = [
     "iter_frames",
     "natural_key",
     "read_image",
+    "to_jsonable",
     "write_frames",
     "write_json",
 ]

@@ -98,15 +98,21 @@ def _json_default(o):
     raise TypeError(f"cannot write {type(o).__name__} to JSON")
 
 
-def to_jsonable(obj):
-    """Recursively convert numpy types, paths and dataclasses to plain JSON types."""
+def to_jsonable(obj, *, finite: bool = False):
+    """Recursively convert numpy types, paths and dataclasses to plain JSON types.
+
+    ``finite=True`` also turns non-finite floats (NaN, ±inf) into ``None``, for
+    strict JSON (calibration files); otherwise they are kept.
+    """
     if isinstance(obj, dict):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
+        return {str(k): to_jsonable(v, finite=finite) for k, v in obj.items()}
     if isinstance(obj, list | tuple | set | frozenset):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, str | int | float | bool) or obj is None:
+        return [to_jsonable(v, finite=finite) for v in obj]
+    if isinstance(obj, float):
+        return None if finite and not math.isfinite(obj) else obj
+    if isinstance(obj, str | int | bool) or obj is None:
         return obj
-    return to_jsonable(_json_default(obj))
+    return to_jsonable(_json_default(obj), finite=finite)
 
 
 def write_json(path, obj) -> None:
