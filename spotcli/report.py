@@ -86,25 +86,14 @@ class Reporter:
         self._console().print(t)
 
 
-def _plain(obj):
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
-
-
 def sidecar(result, **extra) -> dict:
     """Everything needed to reproduce a run: version, settings, method
     parameters (including values fixed by calibration), skipped inputs,
     per-frame background and noise."""
     from spotcli import __version__
+    from spotcli.io import to_jsonable
 
-    return _plain(
+    return to_jsonable(
         {
             "spotcli": __version__,
             "command": sys.argv,
