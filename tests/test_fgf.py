@@ -76,23 +76,10 @@ def test_matches_slow_reference():
         assert abs(o["sigma_x"][k] - sr) < 1e-8
 
 
-def test_close_to_gf_at_paper_settings():
+def test_close_to_gf_at_paper_settings(paper003_batch):
     """Paper 003 §3.3: σ = 0.7, brightness 0.7 of a 12-bit full scale, noise
     0.001 of full scale, point sampling: fgf within 10 % of gf."""
-    fs = 4095.0
-    gain = 1000.0  # high-gain camera: noise is the paper's Gaussian noise
-    cam = Camera(gain=gain, read_noise=0.001 * fs * gain)
-    flux = 0.7 * fs * 2 * np.pi * 0.7**2
-    b, t = simulate_batch(
-        400,
-        (11, 11),
-        sigma=0.7,
-        flux=flux * gain,
-        camera=cam,
-        bit_depth=12,
-        sampling="point",
-        seed=2,
-    )
+    b, t = paper003_batch(400, 0.7, seed=2)
     f = run("fgf", b)
     g = run("gf", b, model="point")
     ef = np.sqrt(np.mean(np.r_[f["x"] - t.x, f["y"] - t.y] ** 2))
@@ -100,21 +87,8 @@ def test_close_to_gf_at_paper_settings():
     assert ef < 1.10 * eg
 
 
-def test_saturation_excluded_and_flagged():
-    fs = 4095.0
-    gain = 1000.0
-    cam = Camera(gain=gain, read_noise=0.001 * fs * gain)
-    flux = 1.8 * fs * 2 * np.pi * 0.7**2
-    b, t = simulate_batch(
-        200,
-        (11, 11),
-        sigma=0.7,
-        flux=flux * gain,
-        camera=cam,
-        bit_depth=12,
-        sampling="point",
-        seed=3,
-    )
+def test_saturation_excluded_and_flagged(paper003_batch):
+    b, t = paper003_batch(200, 1.8, seed=3)
     o = run("fgf", b)
     assert np.all(o["flag"] & Flag.SATURATED)
     assert np.all(np.isfinite(o["x"]))

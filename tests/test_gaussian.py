@@ -293,22 +293,10 @@ def test_moment_err_propagation_calibrated(method):
 
 
 @pytest.mark.parametrize("method", ["gf", "mle"])
-def test_heavily_saturated_paper_case(method):
+def test_heavily_saturated_paper_case(method, paper003_batch):
     """Paper 003 Fig. 7 end point: σ = 0.7, peak 2x saturation, 12-bit. The core
     is excluded and the fit starts from the brightest unsaturated pixels."""
-    gain = 1e5
-    cam = Camera(gain=gain, read_noise=0.001 * 4095 * gain)
-    flux = 2.0 * 4095 * 2 * np.pi * 0.7**2
-    b, t = simulate_batch(
-        200,
-        (11, 11),
-        sigma=0.7,
-        flux=flux * gain,
-        camera=cam,
-        bit_depth=12,
-        sampling="point",
-        seed=15,
-    )
+    b, t = paper003_batch(200, 2.0, seed=15, gain=1e5)
     o = run(method, b, model="point")
     assert np.all(np.isfinite(o["x"]))
     assert np.all(o["flag"] & Flag.SATURATED)
