@@ -14,6 +14,7 @@ from spotcli.calibrate.sim import simulate_table, sweep_truth
 from spotcli.cli import cli
 
 STEP = 1 / 15
+STEP_ARGS = ["--step", str(STEP), "--frames-per-position", "2"]  # the sweep as --step
 
 
 def run(args):
@@ -181,7 +182,7 @@ def test_repeatability_frames_through_pipeline(tmp_path):
 @pytest.mark.parametrize(
     "form",
     [
-        ["--step", str(STEP), "--frames-per-position", "2"],
+        STEP_ARGS,
         ["--positions", "{d}/positions.csv"],
         ["--angles", "{d}/angles.csv", "--focal-length-mm", "25", "--pixel-um", "5.3"],
     ],
@@ -211,10 +212,7 @@ def test_calibrate_plot_and_points(sweep_files, tmp_path):
         [
             "calibrate",
             str(sweep_files / "sweep.csv"),
-            "--step",
-            str(STEP),
-            "--frames-per-position",
-            "2",
+            *STEP_ARGS,
             "-o",
             str(tmp_path / "c.json"),
             "--plot",
@@ -235,10 +233,7 @@ def test_plot_without_matplotlib(sweep_files, tmp_path, monkeypatch):
         [
             "calibrate",
             str(sweep_files / "sweep.csv"),
-            "--step",
-            str(STEP),
-            "--frames-per-position",
-            "2",
+            *STEP_ARGS,
             "-o",
             str(tmp_path / "c.json"),
             "--plot",
@@ -322,10 +317,7 @@ def test_calibrate_too_few_positions_and_coverage(sweep_files, tmp_path):
         [
             "calibrate",
             str(few),
-            "--step",
-            str(STEP),
-            "--frames-per-position",
-            "2",
+            *STEP_ARGS,
             "-o",
             str(tmp_path / "c.json"),
         ]
@@ -339,10 +331,7 @@ def test_calibrate_too_few_positions_and_coverage(sweep_files, tmp_path):
         [
             "calibrate",
             str(few),
-            "--step",
-            str(STEP),
-            "--frames-per-position",
-            "2",
+            *STEP_ARGS,
             "--order",
             "1",
             "-o",
@@ -359,7 +348,7 @@ def test_calibrate_mixed_methods(sweep_files, tmp_path):
     t = pd.read_csv(sweep_files / "sweep.csv")
     mixed = tmp_path / "mixed.csv"
     pd.concat([t, t.assign(method="gf")]).to_csv(mixed, index=False)
-    args = ["--step", str(STEP), "--frames-per-position", "2"]
+    args = STEP_ARGS
     code, out = run(["calibrate", str(mixed), *args, "-o", str(tmp_path / "c.json")])
     assert code == 1
     assert _lines(out) == [
