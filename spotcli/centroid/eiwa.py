@@ -64,6 +64,7 @@ def _kernel():
         flux = np.zeros(n)
         edge = np.zeros(n, np.bool_)
         win = np.zeros((h, w), np.bool_)
+        keep = np.zeros((h, w), np.bool_)  # candidate window W_{n+1}
         for s in range(n):
             sw = 0.0
             sx = 0.0
@@ -97,11 +98,13 @@ def _kernel():
                 ncnt = 0
                 for r in range(h):
                     for c in range(w):
+                        keep[r, c] = False
                         if win[r, c]:
                             v = data[s, r, c]
                             d = np.sqrt((c - cx) ** 2 + (r - cy) ** 2)
                             sig = np.sqrt(max(v, 0.0) / gain)
                             if d * (v + sig) / isum > alpha:
+                                keep[r, c] = True
                                 nsw += v
                                 nsx += v * c
                                 nsy += v * r
@@ -109,13 +112,7 @@ def _kernel():
                 if ncnt == 0 or nsw <= 0.0:
                     conv = True  # keep the previous window
                     break
-                for r in range(h):
-                    for c in range(w):
-                        if win[r, c]:
-                            v = data[s, r, c]
-                            d = np.sqrt((c - cx) ** 2 + (r - cy) ** 2)
-                            sig = np.sqrt(max(v, 0.0) / gain)
-                            win[r, c] = d * (v + sig) / isum > alpha
+                win[:, :] = keep
                 nx = nsx / nsw
                 ny = nsy / nsw
                 shift = np.sqrt((nx - cx) ** 2 + (ny - cy) ** 2)
