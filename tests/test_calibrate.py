@@ -38,6 +38,22 @@ def sweep(method, start, seed, noise=True, sigma=0.3, K=20, npos=NPOS, params=No
     )
 
 
+def calibrate_a_apply_b(method, seeds, model="harmonic", **kw):
+    """Calibrate on sweep A, apply to the independent sweep B (``kw`` go to
+    :func:`sweep`). Returns the calibration and, per axis, B's per-position
+    errors before and after correction and B's noise floor."""
+    tA, _, cA = sweep(method, START_A, seeds[0], **kw)
+    calib, _ = S.calibrate_sweep(tA, cA, model=model)
+    tB, trB, cB = sweep(method, START_B, seeds[1], **kw)
+    out = S.apply_calibration(tB, calib)
+    errors = {}
+    for axis in ("x", "y"):
+        before, _ = per_position_error(out, trB, cB, axis)
+        after, floor_b = per_position_error(out, trB, cB, f"{axis}_corr")
+        errors[axis] = (before, after, floor_b)
+    return calib, errors
+
+
 def eq28_amplitude(sigma, terms=20):
     """Half peak-to-peak of paper 001 eq. 28 over the phase."""
     x0 = np.linspace(-0.5, 0.5, 4001)
@@ -60,13 +76,8 @@ def test_noise_free_fgf_s_curve_removed():
 
 
 def _reduction(method, sigma, model, amplitude):
-    tA, _, cA = sweep(method, START_A, 1, noise=False, sigma=sigma, K=1)
-    calib, _ = S.calibrate_sweep(tA, cA, model=model)
-    tB, trB, cB = sweep(method, START_B, 2, noise=False, sigma=sigma, K=1)
-    out = S.apply_calibration(tB, calib)
-    for axis in ("x", "y"):
-        before, _ = per_position_error(out, trB, cB, axis)
-        after, _ = per_position_error(out, trB, cB, f"{axis}_corr")
+    calib, errors = calibrate_a_apply_b(method, (1, 2), model, noise=False, sigma=sigma, K=1)
+    for axis, (before, after, _) in errors.items():
         r0, r1 = np.sqrt(np.mean(before**2)), np.sqrt(np.mean(after**2))
         assert r1 <= 0.1 * r0, (axis, r0, r1)
         if amplitude is not None:  # the analytic one (eq. 28, CG noise-free)
@@ -95,15 +106,10 @@ def _floor_bound(after, floor_b, cal_err, order):
 
 @pytest.mark.parametrize("method,sigma", [("cg", 0.3), ("cgt", 0.4)])
 def test_noisy_residual_reaches_noise_floor(method, sigma):
-    tA, _, cA = sweep(method, START_A, 11, sigma=sigma)
-    calib, _ = S.calibrate_sweep(tA, cA)
-    tB, trB, cB = sweep(method, START_B, 12, sigma=sigma)
-    out = S.apply_calibration(tB, calib)
-    for axis in ("x", "y"):
+    calib, errors = calibrate_a_apply_b(method, (11, 12), sigma=sigma)
+    for axis, (before, after, floor_b) in errors.items():
         ax = calib["axes"][axis]
         assert ax["harmonic"]["significant"]
-        before, _ = per_position_error(out, trB, cB, axis)
-        after, floor_b = per_position_error(out, trB, cB, f"{axis}_corr")
         r1 = np.sqrt(np.mean(after**2))
         assert r1 < _floor_bound(after, floor_b, ax["calibration_error"], ax["harmonic"]["order"])
         # and it cannot beat the noise: lower chi-square bound
@@ -124,14 +130,9 @@ NULL = [("cg", 1.0), ("iwcog", 1.0)] + [
 @pytest.mark.parametrize("method,sigma", NULL)
 def test_null_calibration_adds_no_error(method, sigma):
     """Methods without S-curve: the calibration must not add error."""
-    tA, _, cA = sweep(method, START_A, 21, sigma=sigma)
-    calib, _ = S.calibrate_sweep(tA, cA)
-    tB, trB, cB = sweep(method, START_B, 22, sigma=sigma)
-    out = S.apply_calibration(tB, calib)
-    for axis in ("x", "y"):
+    calib, errors = calibrate_a_apply_b(method, (21, 22), sigma=sigma)
+    for axis, (before, after, _) in errors.items():
         ax = calib["axes"][axis]
-        before, _ = per_position_error(out, trB, cB, axis)
-        after, floor_b = per_position_error(out, trB, cB, f"{axis}_corr")
         r0, r1 = np.sqrt(np.mean(before**2)), np.sqrt(np.mean(after**2))
         bound = np.sqrt(r0**2 + ax["calibration_error"] ** 2 * chi2.ppf(0.999, 3) / 3)
         assert r1 <= bound
