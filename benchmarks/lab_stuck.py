@@ -27,7 +27,9 @@ from spotcli.calibrate.repeatability import compare_methods, repeatability  # no
 from spotcli.centroid.registry import methods  # noqa: E402
 from spotcli.pipeline import run_centroid  # noqa: E402
 
-STUCK = "/work/shared/data/real/trackpy/stuck.tif"
+STUCK = os.path.join(
+    os.path.dirname(__file__), "..", "..", "shared", "data", "real", "trackpy", "stuck.tif"
+)
 
 
 def main() -> None:
