@@ -36,12 +36,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from spotcli.batch import Camera  # noqa: E402
 from spotcli.centroid import run  # noqa: E402
 from spotcli.crlb import crlb_xy  # noqa: E402
+from spotcli.flags import Flag  # noqa: E402
 from spotcli.simulate import simulate_batch  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 FS = 4095.0  # 12-bit full scale (ADU)
 G = 1e5  # e-/ADU: "Gaussian noise only" camera
-#: label -> (method, params); fgf(noise) is the alternative reading of eq. 20
+#: label -> (method, params); fgf(snr=noise) is the alternative reading of eq. 20,
+#: fgf(fallback=false) the pure paper behaviour (no fixed-sigma refit)
 PAPER_METHODS = {
     "cg": ("cg", {}),
     "wcg": ("wcg", {}),
@@ -49,6 +51,7 @@ PAPER_METHODS = {
     "gf": ("gf", {"model": "point"}),
     "fgf": ("fgf", {}),
     "fgf(snr=noise)": ("fgf", {"snr": "noise"}),
+    "fgf(fallback=false)": ("fgf", {"fallback": False}),
     "mle": ("mle", {"model": "point"}),
 }
 
@@ -96,6 +99,7 @@ def score(o, t, cx, cy):
         "ratio": float(rms / crlb),
         "ratio_se": float(rms / crlb / np.sqrt(4 * max(good.sum(), 1))),
         "failed": float(1 - good.mean()),
+        "sigma_fixed": float(np.mean((o["flag"] & Flag.SIGMA_COLLAPSE) > 0)),
     }
 
 
@@ -169,6 +173,7 @@ def crlb_table(n):
         ("gf", "gf", {}),
         ("fgf", "fgf", {}),
         ("fgf(snr=noise)", "fgf", {"snr": "noise"}),
+        ("fgf(fallback=false)", "fgf", {"fallback": False}),
         ("mle", "mle", {}),
     ]
     for s in (0.5, 1.0, 2.0):
@@ -280,11 +285,11 @@ def main(argv=None):
 
     rows = sweeps(n, args.quick)
     with open(RESULTS / "accuracy_sweeps.csv", "w") as f:
-        f.write("sweep,value,method,mean_err,rms_axis,crlb,ratio,failed\n")
+        f.write("sweep,value,method,mean_err,rms_axis,crlb,ratio,failed,sigma_fixed\n")
         for sw, v, m, s in rows:
             f.write(
                 f"{sw},{v:.5g},{m},{s['mean_err']:.6g},{s['rms_axis']:.6g},{s['crlb']:.6g},"
-                f"{s['ratio']:.4f},{s['failed']:.4f}\n"
+                f"{s['ratio']:.4f},{s['failed']:.4f},{s['sigma_fixed']:.4f}\n"
             )
     if not args.no_plot:
         plot(rows, RESULTS / "accuracy_sweeps.png")
@@ -308,25 +313,41 @@ def main(argv=None):
                 + " |"
             )
         md.append("\n(* = more than 1 % of spots failed, ratio over the rest)")
+        if sweep == "noise":
+            md.append("\nfailed / sigma fixed (Flag.SIGMA_COLLAPSE) spots, %:\n")
+            md.append("| method | " + " | ".join(f"{v:.3g}" for v in vals) + " |")
+            md.append("|---|" + "---|" * len(vals))
+            for m in PAPER_METHODS:
+                d = {v: s for sw, v, mm, s in rows if sw == sweep and mm == m}
+                md.append(
+                    f"| {m} | "
+                    + " | ".join(
+                        f"{100 * d[v]['failed']:.1f} / {100 * d[v]['sigma_fixed']:.1f}"
+                        for v in vals
+                    )
+                    + " |"
+                )
 
     table = crlb_table(n)
     with open(RESULTS / "accuracy_crlb.csv", "w") as f:
-        f.write("regime,method,rms_axis,crlb,ratio,ratio_se,failed,spots_per_s\n")
+        f.write("regime,method,rms_axis,crlb,ratio,ratio_se,failed,sigma_fixed,spots_per_s\n")
         for reg, lab, s in table:
             f.write(
                 f"{reg},{lab},{s['rms_axis']:.6g},{s['crlb']:.6g},{s['ratio']:.4f},"
-                f"{s['ratio_se']:.4f},{s['failed']:.4f},{n / s['time']:.0f}\n"
+                f"{s['ratio_se']:.4f},{s['failed']:.4f},{s['sigma_fixed']:.4f},"
+                f"{n / s['time']:.0f}\n"
             )
     md.append(
         f"\n## RMS error / CRLB, pixel-integrated spots ({n} spots per regime; "
         "± = 1σ statistical error of the ratio)\n"
     )
-    md.append("| regime | method | RMS (px) | CRLB (px) | RMS/CRLB | failed |")
-    md.append("|---|---|---|---|---|---|")
+    md.append("| regime | method | RMS (px) | CRLB (px) | RMS/CRLB | failed | σ fixed |")
+    md.append("|---|---|---|---|---|---|---|")
     for reg, lab, s in table:
         md.append(
             f"| {reg} | {lab} | {s['rms_axis']:.4f} | {s['crlb']:.4f} | "
-            f"{s['ratio']:.3f} ± {s['ratio_se']:.3f} | {100 * s['failed']:.1f} % |"
+            f"{s['ratio']:.3f} ± {s['ratio_se']:.3f} | {100 * s['failed']:.1f} % | "
+            f"{100 * s['sigma_fixed']:.1f} % |"
         )
     photon = {lab: s for reg, lab, s in table if reg.startswith("photon")}
     ls, ml = photon["gf (unweighted LS)"], photon["mle"]

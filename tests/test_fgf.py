@@ -7,6 +7,7 @@ import pytest
 
 from spotcli.batch import Camera, from_cutouts
 from spotcli.centroid import run
+from spotcli.crlb import crlb_xy
 from spotcli.flags import Flag
 from spotcli.simulate import simulate_batch, spot_fraction
 
@@ -110,3 +111,73 @@ def test_bad_params():
         run("fgf", b, min_pixels=3)
     with pytest.raises(ValueError, match="snr"):
         run("fgf", b, snr="x")
+    with pytest.raises(ValueError, match="rse_max"):
+        run("fgf", b, rse_max=0)
+
+
+def _between_columns(n, noise, seed):
+    """Paper 003 §3.1 spots of σ = 0.5 centred between two columns (x ≈ 4.5),
+    y anywhere in its pixel: peak 0.7 of a 12-bit full scale, Gaussian noise
+    ``noise`` x full scale (high-gain camera), point-sampled, 11x11."""
+    fs, gain = 4095.0, 1e5
+    rng = np.random.default_rng(seed)
+    x = 4.5 + rng.uniform(-0.05, 0.05, n)
+    y = 5.0 + rng.uniform(-0.5, 0.5, n)
+    flux = 0.7 * fs * 2 * np.pi * 0.5**2
+    rn = noise * fs * gain
+    b, t = simulate_batch(
+        n,
+        (11, 11),
+        sigma=0.5,
+        flux=flux * gain,
+        camera=Camera(gain=gain, read_noise=rn),
+        bit_depth=12,
+        sampling="point",
+        x=x,
+        y=y,
+        rng=rng,
+    )
+    # the fit's and the CRLB's camera: read noise plus 1/12 ADU² quantisation
+    b.camera = Camera(gain=gain, read_noise=float(np.sqrt(rn**2 + gain**2 / 12)))
+    b.noise = np.full(n, np.sqrt((noise * fs) ** 2 + 1 / 12))
+    cx, cy = crlb_xy(b, t.x, t.y, 0.5, 0.5, flux, 0.0, sampling="point")
+    return b, t, np.sqrt(np.mean(np.r_[cx, cy] ** 2))
+
+
+def _rms(o, t, sel):
+    return np.sqrt(np.mean(np.r_[o["x"][sel] - t.x[sel], o["y"][sel] - t.y[sel]] ** 2))
+
+
+@pytest.mark.parametrize("noise", [0.006, 0.012])
+def test_fallback_fixes_two_column_spots(noise):
+    """σ = 0.5 between two columns: the 5 brightest pixels span 2 columns and
+    the third column is noise, so the paper path (fallback=False) fails; the
+    fixed-sigma refit gives every spot a position within 1.5x the CRLB
+    (free-σ CRLB of the point-sampled model) and flags SIGMA_COLLAPSE."""
+    b, t, crlb = _between_columns(300, noise, seed=7)
+    paper = run("fgf", b, fallback=False)
+    failed = ~np.isfinite(paper["x"])
+    assert failed.mean() > 0.9
+    assert np.all(paper["flag"][failed] & Flag.FAILED)
+    o = run("fgf", b)
+    assert np.all(np.isfinite(o["x"]) & np.isfinite(o["y"]))
+    sc = (o["flag"] & Flag.SIGMA_COLLAPSE) > 0
+    assert sc[failed].mean() > 0.5  # the rest: pass 2 determined both widths again
+    assert not np.any(o["flag"] & Flag.FAILED)
+    assert _rms(o, t, np.ones(b.n, bool)) <= 1.5 * crlb
+    assert _rms(o, t, sc) <= 1.5 * crlb
+    assert abs(np.median(o["sigma_x"][sc]) - 0.5) < 0.05  # the profile finds the width
+
+
+def test_fallback_leaves_well_sampled_spots_alone():
+    """σ = 1, high SNR: every fit is healthy, so fallback on/off agree exactly
+    and nothing is flagged."""
+    cam = Camera(read_noise=8.0)
+    b, _ = simulate_batch(
+        100, (11, 11), sigma=1.0, flux=2e4, camera=cam, shot_noise=False, sampling="point", seed=5
+    )
+    on, off = run("fgf", b), run("fgf", b, fallback=False)
+    np.testing.assert_array_equal(on["x"], off["x"])
+    np.testing.assert_array_equal(on["y"], off["y"])
+    assert not np.any(on["flag"] & Flag.SIGMA_COLLAPSE)
+    assert not np.any(on["sigma_fixed"])

@@ -36,11 +36,48 @@ Interpretations (the paper leaves these open):
   (m, n > 0). Only pixels above ``T x batch.noise`` may be added; if none is
   left the spot fails (NaN + ``FAILED``) instead of returning a log fit
   through pure noise (which gave ~1 % errors of ~1 px in the noise sweep).
+* Fallback beyond the paper (``fallback=True``, default; ``fallback=False``
+  is exactly the paper behaviour above; kernel in ``_fgf_kernel.py``).
+  An axis is *bad* when pass 1 cannot be solved on it (its pixels span < 3
+  distinct coordinates, eq. 16 singular, or no maximum) or its width is
+  ill-determined: ``SE(m)/m > rse_max`` (0.2) with ``cov = batch.noise² M⁻¹``
+  of eq. 16 (the eq. 15 rows ``I a`` have residual noise ≈ noise per pixel).
+  The bad axis's σ is then fixed and the reduced eq. 15 (same rows and
+  weights, the known ``I m X²`` term moved to the target) solved for the
+  rest; the other axis stays free if then well determined, else both widths
+  are fixed to one value. Pass 2 selects U with that model, first tries the
+  free system again (kept if both widths are well determined) and otherwise
+  solves the reduced one. The final position of a reduced fit carries
+  ``Flag.SIGMA_COLLAPSE`` (``sigma_fixed`` column); the spot fails only when
+  no reduced system can be solved.
+* Which σ: the value (16 widths 0.2 .. min(h, w)/4 px, geometric, then a
+  parabola in ln σ) whose reduced fit minimises ``Σ (I - Ŝ)²`` over *all*
+  valid pixels of the window: the pixels the log cannot use (noise level,
+  ``I ≤ 0``) are what tells a narrow spot from a wide one. The widest grid
+  value wins only for flat data → ``FAILED`` (same rule as ``gf``). This
+  per-spot profile measured best in the paper's noise sweep, where each spot
+  has its own σ ∈ [0.5, 1.2]: 1.1-1.2x CRLB on the refitted spots, against
+  4-10x for the batch median σ (the same pixel rules; right only when all
+  spots share one σ) and 15-40x for the other axis's σ (σ_x = σ_y fitted
+  jointly; first prototype, before the pixel rules below: the other axis of
+  such a spot is as undersampled).
+* Pixels of the fallback: a log fit is ruined by one noise pixel (3 σ
+  exceedances are common in a window) that the widths can no longer absorb.
+  With the fallback on, pass-1 growth beyond the five brightest pixels and
+  pass-2 growth take only pixels adjacent (8-neighbourhood) to U; the reduced
+  pass 1 uses the pixels of U above ``5 x batch.noise`` plus, if that leaves
+  too few rows/columns, the brightest usable pixels adjacent to them.
+* Last check (fallback on): a free fit whose widths differ by more than 1.5x
+  and whose model exceeds some valid pixel by more than ``5 x noise``
+  (wings the data do not have: a noise pixel made the third column of the
+  wide axis, σ off by 100-300 %, errors ~1 px) is refitted with the wide
+  axis bad.
 * Coordinates are taken relative to the brightest pixel before building the
   normal equations (same solution in exact arithmetic, better conditioning).
 * The model is point-sampled (eq. 4 at pixel centres), as in the paper; on
   pixel-integrated data of σ ≲ 0.7 this gives a small S-curve bias.
-* ``m ≤ 0`` or ``n ≤ 0`` (no maximum) after growing U → NaN + ``FAILED``;
+* ``m ≤ 0`` or ``n ≤ 0`` (no maximum) after growing U → NaN + ``FAILED``
+  (unless the fallback refits it);
   a centre outside the window or a width above ``min(h, w)/4`` (window
   smaller than the spot, same rule as ``gf``) → NaN + ``FAILED``.
 
@@ -71,33 +108,46 @@ from spotcli.flags import Flag
             ("residual", "noise"),
         ),
         Param("grow_k", 3.0, "pixels added to make eq. 15 solvable must exceed grow_k x noise"),
+        Param(
+            "fallback",
+            True,
+            "refit a singular / ill-determined axis with its sigma fixed (beyond the paper;"
+            " false = paper behaviour)",
+            bool,
+        ),
+        Param("rse_max", 0.2, "fallback: an axis is ill-determined when SE(m)/m > rse_max"),
     ),
 )
-def fgf(batch, T=3.0, min_pixels=5, snr="residual", grow_k=3.0):
+def fgf(batch, T=3.0, min_pixels=5, snr="residual", grow_k=3.0, fallback=True, rse_max=0.2):
     """Paper 003's two-pass FGF star centroiding (eq. 12–21); see module docstring."""
-    from spotcli.centroid import _lm_kernel as k
+    from spotcli.centroid import _fgf_kernel as k
 
     if int(min_pixels) < 5:
         raise ValueError(f"parameter 'min_pixels' must be >= 5, got {min_pixels}")
     if snr not in ("residual", "noise"):
         raise ValueError(f"parameter 'snr' must be 'residual' or 'noise', got '{snr}'")
+    if not float(rse_max) > 0:
+        raise ValueError(f"parameter 'rse_max' must be > 0, got {rse_max}")
     n = batch.n
-    noise = batch.noise if snr == "noise" else np.zeros(n)
-    out = np.empty((n, 8))
-    sat = float(min(batch.saturation, 1e300))
+    sig_noise = np.ascontiguousarray(batch.noise, dtype=np.float64)
+    out = np.empty((n, 11))
     k.fgf_batch(
         batch.data,
         batch.mask,
         np.ascontiguousarray(batch.background, dtype=np.float64),
-        sat,
+        float(min(batch.saturation, 1e300)),
         float(T),
         int(min_pixels),
-        np.ascontiguousarray(noise, dtype=np.float64),
-        np.ascontiguousarray(float(grow_k) * batch.noise, dtype=np.float64),
+        sig_noise if snr == "noise" else np.zeros(n),
+        float(grow_k) * sig_noise,
+        bool(fallback),
+        float(rse_max),
+        sig_noise,
         out,
     )
     ok = out[:, 6] == k.OK
     flag = np.where(ok, 0, int(Flag.FAILED)) | np.where(out[:, 7] > 0, int(Flag.SATURATED), 0)
+    flag |= np.where(ok & (out[:, 8] != k.FREE), int(Flag.SIGMA_COLLAPSE), 0)
     h, w = batch.shape
     inside = ok & (out[:, 0] >= -0.5) & (out[:, 0] <= w - 0.5)
     inside &= (out[:, 1] >= -0.5) & (out[:, 1] <= h - 0.5)
@@ -115,4 +165,5 @@ def fgf(batch, T=3.0, min_pixels=5, snr="residual", grow_k=3.0):
         "amplitude": A * nan,
         "flux": 2 * np.pi * sx * sy * A * nan,
         "npix_fit": np.where(ok, out[:, 5], 0).astype(np.int64),
+        "sigma_fixed": ok & (out[:, 8] != k.FREE),
     }
