@@ -13,7 +13,7 @@ Part 2 is the CRLB table on pixel-integrated spots (the default model):
 Gaussian noise, Poisson + read noise, the photon-noise regime (bright spot,
 no background: unweighted LS ≈ 4/3 x MLE) and undersampled σ = 0.3 spots.
 
-Run ``python benchmarks/accuracy.py [--quick] [--n N]``; writes
+Run ``python benchmarks/accuracy.py [--quick] [--n N]``; writes (``--quick``: ``accuracy_quick*``)
 ``benchmarks/results/accuracy_*.csv``, ``accuracy_sweeps.png``,
 ``accuracy.md`` and prints the markdown tables.
 """
@@ -279,12 +279,13 @@ def main(argv=None):
     ap.add_argument("--no-plot", action="store_true")
     args = ap.parse_args(argv)
     n = args.n or (300 if args.quick else 2000)
+    prefix = "accuracy_quick" if args.quick else "accuracy"  # --quick never overwrites the full run
     RESULTS.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     run("gf", simulate_batch(4, (7, 7), seed=0)[0])  # compile the kernels outside the timings
 
     rows = sweeps(n, args.quick)
-    with open(RESULTS / "accuracy_sweeps.csv", "w") as f:
+    with open(RESULTS / f"{prefix}_sweeps.csv", "w") as f:
         f.write("sweep,value,method,mean_err,rms_axis,crlb,ratio,failed,sigma_fixed\n")
         for sw, v, m, s in rows:
             f.write(
@@ -292,7 +293,7 @@ def main(argv=None):
                 f"{s['ratio']:.4f},{s['failed']:.4f},{s['sigma_fixed']:.4f}\n"
             )
     if not args.no_plot:
-        plot(rows, RESULTS / "accuracy_sweeps.png")
+        plot(rows, RESULTS / f"{prefix}_sweeps.png")
 
     md = [
         f"## Paper 003 sweeps: RMS error / CRLB ({n} spots per point; point-sampled, "
@@ -329,7 +330,7 @@ def main(argv=None):
                 )
 
     table = crlb_table(n)
-    with open(RESULTS / "accuracy_crlb.csv", "w") as f:
+    with open(RESULTS / f"{prefix}_crlb.csv", "w") as f:
         f.write("regime,method,rms_axis,crlb,ratio,ratio_se,failed,sigma_fixed,spots_per_s\n")
         for reg, lab, s in table:
             f.write(
@@ -356,7 +357,7 @@ def main(argv=None):
         f"{ls['rms_axis'] / ml['rms_axis']:.3f} (theory 4/3 = 1.333, Mortensen 2010)."
     )
     text = "\n".join(md) + "\n"
-    (RESULTS / "accuracy.md").write_text(text)
+    (RESULTS / f"{prefix}.md").write_text(text)
     print(text)
     print(f"[{time.perf_counter() - t0:.0f} s]")
 

@@ -16,7 +16,7 @@ class Flag(IntFlag):
     FAILED = 16  #: the method could not produce a position; x and y are NaN
     NOT_CONVERGED = 32  #: an iterative method hit its iteration cap (position kept)
     MASKED = 64  #: bad pixels (``--mask``, NaN) inside the window were excluded
-    SIGMA_COLLAPSE = 128  #: a free-sigma fit ran to the width bound; refit with fixed sigma
+    SIGMA_COLLAPSE = 128  #: the width was ill-determined (gf/mle: ran to its bound; fgf: singular axis); refitted with sigma fixed
 
 
 FLAG_DOC = {f.name: (int(f), (Flag.__dict__.get("__doc__") or "")) for f in Flag}
