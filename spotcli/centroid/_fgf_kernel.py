@@ -301,10 +301,9 @@ def _rse(L, N, e, noise, val, z):
     return noise * math.sqrt(s2) / val
 
 
-@numba.njit(cache=True)
-def _sse(d, mk, b, sat, res, ex, ey):
-    """``Σ (I - Ŝ)²`` over the valid unsaturated pixels of the window (point model)."""
-    h, w = d.shape
+@numba.njit(cache=True, inline="always")
+def _profiles(res, h, w, ex, ey):
+    """Separable point model ``Ŝ[r, c] = ey[r]·ex[c]`` of the log-parameters ``res``."""
     A = math.exp(min(res[4], 700.0))
     for c in range(w):
         X = c - res[0]
@@ -312,6 +311,13 @@ def _sse(d, mk, b, sat, res, ex, ey):
     for r in range(h):
         Y = r - res[1]
         ey[r] = A * math.exp(-res[3] * Y * Y)
+
+
+@numba.njit(cache=True)
+def _sse(d, mk, b, sat, res, ex, ey):
+    """``Σ (I - Ŝ)²`` over the valid unsaturated pixels of the window (point model)."""
+    h, w = d.shape
+    _profiles(res, h, w, ex, ey)
     s = 0.0
     for r in range(h):
         for c in range(w):
@@ -402,13 +408,7 @@ def _refit(
 def _overshoot(d, mk, b, sat, res, ex, ey, thr):
     """True if the model exceeds a valid unsaturated pixel by more than ``thr``."""
     h, w = d.shape
-    A = math.exp(min(res[4], 700.0))
-    for c in range(w):
-        X = c - res[0]
-        ex[c] = math.exp(-res[2] * X * X)
-    for r in range(h):
-        Y = r - res[1]
-        ey[r] = A * math.exp(-res[3] * Y * Y)
+    _profiles(res, h, w, ex, ey)
     for r in range(h):
         for c in range(w):
             if mk[r, c] and d[r, c] < sat and ey[r] * ex[c] - (d[r, c] - b) > thr:
