@@ -33,6 +33,18 @@ def weighted_centroid(weights: np.ndarray, batch) -> dict[str, np.ndarray]:
     return {"x": x, "y": y, "flag": flag, "flux": s}
 
 
+def pixel_variance(batch, clipped=None) -> np.ndarray:
+    """Per-pixel variance (n, h, w) in ADU²: ``noise² + max(I - b, 0) / gain``.
+
+    The background + read noise of detection plus the spot's own shot noise
+    under ``batch.camera``; shared by every method's ``err_x``/``err_y``.
+    ``clipped``: ``max(I - b, 0)`` if the caller already has it.
+    """
+    if clipped is None:
+        clipped = np.clip(batch.subtracted(), 0.0, None)
+    return batch.noise[:, None, None] ** 2 + clipped / batch.camera.gain
+
+
 def add_moment_errors(out: dict, dw: np.ndarray, weights: np.ndarray, batch) -> dict:
     """Add ``err_x``, ``err_y``: first-order error propagation of a weighted centroid.
 
@@ -48,10 +60,7 @@ def add_moment_errors(out: dict, dw: np.ndarray, weights: np.ndarray, batch) -> 
     with np.errstate(invalid="ignore", divide="ignore"):
         xc = (out["x"] - batch.x0)[:, None, None]
         yc = (out["y"] - batch.y0)[:, None, None]
-        var = batch.noise[:, None, None] ** 2 + np.clip(batch.subtracted(), 0.0, None) / (
-            batch.camera.gain
-        )
-        g = np.where(m, dw, 0.0) ** 2 * var / (s**2)[:, None, None]
+        g = np.where(m, dw, 0.0) ** 2 * pixel_variance(batch) / (s**2)[:, None, None]
         out["err_x"] = np.sqrt((g * (xx - xc) ** 2).sum(axis=(1, 2)))
         out["err_y"] = np.sqrt((g * (yy - yc) ** 2).sum(axis=(1, 2)))
     return out
@@ -157,7 +166,9 @@ def iwcog(batch, sigma=None, tol=1e-4, max_iter=50):
     The weight is a Gaussian of width ``sigma`` (default: the spot's RMS width
     from clipped second moments, at least 1 px) re-centred on the current
     estimate each iteration, starting from the CG. All spots iterate together;
-    each stops when its shift falls below ``tol``.
+    each stops when its shift falls below ``tol``. ``err_x``/``err_y``: linear
+    propagation through the fixed point incl. the weight re-centring Jacobian
+    (:func:`_iwcog_errors`).
     """
     s = np.clip(batch.subtracted(), 0.0, None)
     start = weighted_centroid(s, batch)
@@ -179,12 +190,14 @@ def iwcog(batch, sigma=None, tol=1e-4, max_iter=50):
     inv2s2 = 1.0 / (2.0 * sig**2)
     active = ok.copy()
     iters = np.zeros(batch.n, dtype=np.int64)
+    wg = None
     for _ in range(max_iter):
         if not active.any():
             break
-        wgt = s * np.exp(
+        wg = np.exp(
             -((xx - cx[:, None, None]) ** 2 + (yy - cy[:, None, None]) ** 2) * inv2s2[:, None, None]
         )
+        wgt = s * wg
         sw = wgt.sum(axis=(1, 2))
         good = sw > 0
         nx = np.where(good, (wgt * xx).sum(axis=(1, 2)) / np.where(good, sw, 1), cx)
@@ -195,10 +208,53 @@ def iwcog(batch, sigma=None, tol=1e-4, max_iter=50):
         iters += active
         active &= shift >= tol
     flag = np.where(ok, 0, int(Flag.FAILED)) | np.where(active, int(Flag.NOT_CONVERGED), 0)
+    ex, ey = _iwcog_errors(batch, s, cx, cy, inv2s2, wg)
     return {
         "x": np.where(ok, cx + batch.x0, np.nan),
         "y": np.where(ok, cy + batch.y0, np.nan),
         "flag": flag,
         "flux": start["flux"],
         "iterations": iters,
+        "err_x": np.where(ok, ex, np.nan),
+        "err_y": np.where(ok, ey, np.nan),
     }
+
+
+def _iwcog_errors(batch, s, cx, cy, inv2s2, wg=None):
+    """1-sigma errors of the iwcog fixed point ``c = F(c, I)``, ``F = Σ sW·x / Σ sW``.
+
+    Implicit differentiation: ``dc = (1 - J)⁻¹ ∂F/∂I dI`` with the re-centring
+    Jacobian ``J = ∂F/∂c = V / s_w²`` (``V``: the ``sW``-weighted covariance of the
+    pixel coordinates about ``c``; ≈ 1/2 for a weight as wide as the spot, so
+    holding ``W`` fixed would understate the error ~2×). ``∂F/∂I_i`` uses
+    ``W_i (x_i - c) / Σ sW`` on pixels with ``s_i > 0``; the weight width is held
+    fixed (its effect on ``c`` is second order for a symmetric spot). ``wg``: the
+    last iteration's Gaussian weight (its centre moved by < ``tol`` since).
+    """
+    h, w = batch.shape
+    dx = np.arange(w, dtype=np.float64) - cx[:, None]  # (n, w)
+    dy = np.arange(h, dtype=np.float64) - cy[:, None]  # (n, h)
+    if wg is None:
+        wg = np.exp(-(dy[:, :, None] ** 2 + dx[:, None, :] ** 2) * inv2s2[:, None, None])
+    sw = np.where(batch.mask, s * wg, 0.0)
+    g = np.where(batch.mask & (s > 0), wg, 0.0) ** 2 * pixel_variance(batch, s)
+
+    def moments(a):  # Σ a, Σ a·dx², Σ a·dx·dy, Σ a·dy² per spot
+        ax, ay = a.sum(axis=1), a.sum(axis=2)
+        mxy = np.einsum("nr,nrc,nc->n", dy, a, dx)
+        return ax.sum(axis=1), (ax * dx * dx).sum(axis=1), mxy, (ay * dy * dy).sum(axis=1)
+
+    tot, jxx, jxy, jyy = moments(sw)
+    _, cxx, cxy, cyy = moments(g)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = 2.0 * inv2s2 / tot  # 1 / (s_w² Σ sW)
+        jxx, jxy, jyy = jxx * k, jxy * k, jyy * k
+        t2 = tot**2
+        cxx, cxy, cyy = cxx / t2, cxy / t2, cyy / t2
+        # A = (1 - J)⁻¹ for the symmetric 2x2 J; Cov = A C Aᵀ
+        a, b, d = 1.0 - jxx, -jxy, 1.0 - jyy
+        det = a * d - b * b
+        axx, axy, ayy = d / det, -b / det, a / det
+        vx = axx**2 * cxx + 2 * axx * axy * cxy + axy**2 * cyy
+        vy = axy**2 * cxx + 2 * axy * ayy * cxy + ayy**2 * cyy
+    return np.sqrt(vx), np.sqrt(vy)
