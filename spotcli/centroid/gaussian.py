@@ -323,8 +323,11 @@ def ga(batch):
     invalid or not positive, or the curvature width exceeds ``min(h, w)/4``
     (window smaller than the spot). Saturated stencil pixels are *used* (as in paper
     003 Fig. 7, where GA degrades under saturation) and flagged ``SATURATED``.
-    ``sigma_x``/``sigma_y`` come from the log curvature.
+    ``sigma_x``/``sigma_y`` come from the log curvature. ``err_x``/``err_y``: delta
+    method on the 3-point formula with ``var(ln I_k) = var_k / I_k²`` (``pixel_variance``).
     """
+    from spotcli.centroid.moments import pixel_variance
+
     n = batch.n
     h, w = batch.shape
     s = batch.subtracted()
@@ -337,8 +340,13 @@ def ga(batch):
     c0 = np.clip(pc, 1, w - 2)
     i = np.arange(n)
 
+    var = pixel_variance(batch)
+
     def px(dr, dc):
         return s[i, r0 + dr, c0 + dc], m[i, r0 + dr, c0 + dc]
+
+    def lvar(dr, dc, v):  # var(ln I) at a stencil pixel
+        return var[i, r0 + dr, c0 + dc] / np.where(ok, v, 1.0) ** 2
 
     (v0, m0), (vl, ml), (vr, mr), (vu, mu_), (vd, md) = (
         px(0, 0),
@@ -359,6 +367,9 @@ def ga(batch):
         dy = np.where(ok, (lu - ld) / (2 * np.where(ok, cy, -1.0)), np.nan)
         sx = np.sqrt(-1.0 / np.where(ok, cx, -1.0))
         sy = np.sqrt(-1.0 / np.where(ok, cy, -1.0))
+        q0 = lvar(0, 0, v0)
+        ex = _ga_err(ll - lr, cx, lvar(0, -1, vl), q0, lvar(0, 1, vr))
+        ey = _ga_err(lu - ld, cy, lvar(-1, 0, vu), q0, lvar(1, 0, vd))
     sat = batch.saturated().reshape(n, -1).any(axis=1)
     flag = np.where(ok, 0, int(Flag.FAILED)) | np.where(sat, int(Flag.SATURATED), 0)
     nan = np.where(ok, 1.0, np.nan)
@@ -368,4 +379,12 @@ def ga(batch):
         "flag": flag,
         "sigma_x": sx * nan,
         "sigma_y": sy * nan,
+        "err_x": ex * nan,
+        "err_y": ey * nan,
     }
+
+
+def _ga_err(dl, c, ql, q0, qr):
+    """1-sigma error of ``D / (2C)``, ``D = l₋ - l₊``, ``C = l₋ - 2l₀ + l₊``, by the delta method."""
+    c2 = 2.0 * c * c
+    return np.sqrt(((c - dl) / c2) ** 2 * ql + ((c + dl) / c2) ** 2 * qr + (dl / (c * c)) ** 2 * q0)
