@@ -54,7 +54,7 @@ def _kernel():
     from numba import njit
 
     @njit(cache=True, nogil=True)
-    def eiwa_kernel(data, mask, thr, gain, alpha0, beta, eps, max_iter, skip):
+    def eiwa_kernel(data, mask, thr, noise, gain, alpha0, beta, eps, max_iter, skip):
         n, h, w = data.shape
         xo = np.full(n, np.nan)
         yo = np.full(n, np.nan)
@@ -63,6 +63,8 @@ def _kernel():
         npix = np.zeros(n, np.int64)
         flux = np.zeros(n)
         edge = np.zeros(n, np.bool_)
+        ex = np.full(n, np.nan)
+        ey = np.full(n, np.nan)
         win = np.zeros((h, w), np.bool_)
         keep = np.zeros((h, w), np.bool_)  # candidate window W_{n+1}
         for s in range(n):
@@ -134,11 +136,16 @@ def _kernel():
             flux[s] = sw
             if not conv and max_iter > 0:
                 status[s] = 2
-            # window touching the cutout edge or an invalid pixel
+            # window touching the cutout edge or an invalid pixel; CG error
             touch = False
+            vx = 0.0
+            vy = 0.0
             for r in range(h):
                 for c in range(w):
                     if win[r, c]:
+                        var = noise[s] ** 2 + max(data[s, r, c], 0.0) / gain
+                        vx += (c - cx) ** 2 * var
+                        vy += (r - cy) ** 2 * var
                         if r == 0 or c == 0 or r == h - 1 or c == w - 1:
                             touch = True
                         elif not (
@@ -149,7 +156,9 @@ def _kernel():
                         ):
                             touch = True
             edge[s] = touch
-        return xo, yo, it, status, npix, flux, edge
+            ex[s] = np.sqrt(vx) / sw
+            ey[s] = np.sqrt(vy) / sw
+        return xo, yo, it, status, npix, flux, edge, ex, ey
 
     _KERNEL = eiwa_kernel
     return _KERNEL
@@ -171,7 +180,11 @@ def _kernel():
     ),
 )
 def eiwa(batch, threshold=None, k=3.0, beta=0.0005, alpha0=0.0, eps=0.005, max_iter=50, skip=False):
-    """EIWA centroid (paper 001 eq. 41, 47-49); see the module docstring."""
+    """EIWA centroid (paper 001 eq. 41, 47-49); see the module docstring.
+
+    ``err_x``/``err_y``: linear propagation of the CG over the final window (held
+    fixed), per-pixel variance ``noise² + max(i_k, 0)/gain`` as ``pixel_variance``.
+    """
     if beta < 0:
         raise ValueError(f"parameter 'beta' must be >= 0, got {beta}")
     if eps < 0:
@@ -186,10 +199,11 @@ def eiwa(batch, threshold=None, k=3.0, beta=0.0005, alpha0=0.0, eps=0.005, max_i
     else:
         thr = k * batch.noise
     sub = np.ascontiguousarray(batch.subtracted())
-    xo, yo, it, status, npix, flux, edge = _kernel()(
+    xo, yo, it, status, npix, flux, edge, ex, ey = _kernel()(
         sub,
         np.ascontiguousarray(batch.mask),
         np.ascontiguousarray(thr, dtype=np.float64),
+        np.ascontiguousarray(batch.noise, dtype=np.float64),
         gain,
         float(alpha0),
         float(beta),
@@ -209,4 +223,6 @@ def eiwa(batch, threshold=None, k=3.0, beta=0.0005, alpha0=0.0, eps=0.005, max_i
         "iterations": it,
         "npix": npix,
         "flux": flux,
+        "err_x": ex,
+        "err_y": ey,
     }
