@@ -58,10 +58,23 @@ def _window_cg(v, valid, cx, cy, half, xx, yy):
     return np.where(ok, x, np.nan), np.where(ok, y, np.nan), s, ok
 
 
-def wlc_core(data, mask, background, passes=2, halfmax="background", subtract=False):
+def _window_err(var, valid, cx, cy, half, x, y, s, xx, yy):
+    """Linear-propagation 1-sigma error of :func:`_window_cg` (window held fixed)."""
+    win = (np.abs(xx[None] - cx[:, None, None]) <= half[:, None, None]) & (
+        np.abs(yy[None] - cy[:, None, None]) <= half[:, None, None]
+    )
+    g = np.where(win & valid, var, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ex = np.sqrt((g * (xx[None] - x[:, None, None]) ** 2).sum(axis=(1, 2))) / s
+        ey = np.sqrt((g * (yy[None] - y[:, None, None]) ** 2).sum(axis=(1, 2))) / s
+    return ex, ey
+
+
+def wlc_core(data, mask, background, passes=2, halfmax="background", subtract=False, var=None):
     """Vectorised paper-002 steps on (n, h, w) arrays; coordinates local to each array.
 
-    Returns a dict of (n,) arrays: ``x, y, ok, r, half, x1, y1, flux``.
+    Returns a dict of (n,) arrays: ``x, y, ok, r, half, x1, y1, flux``; with a
+    per-pixel variance ``var`` (n, h, w) also ``err_x, err_y`` (last pass).
     """
     if passes not in (2, 3):
         raise ValueError(f"parameter 'passes' must be 2 or 3, got {passes}")
@@ -89,11 +102,16 @@ def wlc_core(data, mask, background, passes=2, halfmax="background", subtract=Fa
     ok = any_valid & ok1 & np.isfinite(m)
     x, y = x1, y1
     s = np.zeros(n)
+    cx = cy = np.zeros(n, np.int64)
     for _ in range(passes - 1):
         cx = np.where(ok, np.rint(np.nan_to_num(x)), 0).astype(np.int64)
         cy = np.where(ok, np.rint(np.nan_to_num(y)), 0).astype(np.int64)
         x, y, s, okp = _window_cg(v, valid, cx, cy, half, xx, yy)
         ok &= okp
+    extra = {}
+    if var is not None:
+        ex, ey = _window_err(var, valid, cx, cy, half, x, y, s, xx, yy)
+        extra = {"err_x": np.where(ok, ex, np.nan), "err_y": np.where(ok, ey, np.nan)}
     return {
         "x": np.where(ok, x, np.nan),
         "y": np.where(ok, y, np.nan),
@@ -103,6 +121,7 @@ def wlc_core(data, mask, background, passes=2, halfmax="background", subtract=Fa
         "x1": x1,
         "y1": y1,
         "flux": s,
+        **extra,
     }
 
 
@@ -143,8 +162,16 @@ def wlc_frame(image, background=None, mask=None, passes=2, halfmax="background",
     ),
 )
 def wlc(batch, passes=2, halfmax="background", subtract=False):
-    """Paper-002 windowed centroid inside each cutout; see the module docstring."""
-    out = wlc_core(batch.data, batch.mask, batch.background, passes, halfmax, subtract)
+    """Paper-002 windowed centroid inside each cutout; see the module docstring.
+
+    ``err_x``/``err_y``: linear propagation of the last-pass CG (raw or subtracted
+    weights, window held fixed), per-pixel variance from ``pixel_variance``.
+    """
+    from spotcli.centroid.moments import pixel_variance
+
+    out = wlc_core(
+        batch.data, batch.mask, batch.background, passes, halfmax, subtract, pixel_variance(batch)
+    )
     ok = out["ok"]
     return {
         "x": out["x"] + batch.x0,
@@ -155,4 +182,6 @@ def wlc(batch, passes=2, halfmax="background", subtract=False):
         "x1": out["x1"] + batch.x0,
         "y1": out["y1"] + batch.y0,
         "flux": out["flux"],
+        "err_x": out["err_x"],
+        "err_y": out["err_y"],
     }
