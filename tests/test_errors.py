@@ -1,0 +1,81 @@
+"""Reported position uncertainties ``err_x``/``err_y`` against Monte Carlo scatter.
+
+Each method's median ``err`` must match the RMS scatter of ``x - truth`` about its
+mean at one fixed sub-pixel position (``offset_range=0``, so a biased S-curve
+estimator is compared with its per-position scatter, not its bias).
+
+Tolerance: ``model + 4/sqrt(2n)``. ``4/sqrt(2n)`` is 4 standard errors of a
+sample standard deviation of n Gaussian values; ``model`` is the first-order
+propagation's own accuracy, 15 % for all methods except ``eiwa`` (20 %: its window
+is held fixed, and pixels crossing the un-subtracted threshold add scatter the
+linear formula misses, measured ratio ≈ 0.87-0.90).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from spotcli.batch import Camera
+from spotcli.centroid import methods, run
+from spotcli.simulate import simulate_batch
+
+MODEL_TOL = {"eiwa": 0.20}
+ERR_METHODS = ["cg", "cgt", "wcg", "iwcog", "ga", "eiwa", "wlc", "gf", "mle"]
+CASES = {"sigma1.2": 1.2, "sigma0.5": 0.5}
+
+
+def _run(name, batch):
+    spec = methods()[name]
+    p = spec.calibrate(batch, **spec.defaults()) if spec.calibrate else {}
+    return run(name, batch, **p)
+
+
+def _check(name, sigma, n):
+    if name == "gf" and sigma < 1:
+        pytest.xfail("gf's HC2 sandwich err understates the undersampled scatter ~2x (ratio 0.55)")
+    batch, truth = simulate_batch(
+        n,
+        (11, 11),
+        sigma=sigma,
+        flux=1e4,
+        background=10,
+        camera=Camera(gain=2.0, read_noise=5.0),
+        offset_range=0.0,
+        x=np.full(n, 5.23),
+        y=np.full(n, 4.87),
+        seed=7,
+    )
+    out = _run(name, batch)
+    tol = MODEL_TOL.get(name, 0.15) + 4.0 / np.sqrt(2 * n)
+    for ax in "xy":
+        d = out[ax] - getattr(truth, ax)
+        good = np.isfinite(d)
+        assert good.mean() > 0.95, f"{name}: too many failures"
+        assert np.array_equal(np.isfinite(out["err_" + ax]), good)
+        ratio = np.median(out["err_" + ax][good]) / np.std(d[good])
+        assert abs(ratio - 1.0) < tol, f"{name} {ax} sigma={sigma}: err/scatter = {ratio:.3f}"
+
+
+@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("name", ERR_METHODS)
+def test_err_matches_scatter(name, case):
+    _check(name, CASES[case], 400)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("name", ERR_METHODS)
+def test_err_matches_scatter_slow(name, case):
+    _check(name, CASES[case], 2000)
+
+
+@pytest.mark.parametrize("name", ERR_METHODS)
+def test_err_nan_where_failed(name):
+    batch, _ = simulate_batch(20, (11, 11), sigma=1.2, flux=1e4, background=10, seed=3)
+    batch.data[:5] = batch.background[:5, None, None]  # flat cutouts: no spot
+    batch.mask[5:8, 5, 5] = False  # a masked peak pixel fails some methods
+    out = _run(name, batch)
+    for ax in "xy":
+        assert np.array_equal(np.isnan(out["err_" + ax]), np.isnan(out[ax]))
+        assert np.all(out["err_" + ax][np.isfinite(out[ax])] > 0)
