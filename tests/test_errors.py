@@ -21,14 +21,18 @@ from spotcli.centroid import methods, run
 from spotcli.simulate import simulate_batch
 
 MODEL_TOL = {"eiwa": 0.20}
-ERR_METHODS = ["cg", "cgt", "wcg", "iwcog", "ga", "eiwa", "wlc", "gf", "mle"]
+ERR_METHODS = ["cg", "cgt", "wcg", "iwcog", "ga", "eiwa", "wlc", "gf", "mle", "tc"]
+#: tc at a fixed position: its 1/N grid rounding is there mostly a bias, so the
+#: noise part is checked with the parabola refinement (no grid term in err);
+#: the default (grid term included) is checked over random positions below.
+PARAMS = {"tc": {"refine": True}}
 CASES = {"sigma1.2": 1.2, "sigma0.5": 0.5}
 
 
-def _run(name, batch):
+def _run(name, batch, **kw):
     spec = methods()[name]
     p = spec.calibrate(batch, **spec.defaults()) if spec.calibrate else {}
-    return run(name, batch, **p)
+    return run(name, batch, **{**p, **kw})
 
 
 def _check(name, sigma, n):
@@ -46,7 +50,7 @@ def _check(name, sigma, n):
         y=np.full(n, 4.87),
         seed=7,
     )
-    out = _run(name, batch)
+    out = _run(name, batch, **PARAMS.get(name, {}))
     tol = MODEL_TOL.get(name, 0.15) + 4.0 / np.sqrt(2 * n)
     for ax in "xy":
         d = out[ax] - getattr(truth, ax)
@@ -79,3 +83,22 @@ def test_err_nan_where_failed(name):
     for ax in "xy":
         assert np.array_equal(np.isnan(out["err_" + ax]), np.isnan(out[ax]))
         assert np.all(out["err_" + ax][np.isfinite(out[ax])] > 0)
+
+
+@pytest.mark.parametrize("sigma", [1.2, 0.5])
+def test_tc_err_with_grid_rounding(sigma):
+    """Default tc (answer on the 1/20 px grid): err includes the grid's
+    ``1/(N sqrt 12)``, right on average over sub-pixel positions, so it is
+    compared with the RMS about truth over random positions (tc's S-curve is
+    small: the measured RMS equals the scatter within 2 %)."""
+    n = 800
+    batch, truth = simulate_batch(
+        n, (11, 11), sigma=sigma, flux=1e4, background=10,
+        camera=Camera(gain=2.0, read_noise=5.0), seed=11,
+    )  # fmt: skip
+    out = _run("tc", batch)
+    for ax in "xy":
+        d = out[ax] - getattr(truth, ax)
+        good = np.isfinite(d)
+        ratio = np.median(out["err_" + ax][good]) / np.sqrt(np.mean(d[good] ** 2))
+        assert abs(ratio - 1.0) < 0.15 + 4.0 / np.sqrt(2 * n), f"tc {ax}: {ratio:.3f}"

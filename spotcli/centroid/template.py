@@ -330,6 +330,58 @@ def _extract(batch, sigma: float, size: int):
     return data, mask, px, py, ~inside.all(axis=(1, 2))
 
 
+def _fit_errors(data, mask, var, ux, uy, sigma, sampling):
+    """1-sigma ``(err_x, err_y)`` of the fixed-sigma LS fit ``A·T(x - ux, y - uy) + B``.
+
+    The PCC argmax is that least-squares fit (free amplitude and offset, fixed
+    template sigma; docs/seeds.md), so its covariance is the unweighted-LS
+    sandwich ``(JᵀJ)⁻¹ JᵀVJ (JᵀJ)⁻¹`` with ``J = [A ∂T/∂x, A ∂T/∂y, T, 1]`` at the
+    found centre ``(ux, uy)`` (window coordinates), ``A`` the LS amplitude and
+    ``V = diag(var)`` over the valid window pixels.
+    """
+    n, S, _ = data.shape
+    c = np.arange(S, dtype=np.float64)
+
+    def prof(u):  # (n, S) profile and its derivative w.r.t. the centre
+        t = c[None, :] - u[:, None]
+        if sampling == "point":
+            g = np.exp(-0.5 * (t / sigma) ** 2)
+            return g, g * t / sigma**2
+        from scipy.special import erf
+
+        r2 = np.sqrt(2.0) * sigma
+        g = 0.5 * (erf((t + 0.5) / r2) - erf((t - 0.5) / r2))
+        phi = np.exp(-0.5 * ((t + 0.5) / sigma) ** 2) - np.exp(-0.5 * ((t - 0.5) / sigma) ** 2)
+        return g, -phi / (np.sqrt(2.0 * np.pi) * sigma)
+
+    gx, dgx = prof(ux)
+    gy, dgy = prof(uy)
+    m = mask.astype(np.float64)
+    T = gy[:, :, None] * gx[:, None, :] * m
+    nv = np.maximum(m.sum(axis=(1, 2)), 1.0)
+    tm = T.sum(axis=(1, 2)) / nv
+    tc_ = (T - tm[:, None, None]) * m
+    with np.errstate(invalid="ignore", divide="ignore"):
+        A = (tc_ * data).sum(axis=(1, 2)) / (tc_ * tc_).sum(axis=(1, 2))
+    J = np.stack(
+        [
+            A[:, None, None] * gy[:, :, None] * dgx[:, None, :] * m,
+            A[:, None, None] * dgy[:, :, None] * gx[:, None, :] * m,
+            T,
+            m,
+        ],
+        axis=-1,
+    ).reshape(n, S * S, 4)
+    v = (var * m).reshape(n, S * S, 1)
+    Jt = J.transpose(0, 2, 1)
+    H = Jt @ J
+    B = Jt @ (J * v)
+    ok = np.isfinite(H).all(axis=(1, 2)) & (np.abs(np.linalg.det(np.nan_to_num(H))) > 0)
+    Hi = np.linalg.inv(np.where(ok[:, None, None], H, np.eye(4)))
+    C = Hi @ B @ Hi
+    return np.where(ok, np.sqrt(C[:, 0, 0]), np.nan), np.where(ok, np.sqrt(C[:, 1, 1]), np.nan)
+
+
 def _noise_var(batch, data) -> np.ndarray:
     """(n, h, w) expected pixel variance (ADU²): background noise + signal shot + 1/12."""
     sig = np.clip(data - batch.background[:, None, None], 0.0, None) / batch.camera.gain
@@ -375,7 +427,9 @@ def tc(
     """Template-correlation centroid (paper 000 eq. 10-11); see the module docstring.
 
     Extras: ``pcc`` (max PCC), ``snr`` (matched-template S/N), ``sigma`` (template
-    sigma used).
+    sigma used). ``err_x``/``err_y``: LS sandwich covariance of the equivalent
+    fixed-sigma fit at the found centre (:func:`_fit_errors`), plus the 1/N grid's
+    quantisation ``1/(N·sqrt(12))`` in quadrature unless ``refine``.
     """
     N = int(N)
     if N < 1:
@@ -453,6 +507,13 @@ def tc(
         mismatch = rss > expect + shape * np.maximum(vs, 0.0)
         fail |= mismatch | (snr < min_snr)
     flag = np.where(fail, int(Flag.FAILED), 0) | np.where(clipped, int(Flag.CLIPPED), 0)
+    a = S // 2
+    ex, ey = _fit_errors(
+        data, mask, var.reshape(n, S, S), lx - px + a, ly - py + a, sigma, sampling
+    )
+    if not refine:  # the answer is rounded to the 1/N grid: + uniform quantisation
+        ex, ey = np.hypot(ex, 1.0 / (np.sqrt(12.0) * N)), np.hypot(ey, 1.0 / (np.sqrt(12.0) * N))
+    fail |= ~(np.isfinite(ex) & np.isfinite(ey))
     return {
         "x": np.where(fail, np.nan, x),
         "y": np.where(fail, np.nan, y),
@@ -460,4 +521,6 @@ def tc(
         "pcc": np.where(np.isfinite(best), best, np.nan),
         "snr": snr,
         "sigma": np.full(n, sigma),
+        "err_x": np.where(fail, np.nan, ex),
+        "err_y": np.where(fail, np.nan, ey),
     }
