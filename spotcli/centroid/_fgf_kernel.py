@@ -417,14 +417,91 @@ def _overshoot(d, mk, b, sat, res, ex, ey, thr):
 
 
 @numba.njit(cache=True)
-def fgf_batch(data, mask, bg, sat, T, min_pix, noise, floor, fallback, rse_max, sig_noise, out):
+def _fgf_err(I, R, C, pix, npx, rc, cc, mode, res, noise2, gain, M, B, L, u, gr, bb):
+    """1-sigma ``(err_x, err_y)`` of the final ``mode`` fit over ``pix[:npx]``.
+
+    Delta method: the eq. 15 LS is ``min Σ I²(bᵀθ + ln I)²`` with ``b`` the
+    unweighted rows, so ``dθ = -M⁻¹ Σ I b dI`` (the weights' own change
+    multiplies a zero residual: second order), ``M = Σ I² b bᵀ`` and
+    ``cov θ = M⁻¹ (Σ I² var b bᵀ) M⁻¹``, ``var = noise² + I/gain``
+    (``var(ln I) = var / I²``); then ``x_c = -p/2m`` by its gradient. Fixed
+    widths of the fallback are held fixed."""
+    na = 5 if mode == FREE else (3 if mode == BOTH else 4)
+    for i in range(na):
+        for j in range(na):
+            M[i, j] = 0.0
+            B[i, j] = 0.0
+    for j in range(npx):
+        t = pix[j]
+        i = I[t]
+        X = C[t] - cc
+        Y = R[t] - rc
+        if mode == FREE:
+            bb[0], bb[1], bb[2], bb[3], bb[4] = X * X, Y * Y, X, Y, 1.0
+        elif mode == XFIX:
+            bb[0], bb[1], bb[2], bb[3] = Y * Y, X, Y, 1.0
+        elif mode == YFIX:
+            bb[0], bb[1], bb[2], bb[3] = X * X, X, Y, 1.0
+        else:
+            bb[0], bb[1], bb[2] = X, Y, 1.0
+        w2 = i * i
+        wv = w2 * (noise2 + i / gain)
+        for a_ in range(na):
+            for q in range(a_ + 1):
+                M[a_, q] += w2 * bb[a_] * bb[q]
+                B[a_, q] += wv * bb[a_] * bb[q]
+    for a_ in range(na):
+        for q in range(a_ + 1, na):
+            B[a_, q] = B[q, a_]
+    m_ = res[2]
+    n_ = res[3]
+    X0 = res[0] - cc
+    Y0 = res[1] - rc
+    err = np.empty(2)
+    for ax in range(2):
+        for j in range(na):
+            gr[j] = 0.0
+        if ax == 0:
+            if mode == FREE:
+                gr[0], gr[2] = -X0 / m_, -0.5 / m_
+            elif mode == XFIX:
+                gr[1] = -0.5 / m_
+            elif mode == YFIX:
+                gr[0], gr[1] = -X0 / m_, -0.5 / m_
+            else:
+                gr[0] = -0.5 / m_
+        else:
+            if mode == FREE:
+                gr[1], gr[3] = -Y0 / n_, -0.5 / n_
+            elif mode == XFIX:
+                gr[0], gr[2] = -Y0 / n_, -0.5 / n_
+            elif mode == YFIX:
+                gr[2] = -0.5 / n_
+            else:
+                gr[1] = -0.5 / n_
+        if not _solve_n(M, gr, L, u, na):
+            err[ax] = np.nan
+            continue
+        s = 0.0
+        for a_ in range(na):
+            for q in range(na):
+                s += u[a_] * B[a_, q] * u[q]
+        err[ax] = math.sqrt(max(s, 0.0))
+    return err[0], err[1]
+
+
+@numba.njit(cache=True)
+def fgf_batch(
+    data, mask, bg, sat, T, min_pix, noise, floor, fallback, rse_max, sig_noise, gain, out
+):
     """Paper 003 §2.4 two-pass fast Gaussian fit for every spot.
 
     ``data`` (n, h, w) ADU, ``mask`` valid pixels, ``bg`` (n,) background,
     ``sat`` saturation level. Usable pixels: valid, ``< sat``, ``I = data - bg
     > 0``. ``noise[k] > 0`` replaces the eq. 19 residual ``|I - S|`` by that
     noise level in the SNR. ``out[k]`` = (x, y, sx, sy, A, n_pixels_pass2,
-    status, any_saturated, mode, SE(m)/m, SE(n)/n).
+    status, any_saturated, mode, SE(m)/m, SE(n)/n, err_x, err_y); ``gain``
+    (e⁻/ADU) for the shot noise of the errors (:func:`_fgf_err`).
 
     Pass 1 uses the 5 brightest pixels; while they span fewer than 3 rows or
     columns, or the fit has no maximum, the next brightest pixel is added.
@@ -466,6 +543,11 @@ def fgf_batch(data, mask, bg, sat, T, min_pix, noise, floor, fallback, rse_max, 
     res = np.zeros(5)
     res1 = np.zeros(5)
     res2 = np.zeros(5)
+    pixp1 = np.empty(npx_max, dtype=np.int64)
+    MB = np.zeros((5, 5))
+    ue = np.zeros(5)
+    gre = np.zeros(5)
+    bbe = np.zeros(5)
     for k in range(n):
         for i in range(out.shape[1]):
             out[k, i] = np.nan
@@ -563,6 +645,9 @@ def fgf_batch(data, mask, bg, sat, T, min_pix, noise, floor, fallback, rse_max, 
         for j in range(5):
             res1[j] = res[j]
         n1 = npx
+        for j in range(n1):
+            pixp1[j] = pix[j]
+        p1fit = False
         # (2)(iii): eq. 18-20, SNR_i = S_i / |N_i| with N_i = I_i - S_i
         for c in range(w):
             X = c - res[0]
@@ -623,6 +708,7 @@ def fgf_batch(data, mask, bg, sat, T, min_pix, noise, floor, fallback, rse_max, 
             for j in range(5):
                 res[j] = res1[j]
             npx = n1
+            p1fit = True  # the final fit is pass 1's, over pixp1[:n1] (pix is not restored)
         if mode == FREE and fallback and sn > 0.0:
             # a wide free width on one axis only (a noise pixel made its third
             # column) predicts wings the data do not have: refit it fixed
@@ -634,6 +720,8 @@ def fgf_batch(data, mask, bg, sat, T, min_pix, noise, floor, fallback, rse_max, 
                     q < 1.0, q > 1.0, I, LI, R, C, pix, pix1, npx, nu, used, rows, cols, rc, cc,
                     M, v, L, th, a, z, res, res2, d, mk, b, sat, ex, ey, g, sn, rse_max,
                 )  # fmt: skip
+                if mode != FREE:
+                    p1fit = False  # the refit's own pixels, now in pix[:npx]
         out[k, 0] = res[0]
         out[k, 1] = res[1]
         out[k, 2] = 1.0 / math.sqrt(2.0 * res[2])
@@ -642,3 +730,7 @@ def fgf_batch(data, mask, bg, sat, T, min_pix, noise, floor, fallback, rse_max, 
         out[k, 5] = npx
         out[k, 6] = OK
         out[k, 8] = mode
+        out[k, 11], out[k, 12] = _fgf_err(
+            I, R, C, pixp1 if p1fit else pix, npx, rc, cc, mode, res, sn * sn, gain,
+            M, MB, L, ue, gre, bbe,
+        )  # fmt: skip

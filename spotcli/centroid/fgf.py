@@ -119,7 +119,12 @@ from spotcli.flags import Flag
     ),
 )
 def fgf(batch, T=3.0, min_pixels=5, snr="residual", grow_k=3.0, fallback=True, rse_max=0.2):
-    """Paper 003's two-pass FGF star centroiding (eq. 12–21); see module docstring."""
+    """Paper 003's two-pass FGF star centroiding (eq. 12–21); see module docstring.
+
+    ``err_x``/``err_y``: delta method through the final eq. 15 weighted LS
+    (``var(ln I) = var/I²``, ``cov θ = M⁻¹ (Σ I² var b bᵀ) M⁻¹``) to ``x_c = -p/2m``;
+    fallback widths held fixed (``_fgf_kernel._fgf_err``).
+    """
     from spotcli.centroid import _fgf_kernel as k
 
     if int(min_pixels) < 5:
@@ -130,7 +135,7 @@ def fgf(batch, T=3.0, min_pixels=5, snr="residual", grow_k=3.0, fallback=True, r
         raise ValueError(f"parameter 'rse_max' must be > 0, got {rse_max}")
     n = batch.n
     sig_noise = np.ascontiguousarray(batch.noise, dtype=np.float64)
-    out = np.empty((n, 11))
+    out = np.empty((n, 13))
     k.fgf_batch(
         batch.data,
         batch.mask,
@@ -143,6 +148,7 @@ def fgf(batch, T=3.0, min_pixels=5, snr="residual", grow_k=3.0, fallback=True, r
         bool(fallback),
         float(rse_max),
         sig_noise,
+        float(batch.camera.gain),
         out,
     )
     ok = out[:, 6] == k.OK
@@ -166,4 +172,6 @@ def fgf(batch, T=3.0, min_pixels=5, snr="residual", grow_k=3.0, fallback=True, r
         "flux": 2 * np.pi * sx * sy * A * nan,
         "npix_fit": np.where(ok, out[:, 5], 0).astype(np.int64),
         "sigma_fixed": ok & (out[:, 8] != k.FREE),
+        "err_x": out[:, 11] * nan,
+        "err_y": out[:, 12] * nan,
     }
