@@ -21,7 +21,7 @@ from spotcli.centroid import methods, run
 from spotcli.simulate import simulate_batch
 
 MODEL_TOL = {"eiwa": 0.20}
-ERR_METHODS = ["cg", "cgt", "wcg", "iwcog", "ga", "eiwa", "wlc", "gf", "mle", "tc", "fgf"]
+ERR_METHODS = ["cg", "cgt", "wcg", "iwcog", "ga", "eiwa", "wlc", "gf", "mle", "tc", "fgf", "fcg"]
 #: tc at a fixed position: its 1/N grid rounding is there mostly a bias, so the
 #: noise part is checked with the parabola refinement (no grid term in err);
 #: the default (grid term included) is checked over random positions below.

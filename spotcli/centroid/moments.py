@@ -135,7 +135,10 @@ def fcg(batch, size=3, k=3.0, threshold=None):
     """Median-filter each cutout, then thresholded CG (paper 000 §III's filtered CG).
 
     The median filter is applied per cutout (no mixing across spots); masked
-    pixels are filled with the background before filtering.
+    pixels are filled with the background before filtering. ``err_x``/``err_y``:
+    linear propagation through the median's local derivative (each output pixel
+    is one input pixel, :func:`_fcg_errors`); valid at high S/N, it overstates
+    the error ~25 % at 1e3 e⁻ (σ 1.2 px), where the median's pixel order is noise.
     """
     from scipy.ndimage import median_filter
 
@@ -144,7 +147,90 @@ def fcg(batch, size=3, k=3.0, threshold=None):
     filled = np.where(batch.mask, batch.data, batch.background[:, None, None])
     filt = median_filter(filled, size=(1, size, size), mode="nearest")
     t = threshold_level(batch, threshold, k)[:, None, None]
-    return weighted_centroid(np.clip(filt - t, 0.0, None), batch)
+    w = np.clip(filt - t, 0.0, None)
+    out = weighted_centroid(w, batch)
+    return _fcg_errors(out, batch, filled, filt, w, size)
+
+
+def _fcg_errors(out, batch, filled, filt, w, size):
+    """``err_x``/``err_y`` of fcg by the exact local derivative of the median.
+
+    The median filter is piecewise linear: output pixel ``i`` *is* one input
+    pixel ``k(i)`` (the window's median), so ``∂x/∂I_k = Σ_{i: k(i)=k, w_i>0}
+    (c_i - x_c) / Σ w`` and ``var x = Σ_k var_k (Σ_{i→k} (c_i - x_c))² / (Σ w)²``.
+    The threshold set and the median's choice of ``k(i)`` are held fixed;
+    ``var_k`` as :func:`pixel_variance` (computed in the kernel), 0 on masked pixels.
+    """
+    with np.errstate(invalid="ignore"):
+        xc = np.nan_to_num(out["x"] - batch.x0)
+        yc = np.nan_to_num(out["y"] - batch.y0)
+    vx, vy = _fcg_kernel()(
+        np.ascontiguousarray(filled, dtype=np.float64),
+        np.ascontiguousarray(filt, dtype=np.float64),
+        np.ascontiguousarray(w, dtype=np.float64),
+        np.ascontiguousarray(batch.mask),
+        np.ascontiguousarray(batch.background, dtype=np.float64),
+        np.ascontiguousarray(batch.noise, dtype=np.float64),
+        float(batch.camera.gain),
+        xc,
+        yc,
+        int(size) // 2,
+    )
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sw = np.where(np.isfinite(out["x"]), w.sum(axis=(1, 2)), np.nan)
+        out["err_x"] = np.sqrt(vx) / sw
+        out["err_y"] = np.sqrt(vy) / sw
+    return out
+
+
+_FCG_KERNEL = None
+
+
+def _fcg_kernel():
+    """numba kernel of :func:`_fcg_errors` (compiled lazily, cached on disk)."""
+    global _FCG_KERNEL
+    if _FCG_KERNEL is not None:
+        return _FCG_KERNEL
+    from numba import njit
+
+    @njit(cache=True, nogil=True)
+    def fcg_err(filled, filt, w, mask, bg, noise, gain, xc, yc, a):
+        n, h, wd = filled.shape
+        vx = np.zeros(n)
+        vy = np.zeros(n)
+        gx = np.zeros((h, wd))
+        gy = np.zeros((h, wd))
+        for s in range(n):
+            gx[:, :] = 0.0
+            gy[:, :] = 0.0
+            for r in range(h):
+                for c in range(wd):
+                    if not (mask[s, r, c] and w[s, r, c] > 0.0):
+                        continue
+                    f = filt[s, r, c]
+                    found = False
+                    for dr in range(-a, a + 1):  # the input pixel equal to the median
+                        rr = min(max(r + dr, 0), h - 1)
+                        for dc in range(-a, a + 1):
+                            cc = min(max(c + dc, 0), wd - 1)
+                            if filled[s, rr, cc] == f:
+                                gx[rr, cc] += c - xc[s]
+                                gy[rr, cc] += r - yc[s]
+                                found = True
+                                break
+                        if found:
+                            break
+            n2 = noise[s] ** 2
+            for r in range(h):
+                for c in range(wd):
+                    if mask[s, r, c] and (gx[r, c] != 0.0 or gy[r, c] != 0.0):
+                        var = n2 + max(filled[s, r, c] - bg[s], 0.0) / gain
+                        vx[s] += gx[r, c] ** 2 * var
+                        vy[s] += gy[r, c] ** 2 * var
+        return vx, vy
+
+    _FCG_KERNEL = fcg_err
+    return _FCG_KERNEL
 
 
 @register(
