@@ -184,6 +184,8 @@ def eiwa(batch, threshold=None, k=3.0, beta=0.0005, alpha0=0.0, eps=0.005, max_i
 
     ``err_x``/``err_y``: linear propagation of the CG over the final window (held
     fixed), per-pixel variance ``noise² + max(i_k, 0)/gain`` as ``pixel_variance``.
+    Pixels crossing the un-subtracted threshold add scatter this misses: measured
+    err/scatter 0.86 at 1e4 e⁻, 0.70 at 3e3 e⁻, 0.55 at 1e3 e⁻ (σ 0.5-1.2 px).
     """
     if beta < 0:
         raise ValueError(f"parameter 'beta' must be >= 0, got {beta}")
