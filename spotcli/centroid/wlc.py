@@ -166,6 +166,8 @@ def wlc(batch, passes=2, halfmax="background", subtract=False):
 
     ``err_x``/``err_y``: linear propagation of the last-pass CG (raw or subtracted
     weights, window held fixed), per-pixel variance from ``pixel_variance``.
+    Matches the scatter at >= 3e3 e⁻; at 1e3 e⁻ (σ 1.2 px) window-size jumps give
+    outliers it does not describe (err/std 0.39, err/robust-sd 0.89).
     """
     from spotcli.centroid.moments import pixel_variance
 
