@@ -123,7 +123,8 @@ def fgf(batch, T=3.0, min_pixels=5, snr="residual", grow_k=3.0, fallback=True, r
 
     ``err_x``/``err_y``: delta method through the final eq. 15 weighted LS
     (``var(ln I) = var/I²``, ``cov θ = M⁻¹ (Σ I² var b bᵀ) M⁻¹``) to ``x_c = -p/2m``;
-    fallback widths held fixed (``_fgf_kernel._fgf_err``).
+    fallback widths held fixed (``_fgf_kernel._fgf_err``). The random pixel set U
+    is held fixed too: err/scatter 0.93 at 1e4 e⁻, 0.73 at 3e3 e⁻ (σ 1.2 px).
     """
     from spotcli.centroid import _fgf_kernel as k
 
