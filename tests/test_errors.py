@@ -36,8 +36,6 @@ def _run(name, batch, **kw):
 
 
 def _check(name, sigma, n):
-    if name == "gf" and sigma < 1:
-        pytest.xfail("gf's HC2 sandwich err understates the undersampled scatter ~2x (ratio 0.55)")
     batch, truth = simulate_batch(
         n,
         (11, 11),
@@ -102,3 +100,26 @@ def test_tc_err_with_grid_rounding(sigma):
         good = np.isfinite(d)
         ratio = np.median(out["err_" + ax][good]) / np.sqrt(np.mean(d[good] ** 2))
         assert abs(ratio - 1.0) < 0.15 + 4.0 / np.sqrt(2 * n), f"tc {ax}: {ratio:.3f}"
+
+
+def test_gf_robust_err_is_what_the_camera_model_replaces():
+    """Without a camera model gf falls back to the HC2 residual sandwich, which is known to
+    understate undersampled spots (~0.55x at sigma 0.5); with the camera model it is calibrated."""
+    n = 400
+    batch, truth = simulate_batch(
+        n,
+        (11, 11),
+        sigma=0.5,
+        flux=1e4,
+        background=10,
+        camera=Camera(gain=2.0, read_noise=5.0),
+        offset_range=0.0,
+        x=np.full(n, 5.23),
+        y=np.full(n, 4.87),
+        seed=4,
+    )
+    scatter = np.std(run("gf", batch)["x"] - truth.x)
+    model = np.median(run("gf", batch, err="model")["err_x"])
+    robust = np.median(run("gf", batch, err="robust")["err_x"])
+    assert model == pytest.approx(scatter, rel=0.15 + 4 / np.sqrt(2 * n))
+    assert robust < 0.8 * scatter

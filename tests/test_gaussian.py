@@ -141,7 +141,7 @@ def test_mle_on_crlb_full(sigma):
 def test_gf_gaussian_noise_on_crlb_ci():
     cam = Camera(read_noise=8.0)
     b, t = simulate_batch(400, (9, 9), sigma=1.0, flux=3000, camera=cam, shot_noise=False, seed=7)
-    o = run("gf", b)
+    o = run("gf", b, err="robust")  # no shot noise: the camera model would not describe the data
     cx, cy = crlb_xy(b, t.x, t.y, 1.0, 1.0, t.flux, 0.0, shot_noise=False)
     r, s = rms_ratio([o["x"] - t.x, o["y"] - t.y], [cx, cy])
     assert r < 1.10 + 3 * s

@@ -250,14 +250,15 @@ def _pearson(d, m, p, integrated, Ex, dEx, dSx, Ey, dEy, dSy):
 
 
 @numba.njit(cache=True)
-def _sandwich(d, m, p, integrated, act, na, H, L, Ex, dEx, dSx, Ey, dEy, dSy, out):
-    """Robust (HC2) covariance diagonal ``H⁻¹ (Σ r²/(1-h) J Jᵀ) H⁻¹`` of an
-    unweighted fit, ``h`` = pixel leverage.
+def _sandwich(d, m, p, integrated, act, na, H, L, Ex, dEx, dSx, Ey, dEy, dSy, vb, ig, out):
+    """Covariance diagonal ``H⁻¹ (Σ v J Jᵀ) H⁻¹`` of an unweighted fit.
 
-    Valid for any per-pixel noise (Poisson, read noise, mixed), unlike
-    ``s² H⁻¹`` which assumes uniform noise; the leverage term removes the
-    ~20 % underestimate of plain HC0 on 7x7 cutouts (bright pixels have
-    leverage up to ~0.7).
+    ``ig < 0``: robust HC2, ``v = r²/(1-h)`` with ``h`` the pixel leverage;
+    valid for any per-pixel noise, and the leverage term removes the ~20 %
+    underestimate of plain HC0 on 7x7 cutouts, but with few bright pixels
+    (σ ≲ 0.7 px) it still underestimates by up to 2x.
+    ``ig >= 0``: camera model, ``v = vb + max(model - b, 0)·ig`` (background
+    variance plus shot noise of the fitted spot, ``ig`` = 1/gain).
     """
     h, w = d.shape
     Hi = np.zeros((6, 6))
@@ -287,7 +288,10 @@ def _sandwich(d, m, p, integrated, act, na, H, L, Ex, dEx, dSx, Ey, dEy, dSy, ou
                 for j in range(na):
                     t += Hi[i, j] * Ja[j]
                 lev += Ja[i] * t
-            r2 = res * res / max(1.0 - lev, 1e-3)
+            if ig >= 0.0:
+                r2 = vb + max(p[0] * J[0], 0.0) * ig
+            else:
+                r2 = res * res / max(1.0 - lev, 1e-3)
             for i in range(na):
                 ri = r2 * Ja[i]
                 for j in range(i + 1):
@@ -422,6 +426,7 @@ def lm_batch(
     sig_lo,
     sig_hi,
     b_lo,
+    noise_model,
     out_p,
     out_var,
     out_cost,
@@ -434,7 +439,8 @@ def lm_batch(
     ``mask`` = pixels used in the fit, ``valid`` = pixels used for the start
     (mask plus saturated pixels). ``fixed_sx/sy[k] > 0`` fixes the widths of
     spot ``k``. ``out_var`` is the diagonal of the inverse normal matrix at the
-    solution (scaled by the caller). Bounds: ``A > 0``, centre in
+    solution (scaled by the caller); ``noise_model[k] = (vb, 1/gain)`` selects
+    the camera-model covariance of unweighted fits (``1/gain < 0``: HC2). Bounds: ``A > 0``, centre in
     ``[-0.5, w-0.5]``, widths in ``[sig_lo, sig_hi]``, ``b >= b_lo``.
     """
     n, h, w = data.shape
@@ -579,7 +585,10 @@ def lm_batch(
         if mode == POISSON:
             out_cost[k] = _pearson(d, m, p, integrated, Ex, dEx, dSx, Ey, dEy, dSy)
         elif mode == LS:
-            if not _sandwich(d, m, p, integrated, act, na, H, L, Ex, dEx, dSx, Ey, dEy, dSy, var):
+            vb, ig = noise_model[k, 0], noise_model[k, 1]
+            if not _sandwich(
+                d, m, p, integrated, act, na, H, L, Ex, dEx, dSx, Ey, dEy, dSy, vb, ig, var
+            ):
                 out_status[k] = FAILED
                 continue
             for i in range(na):

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from spotcli.batch import Camera
 from spotcli.centroid.registry import Param, register
 from spotcli.flags import Flag
 
@@ -72,6 +73,7 @@ def fit_batch(
     sigma_max=None,
     collapse_sigma: float = 0.3,
     start=None,
+    err: str = "robust",
 ) -> dict[str, np.ndarray]:
     """Batched Gaussian fit shared by ``gf`` and ``mle``.
 
@@ -137,6 +139,13 @@ def fit_batch(
         raise ValueError(f"mode must be 'ls' or 'poisson', got '{mode}'")
     data = np.ascontiguousarray(data, dtype=np.float64)
     integ = model == "integrated"
+    # err of unweighted LS: camera-model sandwich, or robust HC2 (see _sandwich)
+    if err not in ("auto", "model", "robust"):
+        raise ValueError(f"parameter 'err' must be auto, model or robust, got '{err}'")
+    use_model = err == "model" or (err == "auto" and cam != Camera())
+    nm = np.empty((n, 2))
+    nm[:, 0] = batch.noise**2
+    nm[:, 1] = 1.0 / cam.gain if use_model else -1.0
 
     fsx = np.full(n, float(sigma) if sigma is not None else -1.0)
     use_start = start is not None
@@ -170,6 +179,7 @@ def fit_batch(
             s_lo,
             s_hi,
             b_lo,
+            pick(nm),
             P,
             V,
             C,
@@ -240,6 +250,14 @@ def fit_batch(
             str,
             ("none", "camera"),
         ),
+        Param(
+            "err",
+            "auto",
+            "err_x/y of the unweighted fit: 'model' (camera model: --gain, --read-noise), "
+            "'robust' (HC2 residuals; up to 2x low for sigma < 0.7), 'auto' = model when a camera is given",
+            str,
+            ("auto", "model", "robust"),
+        ),
     ),
 )
 def gf(
@@ -252,6 +270,7 @@ def gf(
     sigma_max=None,
     collapse_sigma=0.3,
     weights="none",
+    err="auto",
 ):
     """Least-squares Gaussian fit, paper 003 eq. 5 with the eq. 4 model plus a
     background term; pixel-integrated unless ``model=point`` (paper 003 uses
@@ -267,6 +286,7 @@ def gf(
         sigma_min=sigma_min,
         sigma_max=sigma_max,
         collapse_sigma=collapse_sigma,
+        err=err,
     )
 
 
