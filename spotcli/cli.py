@@ -303,9 +303,11 @@ def centroid(ctx, inputs, method, params, crlb, calibration, force, calibration_
       spotcli centroid 'run1/*.fits' -m cgt -p k=4 --window 9 -o -
     """
     from spotcli.centroid import get, parse_params
+    from spotcli.centroid.registry import check
 
     try:
         parsed = parse_params(get(method), params)
+        check(method, **parsed)
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--param") from None
     calib = None

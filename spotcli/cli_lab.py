@@ -119,11 +119,13 @@ def _centroid_frames(ctx, inputs, names, params, kwargs):
             "and pass the CSV"
         ) from None
     from spotcli.centroid import get, parse_params
+    from spotcli.centroid.registry import check
 
     out = {}
     for name in names:
         try:
             parsed = parse_params(get(name), params) if params else {}
+            check(name, **parsed)
         except ValueError as exc:
             raise click.BadParameter(str(exc), param_hint="--param") from None
         result, _ = _run(ctx, inputs, name, parsed, kwargs)

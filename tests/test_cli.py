@@ -291,3 +291,22 @@ def test_calibration_for_another_method_is_refused_before_the_run(runner, tmp_pa
     r = runner.invoke(cli, ["centroid", EXAMPLE, "--calibration", str(tmp_path / "none.json")])
     assert r.exit_code == 2
     assert r.stderr.strip() == f"Error: {tmp_path / 'none.json'}: no such file or directory"
+
+
+@pytest.mark.parametrize(
+    "method, param, message",
+    [
+        ("gf", "sigma=0", "parameter 'sigma' must be > 0, got 0.0"),
+        ("eiwa", "beta=-1", "parameter 'beta' must be >= 0, got -1.0"),
+        ("tc", "sigma=-1", "parameter 'sigma' must be > 0, got -1.0"),
+    ],
+)
+def test_nonsense_parameter_values_are_usage_errors_before_the_run(
+    runner, tmp_path, method, param, message
+):
+    r = runner.invoke(
+        cli, ["centroid", EXAMPLE, "-m", method, "-p", param, "-o", str(tmp_path / "o.csv")]
+    )
+    assert r.exit_code == 2
+    assert r.stderr.strip() == f"Error: Invalid value for --param: {message}"
+    assert not (tmp_path / "o.csv").exists()

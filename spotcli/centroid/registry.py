@@ -128,6 +128,16 @@ def parse_params(method: Method, items) -> dict:
     return out
 
 
+def check(name: str, **params) -> None:
+    """Run ``name`` once on a synthetic spot so that a nonsense parameter value
+    (``sigma=-1``) raises its ValueError before a run, not once per frame."""
+    from spotcli.batch import from_cutouts
+
+    yy, xx = np.mgrid[0:9, 0:9]
+    spot = 10.0 + 1e3 * np.exp(-((xx - 4.2) ** 2 + (yy - 3.9) ** 2) / 2.0)
+    run(name, from_cutouts(spot, background=10.0, noise=1.0), **params)
+
+
 def _split(item: str) -> tuple[str, str]:
     if "=" not in item:
         raise ValueError(f"--param expects key=value, got '{item}'")
