@@ -25,7 +25,7 @@ ERR_METHODS = ["cg", "cgt", "wcg", "iwcog", "ga", "eiwa", "wlc", "gf", "mle", "t
 #: tc at a fixed position: its 1/N grid rounding is there mostly a bias, so the
 #: noise part is checked with the parabola refinement (no grid term in err);
 #: the default (grid term included) is checked over random positions below.
-PARAMS = {"tc": {"refine": True}}
+PARAMS = {"tc": {"refine": True}, "fgf": {"err": True}}
 CASES = {"sigma1.2": 1.2, "sigma0.5": 0.5}
 
 
@@ -77,7 +77,7 @@ def test_err_nan_where_failed(name):
     batch, _ = simulate_batch(20, (11, 11), sigma=1.2, flux=1e4, background=10, seed=3)
     batch.data[:5] = batch.background[:5, None, None]  # flat cutouts: no spot
     batch.mask[5:8, 5, 5] = False  # a masked peak pixel fails some methods
-    out = _run(name, batch)
+    out = _run(name, batch, **PARAMS.get(name, {}))
     for ax in "xy":
         assert np.array_equal(np.isnan(out["err_" + ax]), np.isnan(out[ax]))
         assert np.all(out["err_" + ax][np.isfinite(out[ax])] > 0)
@@ -123,3 +123,9 @@ def test_gf_robust_err_is_what_the_camera_model_replaces():
     robust = np.median(run("gf", batch, err="robust")["err_x"])
     assert model == pytest.approx(scatter, rel=0.15 + 4 / np.sqrt(2 * n))
     assert robust < 0.8 * scatter
+
+
+def test_fgf_err_is_opt_in():
+    batch, _ = simulate_batch(20, (9, 9), sigma=1.0, flux=1e4, background=10, seed=2)
+    plain, with_err = _run("fgf", batch), _run("fgf", batch, err=True)
+    assert "err_x" not in plain and np.array_equal(plain["x"], with_err["x"])

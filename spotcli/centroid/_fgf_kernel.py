@@ -73,6 +73,13 @@ def _solve_n(M, v, L, x, N):
                 L[i, i] = math.sqrt(s)
             else:
                 L[i, j] = s / L[j, j]
+    _subst_n(L, v, x, N)
+    return True
+
+
+@numba.njit(cache=True, inline="always")
+def _subst_n(L, v, x, N):
+    """``x = (L Lᵀ)⁻¹ v`` for a Cholesky factor ``L`` from :func:`_solve_n`."""
     for i in range(N):
         s = v[i]
         for k in range(i):
@@ -83,7 +90,6 @@ def _solve_n(M, v, L, x, N):
         for k in range(i + 1, N):
             s -= L[k, i] * x[k]
         x[i] = s / L[i, i]
-    return True
 
 
 @numba.njit(cache=True)
@@ -457,7 +463,8 @@ def _fgf_err(I, R, C, pix, npx, rc, cc, mode, res, noise2, gain, M, B, L, u, gr,
     n_ = res[3]
     X0 = res[0] - cc
     Y0 = res[1] - rc
-    err = np.empty(2)
+    ex_ = np.nan
+    ey_ = np.nan
     for ax in range(2):
         for j in range(na):
             gr[j] = 0.0
@@ -479,15 +486,20 @@ def _fgf_err(I, R, C, pix, npx, rc, cc, mode, res, noise2, gain, M, B, L, u, gr,
                 gr[2] = -0.5 / n_
             else:
                 gr[1] = -0.5 / n_
-        if not _solve_n(M, gr, L, u, na):
-            err[ax] = np.nan
-            continue
+        if ax == 0:
+            if not _solve_n(M, gr, L, u, na):  # factor M once, reuse it for y
+                return np.nan, np.nan
+        else:
+            _subst_n(L, gr, u, na)
         s = 0.0
         for a_ in range(na):
             for q in range(na):
                 s += u[a_] * B[a_, q] * u[q]
-        err[ax] = math.sqrt(max(s, 0.0))
-    return err[0], err[1]
+        if ax == 0:
+            ex_ = math.sqrt(max(s, 0.0))
+        else:
+            ey_ = math.sqrt(max(s, 0.0))
+    return ex_, ey_
 
 
 @numba.njit(cache=True)
@@ -501,7 +513,8 @@ def fgf_batch(
     > 0``. ``noise[k] > 0`` replaces the eq. 19 residual ``|I - S|`` by that
     noise level in the SNR. ``out[k]`` = (x, y, sx, sy, A, n_pixels_pass2,
     status, any_saturated, mode, SE(m)/m, SE(n)/n, err_x, err_y); ``gain``
-    (e⁻/ADU) for the shot noise of the errors (:func:`_fgf_err`).
+    (e⁻/ADU) for the shot noise of the errors (:func:`_fgf_err`), ``<= 0`` to
+    skip them.
 
     Pass 1 uses the 5 brightest pixels; while they span fewer than 3 rows or
     columns, or the fit has no maximum, the next brightest pixel is added.
@@ -730,7 +743,8 @@ def fgf_batch(
         out[k, 5] = npx
         out[k, 6] = OK
         out[k, 8] = mode
-        out[k, 11], out[k, 12] = _fgf_err(
-            I, R, C, pixp1 if p1fit else pix, npx, rc, cc, mode, res, sn * sn, gain,
-            M, MB, L, ue, gre, bbe,
-        )  # fmt: skip
+        if gain > 0.0:  # gain <= 0: errors not requested
+            out[k, 11], out[k, 12] = _fgf_err(
+                I, R, C, pixp1 if p1fit else pix, npx, rc, cc, mode, res, sn * sn, gain,
+                M, MB, L, ue, gre, bbe,
+            )  # fmt: skip

@@ -116,12 +116,21 @@ from spotcli.flags import Flag
             bool,
         ),
         Param("rse_max", 0.2, "fallback: an axis is ill-determined when SE(m)/m > rse_max"),
+        Param(
+            "err",
+            False,
+            "add err_x/err_y (delta method; costs about a third of fgf's speed)",
+            bool,
+        ),
     ),
 )
-def fgf(batch, T=3.0, min_pixels=5, snr="residual", grow_k=3.0, fallback=True, rse_max=0.2):
+def fgf(
+    batch, T=3.0, min_pixels=5, snr="residual", grow_k=3.0, fallback=True, rse_max=0.2, err=False
+):
     """Paper 003's two-pass FGF star centroiding (eq. 12–21); see module docstring.
 
-    ``err_x``/``err_y``: delta method through the final eq. 15 weighted LS
+    ``err_x``/``err_y`` (with ``err=True``; off by default because it costs
+    about a third of the speed that is fgf's reason to exist): delta method through the final eq. 15 weighted LS
     (``var(ln I) = var/I²``, ``cov θ = M⁻¹ (Σ I² var b bᵀ) M⁻¹``) to ``x_c = -p/2m``;
     fallback widths held fixed (``_fgf_kernel._fgf_err``). The random pixel set U
     is held fixed too: err/scatter 0.93 at 1e4 e⁻, 0.73 at 3e3 e⁻ (σ 1.2 px).
@@ -149,7 +158,7 @@ def fgf(batch, T=3.0, min_pixels=5, snr="residual", grow_k=3.0, fallback=True, r
         bool(fallback),
         float(rse_max),
         sig_noise,
-        float(batch.camera.gain),
+        float(batch.camera.gain) if err else -1.0,
         out,
     )
     ok = out[:, 6] == k.OK
@@ -163,7 +172,7 @@ def fgf(batch, T=3.0, min_pixels=5, snr="residual", grow_k=3.0, fallback=True, r
     flag |= np.where(ok & ~inside, int(Flag.FAILED), 0)
     nan = np.where(inside, 1.0, np.nan)
     sx, sy, A = out[:, 2], out[:, 3], out[:, 4]
-    return {
+    res = {
         "x": (out[:, 0] + batch.x0) * nan,
         "y": (out[:, 1] + batch.y0) * nan,
         "flag": flag,
@@ -173,6 +182,8 @@ def fgf(batch, T=3.0, min_pixels=5, snr="residual", grow_k=3.0, fallback=True, r
         "flux": 2 * np.pi * sx * sy * A * nan,
         "npix_fit": np.where(ok, out[:, 5], 0).astype(np.int64),
         "sigma_fixed": ok & (out[:, 8] != k.FREE),
-        "err_x": out[:, 11] * nan,
-        "err_y": out[:, 12] * nan,
     }
+    if err:
+        res["err_x"] = out[:, 11] * nan
+        res["err_y"] = out[:, 12] * nan
+    return res
