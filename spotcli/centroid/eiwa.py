@@ -38,19 +38,17 @@ Extras: ``iterations``, ``npix`` (final window size), ``flux`` (window sum).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from spotcli.centroid.registry import Param, register
 from spotcli.flags import Flag
 
-_KERNEL = None
 
-
+@functools.cache
 def _kernel():
     """The numba kernel (compiled lazily, cached on disk)."""
-    global _KERNEL
-    if _KERNEL is not None:
-        return _KERNEL
     from numba import njit
 
     @njit(cache=True, nogil=True)
@@ -160,8 +158,7 @@ def _kernel():
             ey[s] = np.sqrt(vy) / sw
         return xo, yo, it, status, npix, flux, edge, ex, ey
 
-    _KERNEL = eiwa_kernel
-    return _KERNEL
+    return eiwa_kernel
 
 
 @register(

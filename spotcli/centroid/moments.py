@@ -8,6 +8,8 @@ on integers, x = column, y = row).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from spotcli.centroid.registry import Param, register
@@ -183,14 +185,9 @@ def _fcg_errors(out, batch, filled, filt, w, size):
     return out
 
 
-_FCG_KERNEL = None
-
-
+@functools.cache
 def _fcg_kernel():
     """numba kernel of :func:`_fcg_errors` (compiled lazily, cached on disk)."""
-    global _FCG_KERNEL
-    if _FCG_KERNEL is not None:
-        return _FCG_KERNEL
     from numba import njit
 
     @njit(cache=True, nogil=True)
@@ -229,8 +226,7 @@ def _fcg_kernel():
                         vy[s] += gy[r, c] ** 2 * var
         return vx, vy
 
-    _FCG_KERNEL = fcg_err
-    return _FCG_KERNEL
+    return fcg_err
 
 
 @register(
