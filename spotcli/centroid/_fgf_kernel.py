@@ -248,6 +248,21 @@ def _adjacent(R, C, pix, npx, j):
     return False
 
 
+@numba.njit(cache=True, inline="always")
+def _best(score, I, lo, used, nu, adjacent, R, C, pix, npx):
+    """The unused usable pixel with the highest ``score`` among those with
+    ``I > lo`` (and, if ``adjacent``, touching ``pix[:npx]``); -1 if none."""
+    best = -1
+    bv = -np.inf
+    for j in range(nu):
+        if not used[j] and score[j] > bv and I[j] > lo:
+            if adjacent and not _adjacent(R, C, pix, npx, j):
+                continue
+            bv = score[j]
+            best = j
+    return best
+
+
 @numba.njit(cache=True)
 def _fb_set(I, R, C, pix, pix1, npx1, nu, used, rows, cols, mode, thr):
     """Pixels of a reduced fit: those of ``pix1[:npx1]`` above ``thr`` (and the
@@ -262,12 +277,7 @@ def _fb_set(I, R, C, pix, pix1, npx1, nu, used, rows, cols, mode, thr):
             used[pix1[j]] = True
             npx += 1
     while not _spans_ok(R, C, pix, npx, rows, cols, mode):
-        best = -1
-        bv = -1.0
-        for j in range(nu):
-            if not used[j] and I[j] > bv and _adjacent(R, C, pix, npx, j):
-                bv = I[j]
-                best = j
+        best = _best(I, I, -np.inf, used, nu, True, R, C, pix, npx)
         if best < 0:
             break
         used[best] = True
@@ -599,6 +609,7 @@ def fgf_batch(
         rc = 0
         cc = 0
         while npx < nu:
+            # hot loop (partial selection of the brightest pixels), kept inline
             best = -1
             bv = -1.0
             for j in range(nu):
@@ -697,14 +708,8 @@ def fgf_batch(
                     break
             if npx >= nu:
                 break
-            best = -1
-            bv = -np.inf
-            for j in range(nu):
-                if not used[j] and snr[j] > bv and I[j] > floor[k]:
-                    if fallback and not _adjacent(R, C, pix, npx, j):
-                        continue  # never grow by an isolated noise pixel
-                    bv = snr[j]
-                    best = j
+            # never grow by an isolated noise pixel (fallback)
+            best = _best(snr, I, floor[k], used, nu, fallback, R, C, pix, npx)
             if best < 0:
                 break
             used[best] = True
