@@ -272,6 +272,18 @@ def plot(rows, path):
     plt.close(fig)
 
 
+def _sweep_table(rows, sweep, vals, cell):
+    """Markdown rows: one per method, one ``cell(stats)`` per sweep value."""
+    out = [
+        "| method | " + " | ".join(f"{v:.3g}" for v in vals) + " |",
+        "|---|" + "---|" * len(vals),
+    ]
+    for m in PAPER_METHODS:
+        d = {v: s for sw, v, mm, s in rows if sw == sweep and mm == m}
+        out.append(f"| {m} | " + " | ".join(cell(d[v]) for v in vals) + " |")
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small run (CI / smoke test)")
@@ -302,32 +314,18 @@ def main(argv=None):
     for sweep in ("position", "radius", "noise", "brightness"):
         vals = sorted({v for sw, v, _, _ in rows if sw == sweep})
         md.append(f"\n**{sweep}**\n")
-        md.append("| method | " + " | ".join(f"{v:.3g}" for v in vals) + " |")
-        md.append("|---|" + "---|" * len(vals))
-        for m in PAPER_METHODS:
-            d = {v: s for sw, v, mm, s in rows if sw == sweep and mm == m}
-            md.append(
-                f"| {m} | "
-                + " | ".join(
-                    f"{d[v]['ratio']:.2f}" + ("*" if d[v]["failed"] > 0.01 else "") for v in vals
-                )
-                + " |"
-            )
+        md += _sweep_table(
+            rows, sweep, vals, lambda s: f"{s['ratio']:.2f}" + ("*" if s["failed"] > 0.01 else "")
+        )
         md.append("\n(* = more than 1 % of spots failed, ratio over the rest)")
         if sweep == "noise":
             md.append("\nfailed / sigma fixed (Flag.SIGMA_COLLAPSE) spots, %:\n")
-            md.append("| method | " + " | ".join(f"{v:.3g}" for v in vals) + " |")
-            md.append("|---|" + "---|" * len(vals))
-            for m in PAPER_METHODS:
-                d = {v: s for sw, v, mm, s in rows if sw == sweep and mm == m}
-                md.append(
-                    f"| {m} | "
-                    + " | ".join(
-                        f"{100 * d[v]['failed']:.1f} / {100 * d[v]['sigma_fixed']:.1f}"
-                        for v in vals
-                    )
-                    + " |"
-                )
+            md += _sweep_table(
+                rows,
+                sweep,
+                vals,
+                lambda s: f"{100 * s['failed']:.1f} / {100 * s['sigma_fixed']:.1f}",
+            )
 
     table = crlb_table(n)
     with open(RESULTS / f"{prefix}_crlb.csv", "w") as f:
