@@ -229,7 +229,6 @@ def simulate_sequence(
     full = 2.0**bit_depth - 1 if bit_depth else np.inf
     dtype = np.uint8 if bit_depth and bit_depth <= 8 else np.uint16 if bit_depth else np.float32
     ext = {"fits": "fits", "tiff": "tif"}[fmt]
-    truth_rows = []
     stack = []
     files = []
     for f in range(frames):
@@ -239,8 +238,6 @@ def simulate_sequence(
         adu = expose(expected, camera, rng, shot_noise, bit_depth)
         adu = salt_and_pepper(adu, salt_pepper, full if bit_depth else float(adu.max()), rng)
         img = adu.astype(dtype)
-        for k in range(len(x)):
-            truth_rows.append((f, k, x[k], y[k], flux, sigma_x, sy))
         if cube:
             stack.append(img)
         else:
@@ -251,8 +248,17 @@ def simulate_sequence(
         name = os.path.join(outdir, f"frames.{ext}")
         write_frames(name, np.stack(stack), fmt, header=_header(full))
         files.append(name)
+    ns = len(bx)
     truth = pd.DataFrame(
-        truth_rows, columns=["frame", "spot", "x_true", "y_true", "flux", "sigma_x", "sigma_y"]
+        {
+            "frame": np.repeat(np.arange(frames), ns),
+            "spot": np.tile(np.arange(ns), frames),
+            "x_true": (bx[None, :] + dx[:, None]).ravel(),
+            "y_true": (by[None, :] + dy[:, None]).ravel(),
+            "flux": float(flux),
+            "sigma_x": float(sigma_x),
+            "sigma_y": float(sy),
+        }
     )
     atomic_write_csv(truth, os.path.join(outdir, "truth.csv"))
     if step_x or step_y:
