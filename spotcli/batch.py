@@ -50,6 +50,14 @@ class SpotBatch:
     flag: np.ndarray  #: (n,) int, detection flags (see spotcli.flags.Flag)
     saturation: float = np.inf  #: saturation level (ADU); pixels >= this are saturated
     camera: Camera = field(default_factory=Camera)
+    #: optional (n, h, w) bool: pixels of the spot's own detected footprint (above threshold)
+    footprint: np.ndarray | None = None
+    #: optional (n, h, w) bool: pixels that belong to *other* detected spots (neighbours,
+    #: deblended siblings); moment methods exclude them, joint fits model them
+    others: np.ndarray | None = None
+    #: optional (n, K, 2) float: cutout (x, y) of the neighbours' peaks inside the window,
+    #: NaN-padded; joint fits (gf, mle) start a component at each
+    neighbors: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         d = np.asarray(self.data, dtype=np.float64)
@@ -71,6 +79,15 @@ class SpotBatch:
         self.peak = vec(self.peak, np.float64)
         self.npix = vec(self.npix, np.int64)
         self.flag = vec(self.flag, np.int64)
+        for name in ("footprint", "others"):
+            v = getattr(self, name)
+            if v is not None:
+                setattr(self, name, np.broadcast_to(np.asarray(v, dtype=bool), d.shape).copy())
+        if self.neighbors is not None:
+            nb = np.asarray(self.neighbors, dtype=np.float64)
+            if nb.ndim != 3 or nb.shape[0] != n or nb.shape[2] != 2:
+                raise ValueError(f"neighbors must be (n, K, 2), got shape {nb.shape}")
+            self.neighbors = nb
 
     @property
     def n(self) -> int:
@@ -111,6 +128,9 @@ class SpotBatch:
             flag=self.flag[idx],
             saturation=self.saturation,
             camera=self.camera,
+            footprint=None if self.footprint is None else self.footprint[idx],
+            others=None if self.others is None else self.others[idx],
+            neighbors=None if self.neighbors is None else self.neighbors[idx],
         )
 
 

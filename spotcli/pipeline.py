@@ -288,3 +288,62 @@ def _collect_batches(inputs, s: Settings, cal) -> list:
 
 def _wh(shape) -> str:
     return f"{shape[1]}x{shape[0]}"
+
+
+def execute(
+    inputs: list,
+    method: str | None = None,
+    params: dict | None = None,
+    *,
+    output: str | None = None,
+    fmt: str | None = None,
+    jobs: int | str = 1,
+    scheduler: str | None = None,
+    regions: str | None = None,
+    calibration: dict | None = None,
+    tune_inputs: list | None = None,
+    frame_rate: float | None = None,
+    wcs: bool = True,
+    progress: Callable[[int, int | None], None] | None = None,
+    notify: Callable[[str], None] | None = None,
+    warn: Callable[[str], None] | None = None,
+    extra_meta: dict | None = None,
+    **settings,
+) -> RunResult:
+    """The whole job behind ``spotcli centroid``/``detect`` and ``spotcli.centroid()``.
+
+    ``inputs``: paths, folders, globs or numpy arrays. ``output``: a table path
+    (format from the extension or ``fmt``), ``"-"`` for stdout, or ``None`` to keep
+    the table in ``RunResult.table`` (the API). Rows are streamed in input order
+    as frames finish; files are replaced atomically, with a ``.meta.json``
+    sidecar. ``calibration`` is a loaded S-curve calibration (adds x_corr,
+    y_corr). ``tune_inputs`` are the frames for a method's tuning hook.
+    Raises :class:`spotcli.errors.SpotcliError` subclasses; on an interrupt
+    writes the partial file and raises :class:`spotcli.errors.Interrupted`.
+
+    (Interface stub: the scale-out work fills in jobs/scheduler/streaming.)
+    """
+    result = run_centroid(
+        list(inputs),
+        method,
+        params,
+        progress=progress,
+        notify=notify,
+        calibration_inputs=tune_inputs,
+        **settings,
+    )
+    if calibration is not None:
+        from spotcli.calibrate import apply_calibration
+
+        result.table = apply_calibration(result.table, calibration, force=True)
+    if output is not None:
+        import os
+
+        from spotcli.io import atomic_write_csv, write_json
+        from spotcli.report import sidecar
+
+        atomic_write_csv(result.table, output)
+        if output != "-":
+            meta = sidecar(result, **(extra_meta or {}))
+            write_json(os.path.splitext(output)[0] + ".meta.json", meta)
+    return result

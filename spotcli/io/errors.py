@@ -7,27 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-
-def one_line(text: object, limit: int = 300) -> str:
-    """Collapse ``text`` to one line of at most ``limit`` characters."""
-    s = " ".join(str(text).split())
-    return s if len(s) <= limit else s[: limit - 3] + "..."
-
-
-class InputError(Exception):
-    """A problem with one input. ``str(e) == f"{file}: {problem}"`` (one readable line).
-
-    ``file`` may be ``None`` for a problem not tied to a file; then ``str(e)`` is
-    just the problem.
-    """
-
-    def __init__(self, file: str | os.PathLike | None, problem: str):
-        self.file = None if file is None else os.fspath(file)
-        self.problem = one_line(problem)
-        super().__init__(self.file, self.problem)
-
-    def __str__(self) -> str:
-        return self.problem if self.file is None else f"{self.file}: {self.problem}"
+from spotcli.errors import InputError, one_line  # noqa: F401 (re-exported)
 
 
 @dataclass
