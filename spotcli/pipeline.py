@@ -79,37 +79,12 @@ class RunResult:
     settings: dict = field(default_factory=dict)
 
 
-def frame_batches(data, bad, settings: Settings, saturation: float):
-    """Detect spots in one calibrated frame and cut their batches.
+def frame_batches(data, bad, settings: Settings, saturation: float, window_scale: float = 1.0):
+    """Detect spots in one calibrated frame and cut their batches (see
+    :func:`spotcli.detect.detect_frame`)."""
+    from spotcli.detect import detect_frame
 
-    Returns ``(background, detection, [(indices, batch), ...])``; raises
-    ValueError with a one-line reason for a frame that cannot be used.
-    """
-    from spotcli.detect import cut_batches, detect, estimate_background
-
-    if data.ndim != 2 or min(data.shape) < 3:
-        raise ValueError(f"image too small for detection ({'x'.join(map(str, data.shape[::-1]))})")
-    bg = estimate_background(
-        data, bad, settings.background, settings.back_size, settings.back_filter
-    )
-    if settings.threshold_adu is None and not bg.global_rms > 0:
-        raise ValueError(
-            f"constant frame (all pixels {bg.global_level:g}): noise is 0, use --threshold-adu"
-        )
-    det = detect(
-        data,
-        bg,
-        bad,
-        settings.threshold,
-        settings.threshold_adu,
-        settings.smooth,
-        settings.min_area,
-        settings.max_area,
-    )
-    batches = cut_batches(
-        data, det, bg, bad, settings.window, settings.margin, saturation, settings.camera()
-    )
-    return bg, det, batches
+    return detect_frame(data, bad, settings, saturation, window_scale)
 
 
 def centroid_frame(batches, det, method: str | None, params: dict, settings: Settings) -> dict:
@@ -203,7 +178,7 @@ def run_centroid(
                 )
             data, bad = cal.apply(frame)
             sat = s.saturation if s.saturation is not None else frame.saturation
-            bg, det, batches = frame_batches(data, bad, s, sat)
+            bg, det, batches = frame_batches(data, bad, s, sat, m.window_scale if m else 1.0)
             if pending_calibration and det.n:
                 result.calibrated = _calibrate(m, params, [b for _, b in batches])
                 result.calibrated_on = f"{frame.file} frame {frame.frame_in_file} ({det.n} spots)"

@@ -65,6 +65,9 @@ class Method:
     #: user left unset (e.g. the template sigma of ``tc``); the values used are
     #: recorded in the run's sidecar JSON.
     calibrate: Callable | None = None
+    #: ``--window auto`` cutout side = component bounding box × ``window_scale`` +
+    #: margin (1 for spot methods; ISO 11146 integrates over 3 beam diameters)
+    window_scale: float = 1.0
 
     def defaults(self) -> dict:
         return {p.name: p.default for p in self.params}
@@ -84,6 +87,7 @@ def register(
     equation: str = "",
     params: tuple[Param, ...] = (),
     calibrate: Callable | None = None,
+    window_scale: float = 1.0,
 ):
     """Decorator adding ``func`` to the registry under ``name``."""
 
@@ -92,7 +96,7 @@ def register(
             raise ValueError(f"method '{name}' registered twice")
         family = func.__module__.rsplit(".", 1)[-1]
         REGISTRY[name] = Method(
-            name, func, summary, paper, equation, tuple(params), family, calibrate
+            name, func, summary, paper, equation, tuple(params), family, calibrate, window_scale
         )
         return func
 

@@ -10,11 +10,15 @@ from spotcli.detect.components import Detection
 from spotcli.flags import Flag
 
 
-def window_sizes(det: Detection, window: int | str, margin: int = 2) -> np.ndarray:
+def window_sizes(
+    det: Detection, window: int | str, margin: int = 2, scale: float = 1.0
+) -> np.ndarray:
     """Side of each spot's square window: ``window`` (odd int) for all, or for
-    ``"auto"`` the component bounding box plus ``margin`` px each side, made odd."""
+    ``"auto"`` the component bounding box × ``scale`` plus ``margin`` px each
+    side, made odd."""
     if window == "auto":
-        side = np.maximum(det.bbox[:, 2], det.bbox[:, 3]) + 2 * margin
+        box = np.maximum(det.bbox[:, 2], det.bbox[:, 3])
+        side = np.ceil(box * scale).astype(np.int64) + 2 * margin
         side = np.maximum(side, 5)
         return side + (side % 2 == 0)
     n = int(window)
@@ -32,6 +36,7 @@ def cut_batches(
     margin: int = 2,
     saturation: float = np.inf,
     camera: Camera | None = None,
+    window_scale: float = 1.0,
 ) -> list[tuple[np.ndarray, SpotBatch]]:
     """One :class:`SpotBatch` per distinct window size, with the indices (into
     the detection arrays) of the spots it holds. Windows are centred on the peak
@@ -39,7 +44,7 @@ def cut_batches(
     A mesh background is flattened inside each window (``data - map + map(peak)``)
     so methods see a constant background ``batch.background``."""
     h, w = img.shape
-    sizes = window_sizes(det, window, margin)
+    sizes = window_sizes(det, window, margin, window_scale)
     valid_img = np.isfinite(img) if bad is None else np.isfinite(img) & ~bad
     lvl_peak, rms_peak = background.at(det.peak_y, det.peak_x)
     out = []
