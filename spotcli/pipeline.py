@@ -13,8 +13,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from spotcli.batch import Camera
 from spotcli.flags import Flag
+from spotcli.settings import Settings, check_frame
 
 #: Fixed leading columns of the centroid CSV (method extras follow).
 COLUMNS = [
@@ -31,36 +31,6 @@ COLUMNS = [
     "flag",
     "method",
 ]
-
-
-@dataclass
-class Settings:
-    """Every option that changes the numbers; recorded in the sidecar JSON."""
-
-    hdu: int | str | None = None
-    invert: bool = False
-    dark: str | None = None
-    flat: str | None = None
-    mask: str | None = None
-    background: str = "global"
-    back_size: int = 64
-    back_filter: int = 3
-    threshold: float = 5.0
-    threshold_adu: float | None = None
-    smooth: bool = False
-    min_area: int = 5
-    max_area: int | None = None
-    saturation: float | None = None
-    window: int | str = "auto"
-    margin: int = 2
-    gain: float = 1.0
-    read_noise: float = 0.0
-    offset: float = 0.0
-    pixel_size: float | None = None
-    crlb: bool = False
-
-    def camera(self) -> Camera:
-        return Camera(self.gain, self.read_noise, self.offset)
 
 
 @dataclass
@@ -168,6 +138,8 @@ def run_centroid(
             result.skipped.append(item)
             continue
         frame = item
+        if first_shape is None:
+            check_frame(s, frame.data.shape)  # sizes that cannot fit: refuse before allocating
         try:
             if first_shape is None:
                 first_shape = frame.data.shape
