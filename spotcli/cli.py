@@ -378,6 +378,7 @@ def _size(ctx, param, value):
 @_opt("--sigma", POSITIVE, 1.2, "Gaussian sigma (px).")
 @_opt("--sigma-x", POSITIVE, None, "Sigma along x (overrides --sigma).")
 @_opt("--sigma-y", POSITIVE, None, "Sigma along y (default: sigma x).")
+@_opt("--theta", float, 0.0, "Rotation of the sigma-x axis (deg, from +x toward +y).")
 @_opt("--flux", click.FloatRange(0), 2e4, "Total signal per spot (e-).")
 @_opt("--peak", click.FloatRange(0), None, "Peak amplitude (e-); overrides --flux.")
 @_opt(("--sky", "background"), click.FloatRange(0), 100.0, "Background (e-/px).")

@@ -1,46 +1,28 @@
 """Simulator of Gaussian spots on a camera: the source of ground truth.
 
-Spot model (package pixel convention): a 2-D Gaussian of total signal ``flux``
-electrons centred at ``(x, y)``; pixel ``(r, c)`` covers
-``[c - 0.5, c + 0.5] x [r - 0.5, r + 0.5]``. ``sampling="integrated"`` (default)
-integrates the Gaussian over each pixel with error functions;
-``sampling="point"`` samples the density at the pixel centre (the variant some
-papers use). The camera adds a uniform background (e⁻/px), Poisson shot noise,
-Gaussian read noise (e⁻), converts to ADU with ``gain`` (e⁻/ADU) and
-``offset`` (ADU), then optionally quantises and clips to ``bit_depth`` bits.
+Spot model (package pixel convention, :mod:`spotcli.model`): a 2-D Gaussian of
+total signal ``flux`` electrons centred at ``(x, y)`` with principal widths
+``sigma_x``, ``sigma_y`` and the ``sigma_x`` axis at ``theta`` degrees from +x
+toward +y; pixel ``(r, c)`` covers ``[c - 0.5, c + 0.5] x [r - 0.5, r + 0.5]``.
+``sampling="integrated"`` (default) integrates the Gaussian over each pixel
+(error functions when ``theta = 0``; erf along x and Gauss–Legendre quadrature
+along y when rotated); ``sampling="point"`` samples the density at the pixel
+centre (the variant some papers use). The camera adds a uniform background
+(e⁻/px), Poisson shot noise, Gaussian read noise (e⁻), converts to ADU with
+``gain`` (e⁻/ADU) and ``offset`` (ADU), then optionally quantises and clips to
+``bit_depth`` bits.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from spotcli.batch import Camera, SpotBatch, from_cutouts
+from spotcli.model import axis_profile, covariance, gauss_pixels, spot_fraction
 
-_SQRT2 = np.sqrt(2.0)
-
-
-def axis_profile(centre, sigma, n: int, sampling: str = "integrated") -> np.ndarray:
-    """Fraction of a unit 1-D Gaussian falling in pixels ``0..n-1``: shape (k, n)."""
-    c = np.atleast_1d(np.asarray(centre, dtype=np.float64))[:, None]
-    s = np.atleast_1d(np.asarray(sigma, dtype=np.float64))[:, None]
-    edges = np.arange(n, dtype=np.float64)[None, :]
-    if sampling == "integrated":
-        from scipy.special import erf
-
-        return 0.5 * (erf((edges + 0.5 - c) / (_SQRT2 * s)) - erf((edges - 0.5 - c) / (_SQRT2 * s)))
-    if sampling == "point":
-        return np.exp(-0.5 * ((edges - c) / s) ** 2) / (np.sqrt(2 * np.pi) * s)
-    raise ValueError(f"sampling must be 'integrated' or 'point', got '{sampling}'")
-
-
-def spot_fraction(x, y, sigma_x, sigma_y, shape, sampling="integrated") -> np.ndarray:
-    """(k, h, w) fraction of each spot's flux per pixel of an ``(h, w)`` grid."""
-    h, w = shape
-    ex = axis_profile(x, sigma_x, w, sampling)
-    ey = axis_profile(y, sigma_y, h, sampling)
-    return ey[:, :, None] * ex[:, None, :]
+__all__ = ["axis_profile", "spot_fraction", "expose", "salt_and_pepper", "simulate_batch"]
 
 
 def expose(expected_e, camera: Camera, rng, shot_noise=True, bit_depth=None) -> np.ndarray:
@@ -73,6 +55,8 @@ class Truth:
     flux: np.ndarray  #: electrons
     sigma_x: np.ndarray
     sigma_y: np.ndarray
+    #: deg, angle of the sigma_x axis from +x toward +y
+    theta: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def simulate_batch(
@@ -81,6 +65,7 @@ def simulate_batch(
     *,
     sigma=1.0,
     sigma_y=None,
+    theta=0.0,
     flux=1e4,
     background=0.0,
     camera: Camera | None = None,
@@ -100,6 +85,7 @@ def simulate_batch(
     ``[-offset_range, offset_range)``. ``flux`` and ``background`` are in
     electrons; the batch's ``background`` is the true level in ADU, ``noise``
     the true background noise in ADU, ``saturation`` the ADC full scale.
+    ``theta`` (deg) rotates the ``sigma`` axis from +x toward +y.
     """
     camera = camera or Camera()
     rng = rng if rng is not None else np.random.default_rng(seed)
@@ -112,26 +98,58 @@ def simulate_batch(
     y = np.broadcast_to(np.asarray(y, dtype=np.float64), (n,)).copy()
     sx = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (n,)).copy()
     sy = sx.copy() if sigma_y is None else np.broadcast_to(np.asarray(sigma_y, float), (n,)).copy()
+    th = np.broadcast_to(np.asarray(theta, dtype=np.float64), (n,)).copy()
     f = np.broadcast_to(np.asarray(flux, dtype=np.float64), (n,)).copy()
-    expected = f[:, None, None] * spot_fraction(x, y, sx, sy, shape, sampling) + background
+    expected = f[:, None, None] * spot_fraction(x, y, sx, sy, shape, sampling, th) + background
     adu = expose(expected, camera, rng, shot_noise, bit_depth)
     full = 2.0**bit_depth - 1 if bit_depth else np.inf
     adu = salt_and_pepper(adu, salt_pepper, full if bit_depth else adu.max(), rng)
     bg_adu = background / camera.gain + camera.offset
     noise = np.sqrt((background if shot_noise else 0.0) + camera.read_noise**2) / camera.gain
     batch = from_cutouts(adu, background=bg_adu, noise=noise, saturation=full, camera=camera)
-    return batch, Truth(x, y, f, sx, sy)
+    return batch, Truth(x, y, f, sx, sy, th)
 
 
-def render_frame(shape, x, y, sigma_x, sigma_y, flux, background=0.0, sampling="integrated"):
+def render_frame(
+    shape, x, y, sigma_x, sigma_y, flux, background=0.0, sampling="integrated", theta=0.0
+):
     """Expected electrons of a full frame with several spots (no noise).
 
-    Separable model: ``frame = Ey.T @ (flux · Ex)``, one matrix product.
+    Axis-aligned spots: the separable model ``frame = Ey.T @ (flux · Ex)``, one
+    matrix product. Rotated spots (``theta`` ≠ 0, deg): each is rendered in a
+    box of ±(8σ_max + 1) px around it (holding all but ~1e-15 of its flux) and
+    the boxes are added into the frame.
     """
     h, w = shape
-    ex = axis_profile(x, sigma_x, w, sampling) * np.asarray(flux, dtype=np.float64).reshape(-1, 1)
-    ey = axis_profile(y, sigma_y, h, sampling)
-    return ey.T @ ex + background
+    x, y, sx, sy, f, th = np.broadcast_arrays(
+        *(
+            np.atleast_1d(np.asarray(v, dtype=np.float64))
+            for v in (x, y, sigma_x, sigma_y, flux, theta)
+        )
+    )
+    rot = (th % 180.0) != 0.0
+    frame = np.zeros((h, w))
+    if (~rot).any():
+        i = np.flatnonzero(~rot)
+        ex = axis_profile(x[i], sx[i], w, sampling) * f[i, None]
+        ey = axis_profile(y[i], sy[i], h, sampling)
+        frame += ey.T @ ex
+    if rot.any():
+        i = np.flatnonzero(rot)
+        half = int(np.ceil(8.0 * max(sx[i].max(), sy[i].max()))) + 1
+        c0 = np.round(x[i]).astype(np.int64) - half
+        r0 = np.round(y[i]).astype(np.int64) - half
+        side = 2 * half + 1
+        cxx, cyy, cxy = covariance(sx[i], sy[i], th[i])
+        boxes = f[i, None, None] * gauss_pixels(
+            x[i] - c0, y[i] - r0, cxx, cyy, cxy, (side, side), sampling
+        )
+        rr = r0[:, None, None] + np.arange(side)[None, :, None]
+        cc = c0[:, None, None] + np.arange(side)[None, None, :]
+        rr, cc = np.broadcast_arrays(rr, cc)
+        inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+        np.add.at(frame, (rr[inside], cc[inside]), boxes[inside])
+    return frame + background
 
 
 def place_spots(n, shape, min_sep, margin, rng, max_tries=10000) -> tuple[np.ndarray, np.ndarray]:
@@ -173,6 +191,7 @@ def simulate_sequence(
     min_sep: float = 15.0,
     sigma_x: float = 1.2,
     sigma_y: float | None = None,
+    theta: float = 0.0,
     flux: float | None = 2e4,
     peak: float | None = None,
     background: float = 100.0,
@@ -195,7 +214,8 @@ def simulate_sequence(
     sweep (``step_x``/``step_y`` ≠ 0) moves every spot by the commanded offset
     of its position. Deterministic for a given ``seed``. ``flux`` is the total
     signal in electrons; alternatively ``peak`` is the Gaussian amplitude in
-    electrons (flux = 2π·σx·σy·peak). Returns a summary dict.
+    electrons (flux = 2π·σx·σy·peak); ``theta`` (deg) rotates the ``sigma_x``
+    axis from +x toward +y. Returns a summary dict.
     """
     import os
 
@@ -234,7 +254,7 @@ def simulate_sequence(
     for f in range(frames):
         x = bx + dx[f]
         y = by + dy[f]
-        expected = render_frame(shape, x, y, sigma_x, sy, flux, background, sampling)
+        expected = render_frame(shape, x, y, sigma_x, sy, flux, background, sampling, theta)
         adu = expose(expected, camera, rng, shot_noise, bit_depth)
         adu = salt_and_pepper(adu, salt_pepper, full if bit_depth else float(adu.max()), rng)
         img = adu.astype(dtype)
@@ -258,6 +278,7 @@ def simulate_sequence(
             "flux": float(flux),
             "sigma_x": float(sigma_x),
             "sigma_y": float(sy),
+            "theta": float(theta),
         }
     )
     atomic_write_csv(truth, os.path.join(outdir, "truth.csv"))

@@ -16,6 +16,7 @@ from spotcli.simulate import (
     salt_and_pepper,
     simulate_batch,
     simulate_sequence,
+    spot_fraction,
 )
 
 
@@ -90,6 +91,64 @@ def test_minimum_separation(tmp_path):
         t.x_true.values[:, None] - t.x_true.values, t.y_true.values[:, None] - t.y_true.values
     )
     assert d[np.triu_indices(len(t), 1)].min() >= 12
+
+
+@pytest.mark.parametrize(
+    "sx, sy, theta, sampling",
+    [(2.0, 1.2, 30.0, "integrated"), (1.6, 1.1, -60.0, "integrated"), (1.7, 1.1, 75.0, "point")],
+)
+def test_rotated_spot_has_the_analytic_moments(sx, sy, theta, sampling):
+    """Second moments of a rotated Gaussian: R diag(sx², sy²) Rᵀ, plus 1/12 px²
+    per axis for pixel integration (Sheppard's correction; the variance of a
+    uniform pixel). Point sampling of a band-limited-enough Gaussian has the
+    exact moments (Poisson summation: aliasing terms ~ exp(-2π²σ²))."""
+    img = render_frame((80, 90), [40.3], [38.7], [sx], [sy], [1.0], sampling=sampling, theta=theta)
+    yy, xx = np.indices(img.shape)
+    m = img.sum()
+    assert m == pytest.approx(1.0, abs=1e-9)
+    cx, cy = (img * xx).sum() / m, (img * yy).sum() / m
+    assert (cx, cy) == pytest.approx((40.3, 38.7), abs=1e-9)
+    t = np.deg2rad(theta)
+    R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    C = R @ np.diag([sx**2, sy**2]) @ R.T
+    if sampling == "integrated":
+        C = C + np.eye(2) / 12.0
+    dx, dy = xx - cx, yy - cy
+    got = np.array([[(img * dx * dx).sum(), (img * dx * dy).sum()], [0, (img * dy * dy).sum()]])
+    got[1, 0] = got[0, 1]
+    assert got == pytest.approx(C, abs=2e-6)
+
+
+def test_rotated_pixels_equal_a_brute_force_integral_and_theta_zero_is_separable():
+    """Each pixel of the quadrature model against a 2-D integral by scipy dblquad."""
+    from scipy import integrate
+    from scipy.stats import multivariate_normal
+
+    from spotcli.model import covariance, gauss_pixels
+
+    c = covariance(2.0, 1.2, 30.0)
+    f = gauss_pixels([3.3], [2.8], *c, (6, 7))[0]
+    pdf = multivariate_normal([3.3, 2.8], [[c[0], c[2]], [c[2], c[1]]]).pdf
+    for r, col in [(2, 3), (0, 6), (4, 1), (5, 5)]:
+        ref, _ = integrate.dblquad(
+            lambda yv, xv: pdf([xv, yv]), col - 0.5, col + 0.5, r - 0.5, r + 0.5, epsabs=1e-13
+        )
+        assert f[r, col] == pytest.approx(ref, rel=1e-8, abs=1e-14)
+    a = spot_fraction([3.3], [2.8], 1.5, 1.0, (6, 7))
+    b = spot_fraction([3.3], [2.8], 1.5, 1.0, (6, 7), theta=1e-6)
+    assert np.abs(a - b).max() < 1e-9
+    b2 = spot_fraction([3.3], [2.8], 1.0, 1.5, (6, 7), theta=90.0)
+    assert np.abs(a - b2).max() < 1e-9
+
+
+def test_simulate_batch_and_sequence_carry_theta(tmp_path):
+    b, t = simulate_batch(4, (15, 15), sigma=2.0, sigma_y=1.2, theta=30.0, shot_noise=False, seed=1)
+    ref = spot_fraction(t.x, t.y, 2.0, 1.2, (15, 15), theta=30.0) * 1e4
+    assert np.allclose(b.data, ref) and np.all(t.theta == 30.0)
+    simulate_sequence(
+        tmp_path, frames=1, shape=(64, 64), spots=3, sigma_x=2.0, sigma_y=1.2, theta=30.0
+    )
+    assert pd.read_csv(tmp_path / "truth.csv").theta.eq(30.0).all()
 
 
 def test_import_and_help_are_lazy():
