@@ -1,0 +1,151 @@
+"""Shape and photometry columns on every row: ``a, b, theta, fwhm, ellipticity,
+snr, flux_err``, vectorised over a whole :class:`~spotcli.batch.SpotBatch`.
+
+Shape is SExtractor's (Bertin & Arnouts 1996, A&AS 117, 393, §10.1; the
+SExtractor manual §"Basic shape parameters" eqs. 26-31): second central moments
+of the background-subtracted pixels of the spot's own footprint,
+
+    x̄ = Σ I·x / Σ I,   σx² = Σ I·x² / Σ I − x̄²,   σxy = Σ I·x·y / Σ I − x̄·ȳ,
+    a², b² = (σx² + σy²)/2 ± sqrt(((σx² − σy²)/2)² + σxy²),
+    θ = ½·atan2(2·σxy, σx² − σy²),
+
+so ``a`` and ``b`` are the RMS extents along the major and minor axes (px) and
+``theta`` the major-axis angle in degrees **from +x toward +y** (x = column,
+y = row, 0-based pixel centres on integers), in (−90, 90]. Like SEP/SExtractor,
+a footprint with ``σx²·σy² − σxy² < 1/144`` (a near-single-pixel spot) gets
+1/12 px² (one pixel's own variance) added to σx² and σy².
+
+Interpretations:
+
+* Pixels: ``batch.footprint & batch.mask`` (detection's own pixels of this
+  spot, neighbours excluded). Without a footprint, the valid pixels more than
+  :data:`FALLBACK_K` × noise above the background (and not in ``batch.others``).
+  A thresholded footprint truncates the profile's wings, so ``a, b`` of a
+  Gaussian spot come out below its σ (as SExtractor's A, B do): 3 % at a peak
+  of ~1000 σ_noise, more for faint spots.
+* ``fwhm = 2·sqrt(2 ln 2)·sqrt((a² + b²)/2)``: the FWHM of the round Gaussian
+  with the same second-moment radius ⟨r²⟩ = a² + b² (the ISO 11146 effective
+  beam width convention), exact for any Gaussian, round or elliptical.
+* ``ellipticity = 1 − b/a`` (SExtractor's ELLIPTICITY).
+* ``flux_err``: the error of a window sum of background-subtracted pixels under
+  the camera model, ``sqrt(Σ_window var_i)`` with the per-pixel variance
+  ``noise² + max(I − b, 0)/gain`` (ADU², :func:`pixel_variance`); background
+  error is neglected. ``snr = flux / flux_err`` with the method's ``flux`` when
+  it reports one (else the window sum). For fitted fluxes this window error is
+  conservative: a fit weights pixels better than a flat sum.
+
+``a``, ``b``, ``theta`` a method already returned (an elliptical Gaussian fit)
+are kept, and ``fwhm``/``ellipticity`` follow them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: threshold (× noise above background) for the moment pixels when the batch
+#: carries no detection footprint
+FALLBACK_K = 3.0
+#: FWHM of a Gaussian in units of σ: 2·sqrt(2·ln 2)
+FWHM_PER_SIGMA = 2.0 * np.sqrt(2.0 * np.log(2.0))
+
+COLUMNS = ("a", "b", "theta", "fwhm", "ellipticity", "snr", "flux_err")
+
+
+def _pixel_variance(batch) -> np.ndarray:
+    try:
+        from spotcli.model import pixel_variance
+    except ImportError:
+        from spotcli.centroid.moments import pixel_variance
+    return pixel_variance(batch)
+
+
+def moment_pixels(batch) -> np.ndarray:
+    """(n, h, w) bool: the pixels whose second moments give ``a, b, theta``."""
+    if batch.footprint is not None:
+        return batch.footprint & batch.mask
+    sel = batch.mask & (batch.subtracted() > FALLBACK_K * batch.noise[:, None, None])
+    if batch.others is not None:
+        sel &= ~batch.others
+    return sel
+
+
+def shape_moments(batch) -> dict[str, np.ndarray]:
+    """``a, b, theta`` (px, px, deg) from the second central moments of the
+    background-subtracted footprint (SExtractor's A, B, THETA; module doc).
+    NaN where the footprint has no positive flux."""
+    w = np.where(moment_pixels(batch), batch.subtracted(), 0.0)
+    n = batch.n
+    h, wd = batch.shape
+    c = np.arange(wd, dtype=np.float64)
+    r = np.arange(h, dtype=np.float64)
+    s = w.sum(axis=(1, 2))
+    wx = w.sum(axis=1)  # (n, w): column profile
+    wy = w.sum(axis=2)  # (n, h): row profile
+    with np.errstate(invalid="ignore", divide="ignore"):
+        xm = wx @ c / s
+        ym = wy @ r / s
+        # central moments about the footprint's own barycentre (shifted origin
+        # keeps the subtraction well conditioned)
+        dx = c[None, :] - xm[:, None]
+        dy = r[None, :] - ym[:, None]
+        x2 = (wx * dx * dx).sum(axis=1) / s
+        y2 = (wy * dy * dy).sum(axis=1) / s
+        xy = np.einsum("nhw,nh,nw->n", w, dy, dx) / s
+    small = (x2 * y2 - xy * xy) < 1.0 / 144.0
+    x2 = np.where(small, x2 + 1.0 / 12.0, x2)
+    y2 = np.where(small, y2 + 1.0 / 12.0, y2)
+    half = 0.5 * (x2 + y2)
+    root = np.sqrt((0.5 * (x2 - y2)) ** 2 + xy * xy)
+    ok = (s > 0) & np.isfinite(half)
+    a = np.where(ok, np.sqrt(np.clip(half + root, 0.0, None)), np.nan)
+    b = np.where(ok, np.sqrt(np.clip(half - root, 0.0, None)), np.nan)
+    theta = np.degrees(0.5 * np.arctan2(2.0 * xy, x2 - y2))
+    theta = np.where(theta <= -90.0, theta + 180.0, theta)
+    theta = np.where(ok, theta, np.nan)
+    if n == 0:
+        a = b = theta = np.empty(0)
+    return {"a": a, "b": b, "theta": theta}
+
+
+def window_flux(batch) -> tuple[np.ndarray, np.ndarray]:
+    """``(flux, flux_err)`` of the background-subtracted window sum (ADU) under
+    the camera model (module doc)."""
+    flux = batch.subtracted().sum(axis=(1, 2))
+    var = np.where(batch.mask, _pixel_variance(batch), 0.0).sum(axis=(1, 2))
+    return flux, np.sqrt(var)
+
+
+def spot_columns(batch, out: dict) -> dict[str, np.ndarray]:
+    """The shape and photometry columns of a batch, each ``(n,)``.
+
+    ``out`` is the method's output for this batch; keys already in it are not
+    returned (a fit's own ``a, b, theta`` or ``flux_err`` win), but ``fwhm``,
+    ``ellipticity`` and ``snr`` use them. See the module doc for definitions.
+    """
+    n = batch.n
+    want = [k for k in COLUMNS if k not in out]
+    if not want:
+        return {}
+    cols: dict[str, np.ndarray] = {}
+    if any(k in want for k in ("a", "b", "theta", "fwhm", "ellipticity")):
+        shape = shape_moments(batch)
+        for k in ("a", "b", "theta"):
+            if k in want:
+                cols[k] = shape[k]
+        a = np.asarray(out["a"], dtype=np.float64) if "a" in out else shape["a"]
+        b = np.asarray(out["b"], dtype=np.float64) if "b" in out else shape["b"]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            if "fwhm" in want:
+                cols["fwhm"] = FWHM_PER_SIGMA * np.sqrt(0.5 * (a * a + b * b))
+            if "ellipticity" in want:
+                cols["ellipticity"] = 1.0 - b / a
+    if "snr" in want or "flux_err" in want:
+        wsum, werr = window_flux(batch)
+        err = np.asarray(out["flux_err"], dtype=np.float64) if "flux_err" in out else werr
+        flux = np.asarray(out["flux"], dtype=np.float64) if "flux" in out else wsum
+        if "flux_err" in want:
+            cols["flux_err"] = err
+        if "snr" in want:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                cols["snr"] = np.where(err > 0, flux / err, np.nan)
+    return {k: np.broadcast_to(v, (n,)).astype(np.float64) for k, v in cols.items()}
