@@ -23,29 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-_SQ2 = np.sqrt(2.0)
-_ISQ2PI = 1.0 / np.sqrt(2.0 * np.pi)
-
-
-def _profile(c, s, n, sampling):
-    """(k, n) profile, d/dc, d/ds for centres c (k,), widths s (k,)."""
-    from scipy.special import erf
-
-    c = c[:, None]
-    s = s[:, None]
-    if sampling == "integrated":
-        e = np.arange(n + 1, dtype=np.float64)[None, :] - 0.5 - c
-        er = erf(e / (_SQ2 * s))
-        g = np.exp(-0.5 * (e / s) ** 2) * _ISQ2PI / s
-        E = 0.5 * (er[:, 1:] - er[:, :-1])
-        dc = g[:, :-1] - g[:, 1:]
-        ds = (e[:, :-1] * g[:, :-1] - e[:, 1:] * g[:, 1:]) / s
-        return E, dc, ds
-    if sampling == "point":
-        d = np.arange(n, dtype=np.float64)[None, :] - c
-        g = np.exp(-0.5 * (d / s) ** 2) * _ISQ2PI / s
-        return g, g * d / s**2, g * (d**2 / s**3 - 1.0 / s)
-    raise ValueError(f"sampling must be 'integrated' or 'point', got '{sampling}'")
+from spotcli.model import axis_profile, variance_e
 
 
 def fisher(
@@ -75,11 +53,11 @@ def fisher(
     F = np.broadcast_to(np.asarray(flux_e, dtype=np.float64), (k,))[:, None, None]
     b = np.broadcast_to(np.asarray(background_e, dtype=np.float64), (k,))[:, None, None]
     rn2 = np.broadcast_to(np.asarray(read_noise_e, dtype=np.float64) ** 2, (k,))[:, None, None]
-    Ex, dEx, dSx = _profile(x, sx, w, sampling)
-    Ey, dEy, dSy = _profile(y, sy, h, sampling)
+    Ex, dEx, dSx = axis_profile(x, sx, w, sampling, deriv=True)
+    Ey, dEy, dSy = axis_profile(y, sy, h, sampling, deriv=True)
     E = Ey[:, :, None] * Ex[:, None, :]
     mu = F * E + b
-    var = rn2 + (np.clip(mu, 0.0, None) if shot_noise else np.zeros_like(mu))
+    var = variance_e(mu, np.sqrt(rn2), shot_noise) * np.ones_like(mu)
     J = [E, F * Ey[:, :, None] * dEx[:, None, :], F * dEy[:, :, None] * Ex[:, None, :]]
     if fit_sigma:
         J += [F * Ey[:, :, None] * dSx[:, None, :], F * dSy[:, :, None] * Ex[:, None, :]]

@@ -52,7 +52,7 @@ def _kernel():
     from numba import njit
 
     @njit(cache=True, nogil=True)
-    def eiwa_kernel(data, mask, thr, noise, gain, alpha0, beta, eps, max_iter, skip):
+    def eiwa_kernel(data, mask, thr, pvar, gain, alpha0, beta, eps, max_iter, skip):
         n, h, w = data.shape
         xo = np.full(n, np.nan)
         yo = np.full(n, np.nan)
@@ -141,7 +141,7 @@ def _kernel():
             for r in range(h):
                 for c in range(w):
                     if win[r, c]:
-                        var = noise[s] ** 2 + max(data[s, r, c], 0.0) / gain
+                        var = pvar[s, r, c]
                         vx += (c - cx) ** 2 * var
                         vy += (r - cy) ** 2 * var
                         if r == 0 or c == 0 or r == h - 1 or c == w - 1:
@@ -180,7 +180,7 @@ def eiwa(batch, threshold=None, k=3.0, beta=0.0005, alpha0=0.0, eps=0.005, max_i
     """EIWA centroid (paper 001 eq. 41, 47-49); see the module docstring.
 
     ``err_x``/``err_y``: linear propagation of the CG over the final window (held
-    fixed), per-pixel variance ``noise² + max(i_k, 0)/gain`` as ``pixel_variance``.
+    fixed), per-pixel variance ``noise² + max(i_k, 0)/gain`` (:func:`spotcli.model.pixel_variance`).
     Pixels crossing the un-subtracted threshold add scatter this misses: measured
     err/scatter 0.86 at 1e4 e⁻, 0.70 at 3e3 e⁻, 0.55 at 1e3 e⁻ (σ 0.5-1.2 px).
     """
@@ -197,12 +197,15 @@ def eiwa(batch, threshold=None, k=3.0, beta=0.0005, alpha0=0.0, eps=0.005, max_i
         thr = np.full(batch.n, float(threshold))
     else:
         thr = k * batch.noise
+    from spotcli.model import pixel_variance
+
     sub = np.ascontiguousarray(batch.subtracted())
+    pvar = pixel_variance(batch, np.clip(sub, 0.0, None))
     xo, yo, it, status, npix, flux, edge, ex, ey = _kernel()(
         sub,
         np.ascontiguousarray(batch.mask),
         np.ascontiguousarray(thr, dtype=np.float64),
-        np.ascontiguousarray(batch.noise, dtype=np.float64),
+        np.ascontiguousarray(pvar, dtype=np.float64),
         gain,
         float(alpha0),
         float(beta),

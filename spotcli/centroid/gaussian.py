@@ -347,7 +347,7 @@ def ga(batch):
     method on the 3-point formula with ``var(ln I_k) = var_k / I_k²`` (``pixel_variance``);
     first order in ``1/SNR``: err/scatter 0.95 at 1e4 e⁻, 0.89 at 3e3, 0.78 at 1e3 (σ 1.2).
     """
-    from spotcli.centroid.moments import pixel_variance
+    from spotcli.model import pixel_variance
 
     n = batch.n
     h, w = batch.shape

@@ -14,6 +14,7 @@ import numpy as np
 
 from spotcli.centroid.registry import Param, register
 from spotcli.flags import Flag
+from spotcli.model import pixel_variance
 
 
 def weighted_centroid(weights: np.ndarray, batch) -> dict[str, np.ndarray]:
@@ -33,18 +34,6 @@ def weighted_centroid(weights: np.ndarray, batch) -> dict[str, np.ndarray]:
         y = np.where(ok, sy / s, np.nan) + batch.y0
     flag = np.where(ok, 0, int(Flag.FAILED))
     return {"x": x, "y": y, "flag": flag, "flux": s}
-
-
-def pixel_variance(batch, clipped=None) -> np.ndarray:
-    """Per-pixel variance (n, h, w) in ADU²: ``noise² + max(I - b, 0) / gain``.
-
-    The background + read noise of detection plus the spot's own shot noise
-    under ``batch.camera``; shared by every method's ``err_x``/``err_y``.
-    ``clipped``: ``max(I - b, 0)`` if the caller already has it.
-    """
-    if clipped is None:
-        clipped = np.clip(batch.subtracted(), 0.0, None)
-    return batch.noise[:, None, None] ** 2 + clipped / batch.camera.gain
 
 
 def add_moment_errors(out: dict, dw: np.ndarray, weights: np.ndarray, batch) -> dict:

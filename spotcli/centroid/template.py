@@ -73,15 +73,12 @@ def shift_grid(n_pix: int, N: int, search: float) -> np.ndarray:
 
 def _profile(n_pix: int, shifts: np.ndarray, sigma: float, sampling: str) -> np.ndarray:
     """(n_pix, K) 1-D template profile: pixel ``c`` for centre ``(n_pix-1)/2 + shift``."""
-    c = np.arange(n_pix, dtype=np.float64)[:, None] - (n_pix - 1) / 2.0 - shifts[None, :]
-    if sampling == "point":
-        return np.exp(-0.5 * (c / sigma) ** 2)
-    if sampling == "integrated":
-        from scipy.special import erf
+    if sampling in ("point", "integrated"):
+        from spotcli.model import axis_profile
 
-        s = np.sqrt(2.0) * sigma
-        # scaled so that the peak of a centred pixel-integrated profile is ~1
-        return 0.5 * (erf((c + 0.5) / s) - erf((c - 0.5) / s)) * np.sqrt(2 * np.pi) * sigma
+        # the unit-flux profile scaled so that the peak of a centred profile is ~1
+        centre = (n_pix - 1) / 2.0 + np.asarray(shifts, dtype=np.float64)
+        return axis_profile(centre, sigma, n_pix, sampling).T * (np.sqrt(2 * np.pi) * sigma)
     raise ValueError(f"parameter 'sampling' must be 'point' or 'integrated', got '{sampling}'")
 
 
@@ -340,19 +337,14 @@ def _fit_errors(data, mask, var, ux, uy, sigma, sampling):
     ``V = diag(var)`` over the valid window pixels.
     """
     n, S, _ = data.shape
-    c = np.arange(S, dtype=np.float64)
 
     def prof(u):  # (n, S) profile and its derivative w.r.t. the centre
-        t = c[None, :] - u[:, None]
-        if sampling == "point":
-            g = np.exp(-0.5 * (t / sigma) ** 2)
-            return g, g * t / sigma**2
-        from scipy.special import erf
+        from spotcli.model import axis_profile
 
-        r2 = np.sqrt(2.0) * sigma
-        g = 0.5 * (erf((t + 0.5) / r2) - erf((t - 0.5) / r2))
-        phi = np.exp(-0.5 * ((t + 0.5) / sigma) ** 2) - np.exp(-0.5 * ((t - 0.5) / sigma) ** 2)
-        return g, -phi / (np.sqrt(2.0 * np.pi) * sigma)
+        g, dg, _ = axis_profile(u, np.full(len(u), sigma), S, sampling, deriv=True)
+        if sampling == "point":  # peak-1 template
+            return g * (np.sqrt(2 * np.pi) * sigma), dg * (np.sqrt(2 * np.pi) * sigma)
+        return g, dg
 
     gx, dgx = prof(ux)
     gy, dgy = prof(uy)

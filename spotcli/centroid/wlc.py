@@ -169,7 +169,7 @@ def wlc(batch, passes=2, halfmax="background", subtract=False):
     Matches the scatter at >= 3e3 e⁻; at 1e3 e⁻ (σ 1.2 px) window-size jumps give
     outliers it does not describe (err/std 0.39, err/robust-sd 0.89).
     """
-    from spotcli.centroid.moments import pixel_variance
+    from spotcli.model import pixel_variance
 
     out = wlc_core(
         batch.data, batch.mask, batch.background, passes, halfmax, subtract, pixel_variance(batch)
