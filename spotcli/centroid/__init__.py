@@ -6,7 +6,7 @@ level (numba and scipy load inside the functions that use them).
 
 from importlib import import_module
 
-FAMILIES = ("moments", "gaussian", "fgf", "template", "eiwa", "wlc")
+FAMILIES = ("moments", "gaussian", "fgf", "template", "eiwa", "wlc", "iso11146")
 
 for _name in FAMILIES:
     import_module(f"{__name__}.{_name}")
