@@ -52,10 +52,8 @@ COLUMNS = ("a", "b", "theta", "fwhm", "ellipticity", "snr", "flux_err")
 
 
 def _pixel_variance(batch) -> np.ndarray:
-    try:
-        from spotcli.model import pixel_variance
-    except ImportError:
-        from spotcli.centroid.moments import pixel_variance
+    from spotcli.model import pixel_variance
+
     return pixel_variance(batch)
 
 
