@@ -274,9 +274,9 @@ def test_sep_image_bscale_bzero_matches_astropy(data_dir, capfd):
             ref = hdul[0].data
             raw = fits.getdata(path, do_not_scale_image_data=True)
     assert raw.dtype == np.dtype(">i2") and ref.dtype == np.float32
-    assert np.array_equal(f.data, ref.astype(np.float64))
-    # the scaling really happened: physical = 2.92273835509 * int + 3713.66692596
-    assert np.allclose(f.data, 2.92273835509 * raw + 3713.66692596, rtol=1e-6)
+    # scaled in float64 (physical = BZERO + BSCALE * stored), not astropy's float32
+    assert np.array_equal(f.data, raw.astype(np.float64) * 2.92273835509 + 3713.66692596)
+    assert np.allclose(f.data, ref, rtol=1e-6, atol=0)
     assert f.data.shape == (256, 256)
     assert round(f.data.min()) == 6566 and round(f.data.max()) == 98215
     assert f.meta["dtype"] == "int16" and f.meta["bit_depth"] == 16
@@ -509,8 +509,8 @@ def test_expand_errors(tmp_path):
     (tmp_path / "empty" / "readme.txt").write_text("x")
     cases = {
         str(tmp_path / "missing.fits"): "no such file or directory",
-        str(tmp_path / "empty"): "no image files (.fits, .fit, .fts, .tif, .tiff, .png, .pgm, "
-        ".bmp, .jpg, .jpeg) in folder",
+        str(tmp_path / "empty"): "no image files (FITS, TIFF, NumPy .npy, AVI/MP4/MKV video, "
+        "PNG/PGM/PPM/PNM/BMP/JPEG) in folder",
         str(tmp_path / "*.fits"): "no files match this pattern",
     }
     for arg, problem in cases.items():
@@ -585,8 +585,15 @@ def test_bad_files_each_give_one_skipped(tmp_path, data_dir, capfd):
     items = frames_of(paths)
     assert len(items) == 2 * len(expected)
     frames = [i for i in items if isinstance(i, Frame)]
-    assert [f.index for f in frames] == list(range(len(expected)))  # good frames all there
+    assert len(frames) == len(expected)  # good frames all there
     skipped = [i for i in items if isinstance(i, Skipped)]
+    # each skipped file leaves a gap: its header's frame count (the truncated 5-page
+    # ImageJ stack), else 1; every good frame keeps its position in the sequence
+    gaps = [5 if s.file.endswith("truncated.tif") else 1 for s in skipped]
+    assert [s.frames for s in skipped] == gaps
+    assert [f.index for f in frames] == list(np.cumsum(gaps) + np.arange(len(gaps)))
+    assert [s.index for s in skipped] == [f.index - g for f, g in zip(frames, gaps, strict=True)]
+    assert io.frame_counts(paths) == [n for g in gaps for n in (g, 1)]
     for s, (name, problem) in zip(skipped, expected.items(), strict=True):
         assert s.file == str(tmp_path / name)
         assert "\n" not in s.problem and s.frame_in_file is None

@@ -15,9 +15,13 @@ class Frame:
 
     data: np.ndarray  #: 2-D float64; BSCALE/BZERO, --invert and colour->grey applied
     file: str  #: source path as given/expanded
-    frame_in_file: int  #: 0-based index within the file (cube plane / TIFF page)
-    index: int  #: global 0-based index over the run, counting only yielded frames
-    meta: dict = field(default_factory=dict)  #: "dtype", "bit_depth", DATE-OBS, EXPTIME, ...
+    frame_in_file: int  #: 0-based index within the file (cube plane / TIFF page / video frame)
+    #: 0-based position in the whole input sequence: a skipped file leaves a gap
+    #: (it consumes its header frame count, or 1 when its header is unreadable)
+    index: int
+    #: "dtype", "bit_depth"; FITS: "header" (astropy Header), "hdu", DATE-OBS, EXPTIME,
+    #: BSCALE/BZERO; video: "fps"; ImageJ: "label"
+    meta: dict = field(default_factory=dict)
     saturation: float = np.inf  #: default saturation level (inf for float data)
 
 
@@ -28,6 +32,8 @@ class Skipped:
     file: str
     problem: str  #: one line, e.g. "truncated FITS file (expected 161280 bytes, found 80000)"
     frame_in_file: int | None = None
+    index: int | None = None  #: input-sequence index of the first frame not read
+    frames: int | None = None  #: how many frame indices the skip leaves out (>= 1)
 
     def __str__(self) -> str:
         where = self.file if self.frame_in_file is None else f"{self.file}[{self.frame_in_file}]"

@@ -1,4 +1,8 @@
-"""Dark, flat and bad-pixel mask frames (``--dark``, ``--flat``, ``--mask``)."""
+"""Dark, flat and bad-pixel mask correction ("darkflat": ``--dark``, ``--flat``, ``--mask``).
+
+Named :class:`DarkFlat` so that "calibration" keeps one meaning in spotcli (the
+S-curve, :mod:`spotcli.calibrate`); ``Calibration`` stays as an alias.
+"""
 
 from __future__ import annotations
 
@@ -24,8 +28,8 @@ def _load(src, hdu, what: str) -> tuple[np.ndarray | None, str | None]:
 
 
 @dataclass
-class Calibration:
-    """Calibration applied to every frame: ``(data - dark) / flat``, bad pixels masked.
+class DarkFlat:
+    """Correction applied to every frame: ``(data - dark) / flat``, bad pixels masked.
 
     ``flat`` is normalised to mean 1 over its good pixels on load; flat pixels that
     are zero, negative or not finite become bad (and hold 1.0 so division is safe).
@@ -38,8 +42,8 @@ class Calibration:
     bad: np.ndarray | None = None
 
     @classmethod
-    def load(cls, dark=None, flat=None, mask=None, hdu=None) -> Calibration:
-        """Read the calibration frames (paths or 2-D arrays). Raises :class:`InputError`."""
+    def load(cls, dark=None, flat=None, mask=None, hdu=None) -> DarkFlat:
+        """Read the dark / flat / mask frames (paths or 2-D arrays). Raises :class:`InputError`."""
         d, d_name = _load(dark, hdu, "--dark")
         f, f_name = _load(flat, hdu, "--flat")
         m, m_name = _load(mask, hdu, "--mask")
@@ -106,3 +110,7 @@ class Calibration:
         if self.bad is not None:
             bad |= self.bad
         return data, bad
+
+
+#: Old name, kept so existing code keeps working.
+Calibration = DarkFlat

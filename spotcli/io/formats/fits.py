@@ -1,0 +1,232 @@
+"""FITS images and cubes (astropy): ``.fits .fit .fts``, gzip'ed, and ``.fz`` tiles.
+
+Planes are read one at a time through ``HDU.section`` (file seeks, no full
+read). Scaled integer data (``BSCALE``/``BZERO``, and the unsigned and signed-
+byte conventions) is read raw and scaled here in float64: astropy would scale a
+16-bit image in float32, which overflows for ``BSCALE = 1e300`` and loses
+precision for ``BZERO = 1e8`` (issue 9). ``BLANK`` pixels of integer data become
+NaN. ``SATURATE`` sets the full scale. Tile-compressed images (``.fz``,
+``CompImageHDU``) are decompressed by astropy; their header is the image header.
+``meta["header"]`` is the HDU's astropy ``Header`` (shared by its planes).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+
+import numpy as np
+
+from spotcli.errors import one_line
+from spotcli.io.formats.base import (
+    Opened,
+    Plane,
+    ReadError,
+    check_dtype,
+    quiet_warnings,
+    shape_text,
+)
+
+NAME = "fits"
+LABEL = "FITS"
+EXTENSIONS = (".fits", ".fit", ".fts", ".fits.gz", ".fit.gz", ".fts.gz", ".fz")
+BAD_MAGIC = "not a valid FITS file (it does not start with a SIMPLE card)"
+
+_META = ("DATE-OBS", "TIME-OBS", "MJD-OBS", "EXPTIME", "EXPOSURE")
+_STORED = {8: np.uint8, 16: np.int16, 32: np.int32, 64: np.int64}
+
+
+def sniff(head: bytes, name: str) -> bool:
+    if head.startswith(b"SIMPLE  ="):
+        return True
+    return head[:2] == b"\x1f\x8b" and name.lower().endswith(EXTENSIONS)
+
+
+def _open_hdul(path: str):
+    from astropy.io import fits
+
+    try:
+        with quiet_warnings():
+            return fits.open(
+                path,
+                memmap=False,
+                lazy_load_hdus=True,
+                mode="readonly",
+                do_not_scale_image_data=True,
+            )
+    except OSError as exc:
+        msg = one_line(exc)
+        if "END" in msg or "Empty or corrupt" in msg or "truncat" in msg.lower():
+            raise ReadError(f"truncated or corrupt FITS header ({msg})") from None
+        raise ReadError(f"not a valid FITS file ({msg})") from None
+    except Exception as exc:  # astropy raises several kinds on garbage
+        raise ReadError(f"not a valid FITS file ({type(exc).__name__}: {one_line(exc)})") from None
+
+
+def _is_image(h) -> bool:
+    return bool(getattr(h, "is_image", False)) and int(h.header.get("NAXIS", 0)) > 0
+
+
+def _kind(h) -> str:
+    name = type(h).__name__
+    return {"BinTableHDU": "a binary table", "TableHDU": "an ASCII table"}.get(name, name)
+
+
+def select_hdu(hdul, hdu):
+    """(index, HDU) of the requested HDU or the first one holding image data."""
+    if isinstance(hdu, str) and hdu.strip().lstrip("-").isdigit():
+        hdu = int(hdu)
+    with quiet_warnings():
+        if hdu is not None:
+            try:
+                h = hdul[hdu]
+            except (KeyError, IndexError):
+                n = len(hdul)
+                if isinstance(hdu, int):
+                    raise ReadError(f"HDU {hdu} does not exist (file has {n} HDUs)") from None
+                names = ", ".join(str(x.name) for x in hdul)
+                raise ReadError(f"no HDU named '{hdu}' (HDUs: {names})") from None
+            idx = hdul.index_of(hdu) if not isinstance(hdu, int) else hdu
+            if not getattr(h, "is_image", False):
+                raise ReadError(f"HDU {hdu} is {_kind(h)}, not an image")
+            if int(h.header.get("NAXIS", 0)) == 0:
+                raise ReadError(f"HDU {hdu} holds no data (NAXIS = 0)")
+            return idx, h
+        kinds = []
+        i = 0
+        while True:
+            try:
+                h = hdul[i]
+            except IndexError:
+                break
+            except Exception as exc:  # corrupt later header
+                if not kinds:
+                    raise
+                kinds.append(f"unreadable HDU {i} ({type(exc).__name__})")
+                break
+            if _is_image(h):
+                return i, h
+            kinds.append("empty primary" if i == 0 else _kind(h))
+            i += 1
+    raise ReadError(f"no image HDU (found: {', '.join(kinds) or 'nothing'})")
+
+
+def _layout(hdr):
+    """(shape as stored, shape squeezed to 2-D/3-D)."""
+    naxis = int(hdr["NAXIS"])
+    shape = tuple(int(hdr[f"NAXIS{k}"]) for k in range(naxis, 0, -1))
+    if any(s == 0 for s in shape):
+        raise ReadError(f"image HDU holds no data (shape {shape_text(shape)})")
+    keep = [k for k, s in enumerate(shape) if s != 1 or k >= len(shape) - 2]
+    squeezed = tuple(shape[k] for k in keep)
+    if len(squeezed) == 1:
+        raise ReadError(f"1-D data ({squeezed[0]} values), not an image")
+    if len(squeezed) > 3:
+        raise ReadError(
+            f"{len(squeezed)}-D data ({shape_text(shape)}) not supported: "
+            "expected a 2-D image or a 3-D cube"
+        )
+    return shape, squeezed
+
+
+def _scaling(hdr):
+    """(dtype name, bit depth, full scale, bscale, bzero, meta extras)."""
+    bitpix = int(hdr["BITPIX"])
+    bscale = float(hdr.get("BSCALE", 1.0))
+    bzero = float(hdr.get("BZERO", 0.0))
+    extras = {}
+    if bitpix < 0:
+        dtype, full = f"float{-bitpix}", np.inf
+        if bscale != 1.0 or bzero != 0.0:
+            extras = {"BSCALE": bscale, "BZERO": bzero}
+    else:
+        stored = _STORED.get(bitpix)
+        if stored is None:
+            raise ReadError(f"invalid BITPIX = {bitpix}")
+        info = np.iinfo(stored)
+        if bscale == 1.0 and bitpix > 8 and bzero == 2.0 ** (bitpix - 1):
+            dtype, full = f"uint{bitpix}", float(2**bitpix - 1)
+        elif bscale == 1.0 and bitpix == 8 and bzero == -128.0:
+            dtype, full = "int8", 127.0
+        else:
+            dtype = np.dtype(stored).name
+            full = max(bscale * info.min + bzero, bscale * info.max + bzero)
+            if bscale != 1.0 or bzero != 0.0:
+                extras = {"BSCALE": bscale, "BZERO": bzero}
+    sat = hdr.get("SATURATE")
+    if isinstance(sat, int | float) and not isinstance(sat, bool) and np.isfinite(sat):
+        full = float(sat)
+    return dtype, abs(bitpix), full, bscale, bzero, extras
+
+
+def _check_size(path: str, h) -> None:
+    try:
+        info = h.fileinfo()
+        start, span, size = int(info["datLoc"]), int(info["datSpan"]), int(h.size)
+    except Exception:
+        return  # compressed or unusual HDU: let the read itself fail
+    actual = os.path.getsize(path)
+    if actual < start + size:
+        raise ReadError(f"truncated FITS file (expected {start + span} bytes, found {actual})")
+
+
+def _gzipped(path: str) -> bool:
+    with open(path, "rb") as fh:
+        return fh.read(2) == b"\x1f\x8b"
+
+
+def _plain(v) -> bool:
+    return isinstance(v, str | int | float | bool)
+
+
+def load(path: str, hdu=None) -> Opened:
+    hdul = _open_hdul(path)
+    count = None
+    try:
+        with quiet_warnings():
+            idx, h = select_hdu(hdul, hdu)
+            hdr = h.header
+            shape, sq = _layout(hdr)
+            count = 1 if len(sq) == 2 else sq[0]
+            dtype, bits, full, bscale, bzero, extras = _scaling(hdr)
+            if type(h).__name__ in ("PrimaryHDU", "ImageHDU") and not _gzipped(path):
+                _check_size(path, h)
+            meta = {k: hdr[k] for k in _META if k in hdr and _plain(hdr[k])}
+            meta.update(extras, hdu=idx, dtype=dtype, bit_depth=bits, header=hdr)
+            is_int = int(hdr["BITPIX"]) > 0
+            blank = hdr.get("BLANK") if is_int else None
+            if not isinstance(blank, int) or isinstance(blank, bool):
+                blank = None
+    except ReadError as exc:
+        hdul.close()
+        exc.count = count
+        raise
+    except BaseException:
+        hdul.close()
+        raise
+    scaled = bscale != 1.0 or bzero != 0.0
+    frame_axis = None if len(sq) == 2 else next(k for k, s in enumerate(shape) if s != 1)
+
+    def planes(start: int = 0) -> Iterator[Plane]:
+        for i in range(start, count):
+            key = tuple(
+                slice(None) if k >= len(shape) - 2 else (i if k == frame_axis else 0)
+                for k in range(len(shape))
+            )
+            with quiet_warnings():
+                raw = np.asarray(h.section[key])
+            check_dtype(raw.dtype)
+            if raw.dtype.kind in "ui" and (scaled or blank is not None):
+                data = raw.astype(np.float64)
+                if blank is not None:
+                    data[raw == blank] = np.nan
+                if scaled:  # in float64: physical = BZERO + BSCALE * stored (FITS 4.0 eq. 3)
+                    data *= bscale
+                    data += bzero
+            elif scaled:
+                data = raw.astype(np.float64) * bscale + bzero
+            else:
+                data = raw
+            yield Plane(i, data, full, dict(meta))
+
+    return Opened(count, planes, hdul.close)
