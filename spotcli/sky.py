@@ -116,11 +116,14 @@ def _build_wcs(hdr):
                     )
                 return None, None
             cel = w.celestial
-            # one probe transform at the reference pixel: a singular CD matrix or an
-            # unknown frame fails here, once, not on every row
-            ra, dec = radec(
-                cel, np.array([cel.wcs.crpix[0] - 1.0]), np.array([cel.wcs.crpix[1] - 1.0])
-            )
+            m = cel.pixel_scale_matrix
+            if not np.isfinite(m).all() or abs(np.linalg.det(m)) <= 1e-12 * np.abs(m).max() ** 2:
+                raise ValueError("singular CD/PC matrix")
+            # probe transforms at and next to the reference pixel: an unknown frame or
+            # projection fails here, once, not on every row
+            px = cel.wcs.crpix[0] - 1.0 + np.array([0.0, 1.0])
+            py = cel.wcs.crpix[1] - 1.0 + np.array([0.0, 1.0])
+            ra, dec = radec(cel, px, py)
             if not (np.isfinite(ra).all() and np.isfinite(dec).all()):
                 raise ValueError("the reference pixel does not map to the sky")
     except Exception as exc:

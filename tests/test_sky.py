@@ -1,0 +1,216 @@
+"""Sky coordinates and frame times (spotcli.sky) against an independent
+gnomonic deprojection, astropy's own pixel_to_world, and astropy.time."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from spotcli.sky import frame_time, frame_wcs, radec, wcs_summary
+
+fits = pytest.importorskip("astropy.io.fits")
+DATA = Path(__file__).resolve().parent / "data"
+MAS = 1.0 / 3.6e6  # degrees
+
+
+def _tan_header(ctype=("RA---TAN", "DEC--TAN"), crval=(83.8221, -5.3911), rot=20.0, extra=None):
+    """A TAN WCS on the SEP test image's own header: 0.5"/px, rotated ``rot``, x flipped."""
+    h = fits.getheader(DATA / "sep" / "image.fits")
+    for k in ("CRPIX1", "CRPIX2", "CRVAL1", "CRVAL2", "CDELT1", "CDELT2", "CTYPE1", "CTYPE2"):
+        del h[k]
+    s, r = 0.5 / 3600.0, np.radians(rot)
+    cd = s * np.array([[-np.cos(r), np.sin(r)], [np.sin(r), np.cos(r)]])
+    h.update(
+        CTYPE1=ctype[0],
+        CTYPE2=ctype[1],
+        CRPIX1=128.5,
+        CRPIX2=130.25,
+        CRVAL1=crval[0],
+        CRVAL2=crval[1],
+        CD1_1=cd[0, 0],
+        CD1_2=cd[0, 1],
+        CD2_1=cd[1, 0],
+        CD2_2=cd[1, 1],
+        CUNIT1="deg",
+        CUNIT2="deg",
+    )
+    h.update(extra or {})
+    return h, cd
+
+
+def _gnomonic(h, cd, x, y):
+    """Plain TAN deprojection (Calabretta & Greisen 2002, A&A 395, 1077, §5.1.3),
+    0-based pixels -> (lon, lat) degrees in the header's own frame."""
+    p = np.stack([x + 1.0 - h["CRPIX1"], y + 1.0 - h["CRPIX2"]])
+    xi, eta = np.radians(cd @ p)
+    a0, d0 = np.radians(h["CRVAL1"]), np.radians(h["CRVAL2"])
+    rho = np.hypot(xi, eta)
+    c = np.arctan(rho)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dec = np.arcsin(
+            np.cos(c) * np.sin(d0) + np.where(rho > 0, eta * np.sin(c) / rho, 0.0) * np.cos(d0)
+        )
+    ra = a0 + np.arctan2(
+        xi * np.sin(c), rho * np.cos(d0) * np.cos(c) - eta * np.sin(d0) * np.sin(c)
+    )
+    return np.degrees(ra) % 360.0, np.degrees(dec)
+
+
+def _sep(a, b):
+    from astropy.coordinates import SkyCoord
+
+    return SkyCoord(a[0], a[1], unit="deg").separation(SkyCoord(b[0], b[1], unit="deg")).deg
+
+
+XY = (np.array([0.0, 17.3, 128.5, 255.0, 200.25]), np.array([0.0, 240.1, 64.0, 255.0, 3.75]))
+
+
+def test_icrs_tan_against_plain_gnomonic():
+    h, cd = _tan_header(extra={"RADESYS": "ICRS"})
+    w, warn = frame_wcs({"header": h})
+    assert warn is None and w is not None
+    ra, dec = radec(w, *XY)
+    assert _sep((ra, dec), _gnomonic(h, cd, *XY)).max() < 0.1 * MAS
+    # origin 0: the 0-based pixel CRPIX - 1 is the reference point
+    r0, d0 = radec(w, np.array([127.5]), np.array([129.25]))
+    assert _sep((r0, d0), ([83.8221], [-5.3911])).max() < 0.01 * MAS
+
+
+def test_galactic_and_ecliptic_wcs_give_icrs():
+    from astropy.coordinates import SkyCoord
+    from astropy.wcs import WCS
+
+    h, cd = _tan_header(("GLON-TAN", "GLAT-TAN"), (30.0, 1.2))
+    w, warn = frame_wcs({"header": h})
+    assert warn is None
+    ra, dec = radec(w, *XY)
+    lon, lat = _gnomonic(h, cd, *XY)
+    truth = SkyCoord(lon, lat, unit="deg", frame="galactic").icrs
+    assert _sep((ra, dec), (truth.ra.deg, truth.dec.deg)).max() < 0.1 * MAS
+    assert np.abs(ra - lon).max() > 1.0  # really converted, not the galactic numbers
+    ref = WCS(h).pixel_to_world(*XY).icrs
+    assert _sep((ra, dec), (ref.ra.deg, ref.dec.deg)).max() < 0.01 * MAS
+    he, _ = _tan_header(("ELON-TAN", "ELAT-TAN"), (120.0, -3.0))
+    we, warn = frame_wcs({"header": he})
+    assert warn is None
+    ra, dec = radec(we, *XY)
+    ref = WCS(he).pixel_to_world(*XY).icrs
+    assert _sep((ra, dec), (ref.ra.deg, ref.dec.deg)).max() < 0.01 * MAS
+
+
+def test_fk5_is_converted_to_icrs():
+    h, cd = _tan_header(extra={"RADESYS": "FK5", "EQUINOX": 2000.0})
+    w, _ = frame_wcs({"header": h})
+    ra, dec = radec(w, *XY)
+    fk5 = _gnomonic(h, cd, *XY)
+    d = _sep((ra, dec), fk5)
+    assert (d > 5 * MAS).all() and (d < 40 * MAS).all()  # the FK5 -> ICRS frame bias (~20 mas)
+
+
+def test_no_or_broken_wcs():
+    h = fits.getheader(DATA / "sep" / "image.fits")  # a linear pixel WCS, not celestial
+    assert frame_wcs({"header": h}) == (None, None)
+    assert frame_wcs({}) == (None, None)
+    singular, _ = _tan_header()
+    for k in ("CD1_1", "CD1_2", "CD2_1", "CD2_2"):
+        singular[k] = 1e-4  # rank 1
+    w, warn = frame_wcs({"header": singular})
+    assert w is None and warn.startswith("unusable celestial WCS") and "\n" not in warn
+    bad, _ = _tan_header(("RA---QQQ", "DEC--QQQ"))
+    w, warn = frame_wcs({"header": bad})
+    assert w is None and "no ra, dec" in warn
+
+
+def test_nan_positions_and_summary():
+    h, _ = _tan_header(extra={"RADESYS": "ICRS"})
+    w, _ = frame_wcs({"header": h})
+    ra, dec = radec(w, np.array([np.nan, 3.0]), np.array([1.0, 4.0]))
+    assert np.isnan(ra[0]) and np.isnan(dec[0]) and np.isfinite(ra[1])
+    assert radec(w, np.empty(0), np.empty(0))[0].shape == (0,)
+    s = wcs_summary(w)
+    json.dumps(s)
+    assert s["ctype"] == ["RA---TAN", "DEC--TAN"]
+    assert s["pixel_scale_arcsec"] == pytest.approx([0.5, 0.5])
+    assert s["crpix"] == [128.5, 130.25]
+
+
+# ---------------------------------------------------------------------- time
+
+
+def _mjd(text, scale="utc", plus_s=0.0):
+    from astropy.time import Time, TimeDelta
+
+    return (Time(text, scale=scale) + TimeDelta(plus_s, format="sec")).utc.mjd
+
+
+@pytest.mark.parametrize(
+    "cards, expected",
+    [
+        (
+            {"DATE-OBS": "2021-03-04T05:06:07.25", "EXPTIME": 30.0},
+            _mjd("2021-03-04T05:06:07.25", plus_s=15),
+        ),
+        (  # DATE-AVG wins over DATE-OBS + EXPTIME
+            {"DATE-AVG": "2021-03-04T05:10:00", "DATE-OBS": "2021-03-04T05:06:07", "EXPTIME": 30.0},
+            _mjd("2021-03-04T05:10:00"),
+        ),
+        (
+            {"DATE-BEG": "2021-03-04T05:06:07", "TELAPSE": 8.0},
+            _mjd("2021-03-04T05:06:07", plus_s=4),
+        ),
+        (
+            {"DATE-OBS": "2021-03-04T05:06:07", "EXPTIME": 10.0, "TIMESYS": "TT"},
+            _mjd("2021-03-04T05:06:07", "tt", 5),
+        ),
+        (
+            {"DATE-OBS": "2021-03-04T05:06:07", "EXPTIME": 10.0, "TIMESYS": "TAI"},
+            _mjd("2021-03-04T05:06:07", "tai", 5),
+        ),
+        (  # GPS = TAI - 19 s
+            {"DATE-OBS": "2021-03-04T05:06:07", "TIMESYS": "GPS"},
+            _mjd("2021-03-04T05:06:07", "tai", 19),
+        ),
+        (
+            {"DATE-OBS": "2021-03-04", "TIME-OBS": "05:06:07", "EXPTIME": 2.0},
+            _mjd("2021-03-04T05:06:07", plus_s=1),
+        ),
+        ({"MJD-OBS": 59277.25, "EXPTIME": 86.4}, 59277.25 + 0.0005),
+        ({"MJD-AVG": 59277.5, "MJD-OBS": 59277.25}, 59277.5),
+        (
+            {"DATE-OBS": "2021-03-04T05:06:07", "DATE-END": "2021-03-04T05:06:17"},
+            _mjd("2021-03-04T05:06:12"),
+        ),
+    ],
+)
+def test_mjd_matches_astropy_time(cards, expected):
+    t = frame_time({"header": fits.Header(cards)}, None, 0)
+    assert t["mjd"] == pytest.approx(expected, abs=1e-9 / 86400 * 1e3)  # 1 µs
+    if "DATE-OBS" in cards:
+        assert t["date_obs"] == cards["DATE-OBS"]
+
+
+def test_sep_image_time_old_date_format():
+    # DATE-OBS='26/10/92' has no time of day: MJD-OBS (+ EXPTIME/2) is the timestamp
+    h = fits.getheader(DATA / "sep" / "image.fits")
+    t = frame_time({"header": h}, None, 0)
+    assert t["date_obs"] == "26/10/92"
+    assert t["mjd"] == pytest.approx(48921.62787 + 600 / 86400, abs=1e-9)
+    # with a TIME-OBS the old date form is a timestamp (19YY)
+    h["TIME-OBS"] = "03:04:08"
+    assert frame_time({"header": h}, None, 0)["mjd"] == pytest.approx(
+        _mjd("1992-10-26T03:04:08", plus_s=600)
+    )
+
+
+def test_time_s_and_missing_times():
+    assert frame_time({}, 25.0, 10) == {"time_s": 0.4}
+    assert frame_time({"fps": 50.0}, None, 5) == {"time_s": 0.1}
+    assert frame_time({"fps": 50.0}, 10.0, 5) == {"time_s": 0.5}  # --frame-rate wins
+    assert frame_time({}, None, 3) == {}
+    unknown = fits.Header({"DATE-OBS": "2021-03-04T05:06:07", "TIMESYS": "LOCAL"})
+    assert frame_time({"header": unknown}, None, 0) == {"date_obs": "2021-03-04T05:06:07"}
+    garbage = fits.Header({"DATE-OBS": "yesterday", "MJD-OBS": 59000.0})
+    assert frame_time({"header": garbage}, None, 0)["mjd"] == 59000.0
+    flat = {"DATE-OBS": "2021-03-04T05:06:07", "EXPTIME": 4.0}  # io's plain meta keys
+    assert frame_time(flat, None, 0)["mjd"] == pytest.approx(_mjd("2021-03-04T05:06:07", plus_s=2))
