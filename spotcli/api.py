@@ -145,6 +145,18 @@ def _params(method, params, parse_params) -> dict:
     return out
 
 
+def _warn(text: str) -> None:
+    """Issue a :class:`SpotcliWarning` attributed to the caller's line (the
+    first frame outside the spotcli package)."""
+    import sys
+
+    level, f = 2, sys._getframe(1)
+    while f is not None and f.f_globals.get("__name__", "").split(".")[0] == "spotcli":
+        level += 1
+        f = f.f_back
+    warnings.warn(text, SpotcliWarning, stacklevel=level)
+
+
 def _sources(source) -> list:
     import numpy as np
 
@@ -213,7 +225,7 @@ def _run(source, method, params: dict, settings: dict):
 
     def warn(text: str) -> None:
         messages.append(text)
-        warnings.warn(text, SpotcliWarning, stacklevel=4)
+        _warn(text)
 
     result = pipeline.execute(
         inputs,
@@ -230,7 +242,7 @@ def _run(source, method, params: dict, settings: dict):
         where = s.file if s.frame_in_file is None else f"{s.file} frame {s.frame_in_file}"
         text = f"{where}: {s.problem}"
         skipped.append(text)
-        warnings.warn(f"skipped {text}", SpotcliWarning, stacklevel=3)
+        _warn(f"skipped {text}")
     table = result.table
     table.attrs.update(
         frames=result.frames,
