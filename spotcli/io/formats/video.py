@@ -32,12 +32,14 @@ def sniff(head: bytes, name: str) -> bool:
 
 
 def _capture(cv2, path: str):
-    backend = cv2.CAP_FFMPEG if hasattr(cv2, "CAP_FFMPEG") else cv2.CAP_ANY
+    """FFmpeg when OpenCV has it (no fallback: OpenCV's own AVI parser prints to
+    stderr on damaged files), else whatever backend OpenCV picks."""
     with quiet_cv2(cv2):
-        cap = cv2.VideoCapture(path, backend)
-        if not cap.isOpened() and backend != cv2.CAP_ANY:
-            cap = cv2.VideoCapture(path, cv2.CAP_ANY)
-    return cap
+        try:
+            ffmpeg = cv2.videoio_registry.hasBackend(cv2.CAP_FFMPEG)
+        except Exception:
+            ffmpeg = False
+        return cv2.VideoCapture(path, cv2.CAP_FFMPEG if ffmpeg else cv2.CAP_ANY)
 
 
 def load(path: str, hdu=None) -> Opened:
