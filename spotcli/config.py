@@ -15,19 +15,24 @@
     window = 9
 
 Command-line flags override the file. Keys use the option names with ``_``
-or ``-`` (``read-noise`` = ``read_noise``).
+or ``-`` (``read-noise`` = ``read_noise``). Every value is checked when the
+file is read, like the flag it stands for; a bad one is a
+:class:`ConfigError` naming the file, the section and the key.
 """
 
 from __future__ import annotations
 
 import os
 
+from spotcli.errors import ConfigError, SpotcliError
+from spotcli.settings import names
+
 DEFAULT_NAME = "spotcli.toml"
-CAMERA_KEYS = ("gain", "read_noise", "offset", "saturation", "pixel_size")
+#: keys of [camera]: the camera settings of spotcli.settings
+CAMERA_KEYS = tuple(names("camera"))
 
 
-class ConfigError(Exception):
-    pass
+__all__ = ["ConfigError", "apply_config", "default_map", "find_config", "load_config"]
 
 
 def find_config(path: str | None) -> str | None:
@@ -45,35 +50,82 @@ def load_config(path: str) -> dict:
         with open(path, "rb") as fh:
             return tomllib.load(fh)
     except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found") from None
+        raise ConfigError(path, "config file not found") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        raise ConfigError(path, f"not valid TOML ({exc})") from None
 
 
-def default_map(cfg: dict, commands: dict[str, set[str]], path: str) -> dict:
+def default_map(cfg: dict, commands: dict[str, set[str]], path: str, convert=None) -> dict:
     """Turn a config into click's ``default_map`` ``{command: {param: value}}``.
 
     ``commands`` maps each command name to its parameter names. Unknown
-    sections or keys are errors (a typo must not be silently ignored)."""
+    sections or keys are errors (a typo must not be silently ignored).
+    ``convert(command, key, value)`` checks one value (raising SpotcliError or
+    ValueError); the error is re-raised as :class:`ConfigError` naming ``path``,
+    the section and the key."""
     out: dict[str, dict] = {name: {} for name in commands}
     camera = {k.replace("-", "_"): v for k, v in cfg.get("camera", {}).items()}
     for key in camera:
         if key not in CAMERA_KEYS:
             raise ConfigError(
-                f"{path}: unknown key '{key}' in [camera] (known: {', '.join(CAMERA_KEYS)})"
+                path, f"unknown key '{key}' in [camera] (known: {', '.join(CAMERA_KEYS)})"
             )
     for name, params in commands.items():
-        out[name].update({k: v for k, v in camera.items() if k in params})
+        for k, v in camera.items():
+            if k in params:
+                out[name][k] = _checked(convert, path, "camera", name, k, v)
     for section, values in cfg.items():
         if section == "camera":
             continue
         if section not in commands or not isinstance(values, dict):
             raise ConfigError(
-                f"{path}: unknown section [{section}] (known: camera, {', '.join(commands)})"
+                path, f"unknown section [{section}] (known: camera, {', '.join(commands)})"
             )
         for key, value in values.items():
             k = key.replace("-", "_")
             if k not in commands[section]:
-                raise ConfigError(f"{path}: [{section}] has no option '{key}'")
-            out[section][k] = value
+                raise ConfigError(path, f"[{section}] has no option '{key}'")
+            out[section][k] = _checked(convert, path, section, section, k, value)
     return out
+
+
+def _checked(convert, path, section: str, command: str, key: str, value):
+    if convert is None:
+        return value
+    try:
+        return convert(command, key, value)
+    except SpotcliError as exc:
+        raise ConfigError(path, f"[{section}] {key}: {exc.problem}") from None
+    except ValueError as exc:
+        raise ConfigError(path, f"[{section}] {key}: {exc}") from None
+
+
+def apply_config(ctx, path: str | None, commands: dict) -> str | None:
+    """Load the config (``path`` or ./spotcli.toml), check every value against
+    the click option of ``commands`` it sets, and install it as
+    ``ctx.default_map``. Returns the path used (``None``: no config)."""
+    import click
+
+    path = find_config(path)
+    if not path:
+        return None
+    params = {name: {p.name: p for p in cmd.params} for name, cmd in commands.items()}
+
+    def convert(command, key, value):
+        from spotcli.settings import BY_NAME
+
+        param = params[command][key]
+        try:
+            if getattr(param, "multiple", False) and not isinstance(value, list | tuple):
+                value = [value]
+            v = param.type_cast_value(ctx, value)
+        except click.BadParameter as exc:
+            raise ValueError(exc.message) from None
+        if key in BY_NAME:
+            BY_NAME[key].coerce(v)
+        return v
+
+    ctx.default_map = default_map(
+        load_config(path), {n: set(p) for n, p in params.items()}, path, convert
+    )
+    return path

@@ -11,6 +11,7 @@ Exit codes, the same for every command:
 - 1: finished, but inputs were skipped (each named);
 - 2: usage error, nothing written (bad option, parameter, config, missing
   input / calibration / positions file, empty folder, unusable output path);
+- 3: internal error (a bug); one line, ``SPOTCLI_DEBUG=1`` shows the traceback;
 - 130: interrupted (Ctrl-C / SIGTERM); what was done is kept in a partial file.
 """
 
@@ -18,7 +19,7 @@ from __future__ import annotations
 
 import os
 
-EXIT_OK, EXIT_SKIPPED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_SKIPPED, EXIT_USAGE, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
 def one_line(text: object, limit: int = 300) -> str:
@@ -30,8 +31,6 @@ def one_line(text: object, limit: int = 300) -> str:
 class SpotcliError(Exception):
     """Base class. ``where`` is a file path or parameter name (or ``None``);
     ``str(e) == f"{where}: {problem}"``."""
-
-    exit_code = EXIT_USAGE
 
     def __init__(self, where: str | os.PathLike | None, problem: str):
         self.where = None if where is None else os.fspath(where)
@@ -74,4 +73,17 @@ class CalibrationError(SpotcliError):
 class Interrupted(SpotcliError):
     """The run was interrupted; ``where`` names the partial output (if any)."""
 
-    exit_code = EXIT_INTERRUPTED
+
+#: The one mapping from error class to exit code (most specific class first).
+EXIT_CODES: dict[type, int] = {Interrupted: EXIT_INTERRUPTED, SpotcliError: EXIT_USAGE}
+
+
+def exit_code(exc: BaseException) -> int:
+    """The exit code for ``exc``: :data:`EXIT_CODES`, 130 for KeyboardInterrupt,
+    :data:`EXIT_INTERNAL` for anything else."""
+    if isinstance(exc, KeyboardInterrupt):
+        return EXIT_INTERRUPTED
+    for cls, code in EXIT_CODES.items():
+        if isinstance(exc, cls):
+            return code
+    return EXIT_INTERNAL

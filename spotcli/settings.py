@@ -128,13 +128,6 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("min_area", int, 5, "Minimum component area (px).", Bounds(low=1)),
     Setting("max_area", int, None, "Maximum component area (px).", Bounds(low=1)),
     Setting(
-        "saturation",
-        float,
-        None,
-        "Saturation level (ADU); default: SATURATE header or dtype maximum.",
-        group="camera",
-    ),
-    Setting(
         "window",
         WINDOW,
         "auto",
@@ -145,6 +138,13 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("gain", float, 1.0, "Camera gain (e-/ADU).", P, group="camera"),
     Setting("read_noise", float, 0.0, "Read noise (e- RMS).", NN, group="camera"),
     Setting("offset", float, 0.0, "Bias offset (ADU).", group="camera"),
+    Setting(
+        "saturation",
+        float,
+        None,
+        "Saturation level (ADU); default: SATURATE header or dtype maximum.",
+        group="camera",
+    ),
     Setting(
         "pixel_size",
         float,

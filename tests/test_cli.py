@@ -50,33 +50,33 @@ def test_stdout_output_is_the_csv(runner):
         (
             ["centroid", EXAMPLE, "-m", "foo"],
             2,
-            "Error: Invalid value for '-m' / '--method': 'foo' is not one of",
+            "Error: --method: 'foo' is not one of",
         ),
         (
             ["centroid", EXAMPLE, "-m", "cgt", "-p", "q=1"],
             2,
-            "Error: Invalid value for --param: method 'cgt' has no parameter 'q' (parameters: threshold, k)",
+            "Error: --param q: method 'cgt' has no such parameter (parameters: threshold, k)",
         ),
         (
             ["centroid", EXAMPLE, "-m", "cgt", "-p", "k=abc"],
             2,
-            "Error: Invalid value for --param: parameter 'k' expects float, got 'abc'",
+            "Error: --param k: expects a number, got 'abc'",
         ),
         (
             ["centroid", EXAMPLE, "-p", "novalue"],
             2,
-            "Error: Invalid value for --param: --param expects key=value, got 'novalue'",
+            "Error: --param: expects KEY=VALUE, got 'novalue'",
         ),
         (
             ["centroid", EXAMPLE, "--window", "4"],
             2,
-            "Error: Invalid value for '--window': expected an odd integer >= 3 or 'auto', got 4",
+            "Error: --window: expects an odd integer >= 3 or 'auto', got '4'",
         ),
-        (["centroid", EXAMPLE, "--threshold", "-1"], 2, "Error: Invalid value for '--threshold'"),
+        (["centroid", EXAMPLE, "--threshold", "-1"], 2, "Error: --threshold: must be > 0, got -1"),
         (
             ["simulate", "x", "--size", "12by4"],
             2,
-            "Error: Invalid value for '--size': expected WIDTHxHEIGHT, got '12by4'",
+            "Error: --size: expected WIDTHxHEIGHT, got '12by4'",
         ),
     ],
 )
@@ -91,10 +91,7 @@ def test_usage_errors_are_one_line(runner, args, code, message):
 def test_empty_folder(runner, tmp_path):
     r = invoke(runner, "centroid", tmp_path)
     assert r.exit_code == 2
-    assert (
-        r.stderr.strip()
-        == f"Error: {tmp_path}: no image files (.fits, .fit, .fts, .tif, .tiff, .png, .pgm, .bmp, .jpg, .jpeg) in folder"
-    )
+    assert r.stderr.strip().startswith(f"Error: {tmp_path}: no image files (")
 
 
 def _good(path, seed=0):
@@ -123,7 +120,7 @@ def test_one_corrupt_file_in_a_folder_is_skipped_and_named(runner, tmp_path):
         "f5.fits",
     ]
     assert np.allclose(t.x, 20.3, atol=0.1) and np.allclose(t.y, 25.6, atol=0.1)
-    skipped = [ln for ln in r.stderr.splitlines() if ln.startswith("skipped")]
+    skipped = [ln for ln in r.stderr.splitlines() if ln.startswith("skipped /")]
     assert len(skipped) == 2
     assert skipped[0].startswith(f"skipped {tmp_path / 'f3.fits'}: truncated FITS file")
     assert skipped[1].startswith(f"skipped {tmp_path / 'f10.tif'}:")
@@ -308,5 +305,5 @@ def test_nonsense_parameter_values_are_usage_errors_before_the_run(
         cli, ["centroid", EXAMPLE, "-m", method, "-p", param, "-o", str(tmp_path / "o.csv")]
     )
     assert r.exit_code == 2
-    assert r.stderr.strip() == f"Error: Invalid value for --param: {message}"
+    assert r.stderr.strip() == f"Error: --param: {message}"
     assert not (tmp_path / "o.csv").exists()

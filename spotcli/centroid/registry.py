@@ -14,41 +14,58 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from spotcli.errors import ParameterError
 from spotcli.flags import Flag
+from spotcli.validate import Bounds, coerce
 
 
 @dataclass(frozen=True)
 class Param:
+    """One method parameter, declared once: default, type, and what values it
+    may take (checked in :meth:`check`, for ``--param``, the API and the config).
+
+    ``low``/``high`` bound numbers (inclusive unless ``low_open``/``high_open``),
+    ``odd`` asks for an odd integer, ``choices`` lists the allowed values, NaN and
+    ±inf are refused. A ``None`` default means "unset" (``none``/``auto``/empty
+    on the command line)."""
+
     name: str
     default: object
     help: str
     type: type = float
     choices: tuple | None = None
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    odd: bool = False
 
-    def parse(self, text: str):
-        """Convert a ``--param`` string; raise ValueError naming the parameter."""
-        if self.type is bool:
-            low = text.strip().lower()
-            if low in ("1", "true", "yes", "on"):
-                return True
-            if low in ("0", "false", "no", "off"):
-                return False
-            raise ValueError(f"parameter '{self.name}' expects true/false, got '{text}'")
-        if self.type in (int, float) and text.strip().lower() in ("none", "auto", ""):
-            if self.default is None:
+    @property
+    def bounds(self) -> Bounds:
+        return Bounds(
+            low=self.low,
+            high=self.high,
+            low_open=self.low_open,
+            high_open=self.high_open,
+            odd=self.odd,
+            choices=self.choices,
+            nullable=self.default is None,
+        )
+
+    def check(self, value):
+        """``value`` (text or a value) converted and checked; raises
+        :class:`ParameterError` ``("param:<name>", problem)``."""
+        if isinstance(value, str) and self.type is not str:
+            if self.default is None and value.strip().lower() in ("none", "auto", ""):
                 return None
         try:
-            value = self.type(text)
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"parameter '{self.name}' expects {self.type.__name__}, got '{text}'"
-            ) from None
-        if self.choices is not None and value not in self.choices:
-            raise ValueError(
-                f"parameter '{self.name}' must be one of {', '.join(map(str, self.choices))},"
-                f" got '{text}'"
-            )
-        return value
+            return coerce(f"param:{self.name}", value, self.type, self.bounds)
+        except ParameterError as exc:
+            raise ParameterError(f"param:{self.name}", exc.problem) from None
+
+    def parse(self, text: str):
+        """Convert a ``--param`` string (see :meth:`check`)."""
+        return self.check(text)
 
 
 @dataclass(frozen=True)
@@ -60,17 +77,22 @@ class Method:
     equation: str
     params: tuple[Param, ...] = ()
     family: str = ""
-    #: optional ``calibrate(batch, **params) -> dict``: called once by the pipeline
-    #: on the first frame (or ``--calibration-frames``) to fill parameters the
-    #: user left unset (e.g. the template sigma of ``tc``); the values used are
-    #: recorded in the run's sidecar JSON.
-    calibrate: Callable | None = None
+    #: optional ``tune(batch, **params) -> dict``: called by the pipeline on the
+    #: first spots (or ``--tune-frames``) to fill parameters the user left unset
+    #: (e.g. the template sigma of ``tc``); the values used are recorded in the
+    #: run's sidecar JSON. (Not the S-curve ``calibrate``, nor darkflat correction.)
+    tune: Callable | None = None
     #: ``--window auto`` cutout side = component bounding box × ``window_scale`` +
     #: margin (1 for spot methods; ISO 11146 integrates over 3 beam diameters)
     window_scale: float = 1.0
 
     def defaults(self) -> dict:
         return {p.name: p.default for p in self.params}
+
+    @property
+    def calibrate(self) -> Callable | None:
+        """Old name of :attr:`tune` (read-only, for callers not yet renamed)."""
+        return self.tune
 
 
 REGISTRY: dict[str, Method] = {}
@@ -86,7 +108,7 @@ def register(
     paper: str,
     equation: str = "",
     params: tuple[Param, ...] = (),
-    calibrate: Callable | None = None,
+    tune: Callable | None = None,
     window_scale: float = 1.0,
 ):
     """Decorator adding ``func`` to the registry under ``name``."""
@@ -96,7 +118,7 @@ def register(
             raise ValueError(f"method '{name}' registered twice")
         family = func.__module__.rsplit(".", 1)[-1]
         REGISTRY[name] = Method(
-            name, func, summary, paper, equation, tuple(params), family, calibrate, window_scale
+            name, func, summary, paper, equation, tuple(params), family, tune, window_scale
         )
         return func
 
@@ -111,40 +133,59 @@ def methods() -> dict[str, Method]:
 
 
 def get(name: str) -> Method:
+    """The method ``name``; :class:`ParameterError` ``("method", ...)`` if unknown."""
     reg = methods()
     if name not in reg:
-        raise ValueError(f"unknown method '{name}'; choose from: {', '.join(sorted(reg))}")
+        raise ParameterError(
+            "method", f"unknown method '{name}'; choose from: {', '.join(sorted(reg))}"
+        )
     return reg[name]
 
 
 def parse_params(method: Method, items) -> dict:
-    """``["k=v", ...]`` or a mapping → validated keyword arguments."""
+    """``["k=v", ...]`` or a mapping → checked keyword arguments (each value
+    through :meth:`Param.check`); :class:`ParameterError` naming the parameter."""
     known = {p.name: p for p in method.params}
     out = {}
     pairs = items.items() if isinstance(items, dict) else [_split(s) for s in items]
     for key, value in pairs:
         if key not in known:
             hint = ", ".join(known) if known else "none"
-            raise ValueError(
-                f"method '{method.name}' has no parameter '{key}' (parameters: {hint})"
+            raise ParameterError(
+                f"param:{key}", f"method '{method.name}' has no such parameter (parameters: {hint})"
             )
-        out[key] = known[key].parse(value) if isinstance(value, str) else value
+        out[key] = known[key].check(value)
     return out
 
 
 def check(name: str, **params) -> None:
-    """Run ``name`` once on a synthetic spot so that a nonsense parameter value
-    (``sigma=-1``) raises its ValueError before a run, not once per frame."""
+    """Check ``params`` against their declarations, then run ``name`` once on a
+    synthetic spot so that a value only the method itself can refuse raises
+    before a run, not once per frame (as :class:`ParameterError`)."""
     from spotcli.batch import from_cutouts
 
+    method = get(name)
+    parse_params(method, params)
     yy, xx = np.mgrid[0:9, 0:9]
     spot = 10.0 + 1e3 * np.exp(-((xx - 4.2) ** 2 + (yy - 3.9) ** 2) / 2.0)
-    run(name, from_cutouts(spot, background=10.0, noise=1.0), **params)
+    try:
+        run(name, from_cutouts(spot, background=10.0, noise=1.0), **params)
+    except ParameterError:
+        raise
+    except ValueError as exc:
+        raise ParameterError("params", str(exc)) from None
+
+
+def resolve(name: str, items) -> dict:
+    """``--param`` items of method ``name`` parsed and checked (see :func:`check`)."""
+    parsed = parse_params(get(name), items)
+    check(name, **parsed)
+    return parsed
 
 
 def _split(item: str) -> tuple[str, str]:
     if "=" not in item:
-        raise ValueError(f"--param expects key=value, got '{item}'")
+        raise ParameterError("params", f"expects KEY=VALUE, got '{item}'")
     key, value = item.split("=", 1)
     return key.strip(), value.strip()
 
