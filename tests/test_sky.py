@@ -214,3 +214,43 @@ def test_time_s_and_missing_times():
     assert frame_time({"header": garbage}, None, 0)["mjd"] == 59000.0
     flat = {"DATE-OBS": "2021-03-04T05:06:07", "EXPTIME": 4.0}  # io's plain meta keys
     assert frame_time(flat, None, 0)["mjd"] == pytest.approx(_mjd("2021-03-04T05:06:07", plus_s=2))
+
+
+# ------------------------------------------------ real time in repeatability
+
+
+def _plain_adev(series, m):
+    """Overlapping Allan deviation by loops over a time grid with NaN gaps."""
+    blocks = [np.mean(series[i : i + m]) for i in range(len(series) - m + 1)]
+    d = [blocks[i + m] - blocks[i] for i in range(len(blocks) - m)]
+    d = [v for v in d if np.isfinite(v)]
+    return np.sqrt(0.5 * np.mean(np.square(d)))
+
+
+@pytest.mark.parametrize("col, scale", [("time_s", 1.0), ("mjd", 1 / 86400.0)])
+def test_repeatability_uses_real_time(col, scale):
+    pd = pytest.importorskip("pandas")
+    from spotcli.calibrate.repeatability import repeatability
+
+    rng = np.random.default_rng(5)
+    n = 64
+    frames = np.arange(n)
+    slots = frames + (frames >= 32)  # the camera dropped one frame after frame 31
+    t = 0.1 * slots
+    x = 10 + 0.05 * rng.standard_normal(n)
+    y = 20 + 0.05 * rng.standard_normal(n)
+    table = pd.DataFrame(
+        {"frame": frames, "x": x, "y": y, "flag": 0, col: 59000.0 * (col == "mjd") + t * scale}
+    )
+    _, stats = repeatability(table)
+    assert stats.attrs["frame_interval_s"] == pytest.approx(0.1, abs=1e-5)  # mjd: ~1 µs
+    assert stats.attrs["tau_s"][4] == pytest.approx(0.4, abs=1e-4)
+    assert stats["duration_s"][0] == pytest.approx(6.4, abs=1e-6)
+    grid = np.full(n + 1, np.nan)
+    grid[slots] = x
+    for m in (1, 2, 4, 8):
+        assert stats[f"adev_x_{m}"][0] == pytest.approx(_plain_adev(grid, m), rel=1e-9)
+    # without times: the frame index is the grid (the gap is invisible)
+    _, plain = repeatability(table.drop(columns=[col]))
+    assert "tau_s" not in plain.attrs and "duration_s" not in plain
+    assert plain["adev_x_1"][0] == pytest.approx(_plain_adev(x, 1), rel=1e-9)

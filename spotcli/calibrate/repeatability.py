@@ -16,6 +16,12 @@ Interpretations (noted here, as the papers leave them open):
   ``σ²(m) = ½ ⟨(ȳ_{i+m} - ȳ_i)²⟩`` over block means of ``m`` consecutive
   frames. White noise gives ``σ(m) = σ/√m``; drift makes it rise with ``m``.
   A block containing a missed frame is left out.
+* Real time: when the table has per-frame times (``mjd``, else ``time_s``),
+  the samples sit on the time grid (slot = round((t − t_first) / Δt), Δt the
+  median frame interval) instead of the frame index, so frames dropped by the
+  camera are gaps, not neighbours; ``stats.attrs["frame_interval_s"]`` is Δt,
+  ``stats.attrs["tau_s"]`` maps each ``m`` of the ``adev_*_<m>`` columns to
+  ``τ = m·Δt`` seconds, and ``duration_s`` is each track's time span.
 
 Pixel convention: 0-based, pixel centres on integers, x = column, y = row.
 """
@@ -33,6 +39,26 @@ def usable(table):
     ok = np.isfinite(table["x"].to_numpy(float)) & np.isfinite(table["y"].to_numpy(float))
     ok &= (np.asarray(flag) & int(Flag.FAILED)) == 0
     return table[ok]
+
+
+def frame_seconds(table):
+    """Per-frame time in seconds from the first frame (a Series indexed by
+    ``frame``), from ``mjd`` (×86400) or else ``time_s``; ``None`` when the
+    table has no usable times (missing, NaN, or not increasing with frame)."""
+    for col, scale in (("mjd", 86400.0), ("time_s", 1.0)):
+        if col not in table or "frame" not in table:
+            continue
+        v = table[col].to_numpy(dtype=float, na_value=np.nan)
+        if not len(v) or not np.isfinite(v).all():
+            continue
+        t = (table.assign(_t=v * scale).groupby("frame", sort=True)["_t"].first()).astype(float)
+        if len(t) < 2:
+            continue
+        step = np.diff(t.to_numpy()) / np.diff(t.index.to_numpy())
+        if not (step > 0).all():
+            continue
+        return t - t.iloc[0]
+    return None
 
 
 def taus_for(span: int) -> list[int]:
@@ -73,9 +99,16 @@ def track_stats(linked, min_frames: int = 2, taus=None):
     first_frame, last_frame, x_mean, y_mean, std_x, std_y, rms_radius, ptp_x,
     ptp_y, flux_mean, peak_mean`` and ``adev_x_<m>, adev_y_<m>`` for
     ``m = 1, 2, 4, ...`` frames (NaN where a track is too short). Tracks seen in
-    fewer than ``min_frames`` frames are dropped.
+    fewer than ``min_frames`` frames are dropped. With per-frame times
+    (``mjd`` or ``time_s``) the series use real time (module doc).
     """
     import pandas as pd
+
+    times = frame_seconds(linked)
+    dt = None
+    if times is not None:
+        step = np.diff(times.to_numpy()) / np.diff(times.index.to_numpy())
+        dt = float(np.median(step))
 
     t = linked[linked["track"] >= 0]
     g = t.groupby("track", sort=True)
@@ -107,6 +140,13 @@ def track_stats(linked, min_frames: int = 2, taus=None):
         keep = (row < tracks.size) & (tracks[np.minimum(row, tracks.size - 1)] == t["track"])
         row = row[keep]
         col = t["frame"].to_numpy()[keep] - out["first_frame"].to_numpy()[row]
+        if dt is not None:
+            ts = times.reindex(t["frame"].to_numpy()[keep]).to_numpy()
+            t0 = times.reindex(out["first_frame"].to_numpy()).to_numpy()
+            t1 = times.reindex(out["last_frame"].to_numpy()).to_numpy()
+            out["duration_s"] = t1 - t0
+            col = np.rint((ts - t0[row]) / dt).astype(np.int64)
+            span = np.rint((t1 - t0) / dt).astype(np.int64) + 1
         L = int(span.max())
         for axis in ("x", "y"):
             dense = np.full((tracks.size, L), np.nan)
@@ -120,6 +160,13 @@ def track_stats(linked, min_frames: int = 2, taus=None):
     )
     rest = [c for c in out.columns if c not in order and c not in adev]
     out = out[order + rest + adev].reset_index()
+    if dt is not None:
+        out.attrs["frame_interval_s"] = dt
+        out.attrs["tau_s"] = {
+            int(c.rsplit("_", 1)[1]): int(c.rsplit("_", 1)[1]) * dt
+            for c in adev
+            if c.startswith("adev_x_")
+        }
     return out
 
 
