@@ -155,6 +155,15 @@ def render_frame(
 def place_spots(n, shape, min_sep, margin, rng, max_tries=10000) -> tuple[np.ndarray, np.ndarray]:
     """Random positions at least ``min_sep`` px apart and ``margin`` px from the border."""
     h, w = shape
+    if min(w, h) - 1 - 2 * margin < 0:
+        from spotcli.errors import ParameterError
+
+        side = int(2 * margin + 1)
+        raise ParameterError(
+            "size",
+            f"cannot place spots in a {w}x{h} frame: spots stay {margin:g} px from the border,"
+            f" so the frame must be at least {side}x{side}",
+        )
     xs: list[float] = []
     ys: list[float] = []
     tries = 0
@@ -166,9 +175,12 @@ def place_spots(n, shape, min_sep, margin, rng, max_tries=10000) -> tuple[np.nda
             xs.append(cx)
             ys.append(cy)
     if len(xs) < n:
-        raise ValueError(
-            f"could not place {n} spots {min_sep} px apart in a {w}x{h} frame; "
-            "lower --spots or --min-sep"
+        from spotcli.errors import ParameterError
+
+        raise ParameterError(
+            "spots",
+            f"could not place {n} spots {min_sep:g} px apart in a {w}x{h} frame"
+            f" ({len(xs)} fit); lower --spots or --min-sep, or use a larger --size",
         )
     return np.array(xs), np.array(ys)
 

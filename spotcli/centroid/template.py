@@ -402,7 +402,7 @@ def _noise_var(batch, data) -> np.ndarray:
         Param("sigma_tol", 0.25, "tolerated relative template-sigma error for the check"),
         Param("min_snr", 5.0, "minimum matched-template S/N for the check"),
     ),
-    calibrate=calibrate,
+    tune=calibrate,
 )
 def tc(
     batch,
