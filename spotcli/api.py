@@ -57,17 +57,21 @@ def centroid(source, method: str = "cg", params=None, **settings):
     holds the run record (``frames``, ``skipped``, ``warnings``,
     ``method_params``, ``settings``).
     """
-    from spotcli.centroid.registry import check, get, parse_params
+    from spotcli.centroid.registry import resolve
 
     if not isinstance(method, str):
         raise ParameterError("method", f"expects a method name, got {type(method).__name__}")
+    if params is None:
+        params = {}
+    elif isinstance(params, str):
+        params = [params]
+    elif not isinstance(params, dict):
+        params = list(params)
+        for item in params:
+            if not isinstance(item, str):
+                raise ParameterError("params", f"expects KEY=VALUE strings or a dict, got {item!r}")
     try:
-        m = get(method)
-    except ValueError as exc:
-        raise ParameterError("method", str(exc)) from None
-    parsed = _params(m, params, parse_params)
-    try:
-        check(method, **parsed)
+        parsed = resolve(method, params)  # the CLI's own check of -p
     except ParameterError:
         raise
     except ValueError as exc:
@@ -120,31 +124,6 @@ def methods():
 # --------------------------------------------------------------------- helpers
 
 
-def _params(method, params, parse_params) -> dict:
-    if params is None:
-        return {}
-    if isinstance(params, str):
-        params = [params]
-    if isinstance(params, dict):
-        items = list(params.items())
-    else:
-        items = []
-        for item in params:
-            if not isinstance(item, str) or "=" not in item:
-                raise ParameterError("params", f"expects key=value strings or a dict, got {item!r}")
-            k, v = item.split("=", 1)
-            items.append((k.strip(), v.strip()))
-    out = {}
-    for k, v in items:
-        try:
-            out.update(parse_params(method, {k: v}))
-        except ParameterError:
-            raise
-        except ValueError as exc:
-            raise ParameterError(f"param:{k}", str(exc)) from None
-    return out
-
-
 def _warn(text: str) -> None:
     """Issue a :class:`SpotcliWarning` attributed to the caller's line (the
     first frame outside the spotcli package)."""
@@ -172,28 +151,22 @@ def _sources(source) -> list:
     )
 
 
-def _calibration(calib, method: str, force: bool):
-    if calib is None or isinstance(calib, dict):
-        loaded, where = calib, "calibration"
-    else:
-        from spotcli.calibrate import load_calibration
-
-        where = os.fspath(calib)
-        try:
-            loaded = load_calibration(where)
-        except OSError as exc:
-            raise CalibrationError(where, (exc.strerror or str(exc)).lower()) from None
-        except ValueError as exc:
-            raise CalibrationError(where, str(exc)) from None
-    if loaded is not None:
-        made_for = loaded.get("method")
-        if made_for not in (None, method) and not force:
+def _calibration(calib, method: str | None, force: bool):
+    """A calibration path loaded as the CLI loads ``--calibration``; a dict as given."""
+    if calib is None:
+        return None
+    if isinstance(calib, dict):
+        made_for = calib.get("method")
+        if method is not None and made_for not in (None, method) and not force:
             raise CalibrationError(
-                where,
+                "calibration",
                 f"calibration was made for method '{made_for}', not '{method}';"
                 " recalibrate, or pass force=True to apply anyway",
             )
-    return loaded
+        return calib
+    from spotcli.calibrate.inputs import load_calibration_for
+
+    return load_calibration_for(calib, method, force)
 
 
 def _run(source, method, params: dict, settings: dict):
@@ -204,7 +177,11 @@ def _run(source, method, params: dict, settings: dict):
     known = [*BY_NAME, *_RUN_OPTIONS, "calibration", "force"]
     for key in settings:
         if key not in known:
-            raise ParameterError(key, f"unknown keyword (known: {', '.join(known)})")
+            import difflib
+
+            near = difflib.get_close_matches(key, known, n=3)
+            hint = f"did you mean {', '.join(near)}?" if near else "see spotcli.settings.SETTINGS"
+            raise ParameterError(key, f"unknown keyword ({hint})")
     run = {}
     for key, arg in _RUN_OPTIONS.items():
         if key in settings:
@@ -213,9 +190,11 @@ def _run(source, method, params: dict, settings: dict):
                 value = _sources(value)
             run[arg] = value
     calib = _calibration(settings.pop("calibration", None), method, settings.pop("force", False))
-    if "frame_rate" in run and run["frame_rate"] is not None:
-        from spotcli.validate import Bounds, coerce
+    from spotcli.validate import Bounds, coerce
 
+    if run.get("jobs", "auto") != "auto":
+        run["jobs"] = coerce("jobs", run["jobs"], int, Bounds(low=1))
+    if run.get("frame_rate") is not None:
         run["frame_rate"] = coerce(
             "frame_rate", run["frame_rate"], float, Bounds(low=0, low_open=True)
         )
