@@ -76,7 +76,7 @@ def test_help_lists_lab_commands_with_examples():
 
 def test_import_is_light():
     code = (
-        "import sys, spotcli.cli, spotcli.cli_lab;"
+        "import sys, spotcli.cli;"
         "print([m for m in ('pandas','scipy','matplotlib') if m in sys.modules])"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
@@ -118,7 +118,7 @@ def test_repeatability_methods_from_mixed_csv(static_files):
 def test_repeatability_mixed_without_method(static_files):
     p = str(static_files / "mixed.csv")
     code, out = run(["repeatability", p])
-    assert code == 1
+    assert code == 2
     assert _lines(out) == [
         f"Error: {p}: contains several methods (cg, cgt); pick one with --method or compare "
         "them with --methods cg,cgt"
@@ -131,7 +131,7 @@ def test_repeatability_merging_tracks(tmp_path):
     p = tmp_path / "merge.csv"
     pd.DataFrame({"frame": f, "x": x, "y": 5.0, "flag": 0, "method": "cg"}).to_csv(p, index=False)
     code, out = run(["repeatability", str(p), "--radius", "1.5"])
-    assert code == 1
+    assert code == 2
     (line,) = _lines(out)
     assert line.startswith(f"Error: {p} (method cg): tracks merge at frame 4")
     assert line.endswith("or leave them out with --drop-merged")
@@ -145,9 +145,9 @@ def test_repeatability_not_a_centroid_csv(tmp_path):
     p = tmp_path / "x.csv"
     p.write_text("a,b\n1,2\n")
     code, out = run(["repeatability", str(p)])
-    assert code == 1
+    assert code == 2
     assert _lines(out) == [
-        f"Error: {p}: not a centroid CSV (missing column frame, x, y); make one with "
+        f"Error: {p}: not a centroid table (missing column frame, x, y); make one with "
         "'spotcli centroid'"
     ]
 
@@ -241,9 +241,9 @@ def test_plot_without_matplotlib(sweep_files, tmp_path, monkeypatch):
             "-q",
         ]
     )
-    assert code == 1
+    assert code == 2
     assert _lines(out) == [
-        "Error: --plot needs matplotlib: pip install 'spotcli[plot]' (or pip install matplotlib)"
+        "Error: --plot: needs matplotlib: pip install 'spotcli[plot]' (or pip install matplotlib)"
     ]
 
 
@@ -264,7 +264,7 @@ def test_apply_other_method_needs_force(sweep_files, tmp_path):
     other = tmp_path / "gf.csv"
     pd.read_csv(d / "sweep.csv").assign(method="gf").to_csv(other, index=False)
     code, out = run(["apply", str(other), "-c", str(cal), "-o", str(tmp_path / "o.csv")])
-    assert code == 1
+    assert code == 2
     assert _lines(out) == [
         f"Error: {other}: calibration was made for method 'cg' but the table has method 'gf'; "
         "recalibrate, or use --force to apply anyway"
@@ -277,7 +277,7 @@ def test_apply_bad_calibration_file(sweep_files, tmp_path):
     p = tmp_path / "x.json"
     p.write_text("[1, 2]")
     code, out = run(["apply", str(sweep_files / "sweep.csv"), "-c", str(p)])
-    assert code == 1
+    assert code == 2
     assert _lines(out) == [
         f'Error: {p}: not a spotcli calibration (missing "format": "spotcli-calibration")'
     ]
@@ -293,20 +293,20 @@ def test_calibrate_bad_input(sweep_files, tmp_path):
     short = tmp_path / "pos.csv"
     pd.read_csv(d / "positions.csv").head(50).to_csv(short, index=False)
     code, out = _calib(d, "--positions", str(short))
-    assert code == 1
+    assert code == 2
     assert _lines(out) == [
         f"Error: {short}: 42 of 92 frames of the centroid CSV have no commanded position "
         "(e.g. frame 50, 51, 52); the sweep does not match the frames"
     ]
     code, out = _calib(d, "--step", str(STEP), "--frames-per-position", "5")
-    assert code == 1 and "not a whole number of positions of --frames-per-position 5" in out
+    assert code == 2 and "not a whole number of positions of --frames-per-position 5" in out
     # no or two forms of commanded positions: usage errors
     code, out = _calib(d)
     assert code == 2 and "give the commanded positions once" in out
     code, out = _calib(d, "--step", "0.1", "--positions", str(d / "positions.csv"))
     assert code == 2 and "(got --positions, --step)" in out
     code, out = _calib(d, "--angles", str(d / "angles.csv"))
-    assert code == 2 and "--angles needs --focal-length-mm and --pixel-um" in out
+    assert code == 2 and "Error: --angles: needs --focal-length-mm and --pixel-size" in out
 
 
 def test_calibrate_too_few_positions_and_coverage(sweep_files, tmp_path):
@@ -322,7 +322,7 @@ def test_calibrate_too_few_positions_and_coverage(sweep_files, tmp_path):
             str(tmp_path / "c.json"),
         ]
     )
-    assert code == 1
+    assert code == 2
     assert _lines(out) == [
         f"Error: {few}: too few positions to fit order 3 (3 harmonic + 2 affine parameters): "
         "need at least 6 positions, got 5"
@@ -338,7 +338,7 @@ def test_calibrate_too_few_positions_and_coverage(sweep_files, tmp_path):
             str(tmp_path / "c.json"),
         ]
     )
-    assert code == 1
+    assert code == 2
     (line,) = _lines(out)
     assert "phase coverage incomplete: the positions never cross a pixel boundary" in line
     assert "x moves 0.2" in line and "|" in line
@@ -350,7 +350,7 @@ def test_calibrate_mixed_methods(sweep_files, tmp_path):
     pd.concat([t, t.assign(method="gf")]).to_csv(mixed, index=False)
     args = STEP_ARGS
     code, out = run(["calibrate", str(mixed), *args, "-o", str(tmp_path / "c.json")])
-    assert code == 1
+    assert code == 2
     assert _lines(out) == [
         f"Error: {mixed}: contains several methods (cg, gf); pick one with --method"
     ]
@@ -381,7 +381,7 @@ def test_every_lab_option_is_documented():
 
     import click
 
-    from spotcli.cli import detection_options
+    from spotcli.cli.options import detection_options
 
     doc = (Path(__file__).parents[1] / "docs" / "lab.md").read_text(encoding="utf-8")
 
@@ -389,7 +389,7 @@ def test_every_lab_option_is_documented():
     def probe(**kw):
         pass
 
-    shared = {o for p in probe.__click_params__ for o in p.opts}
+    shared = {o for p in probe.__click_params__ for o in p.opts} | {"--format", "--verbose"}
     for name in ("repeatability", "calibrate", "apply"):
         assert f"spotcli {name}" in doc
         for p in cli.commands[name].params:

@@ -332,9 +332,9 @@ def calibrate(
             "--step PX --frames-per-position K" + (f" (got {', '.join(forms)})" if forms else ""),
         )
     if forms == ["--step"] and (step is None or frames_per_position is None):
-        raise ParameterError("step", "--step needs --frames-per-position (and vice versa)")
+        raise ParameterError("step", "needs --frames-per-position (and vice versa)")
     if angles and not (focal_length_mm and pixel_size):
-        raise ParameterError("angles", "--angles needs --focal-length-mm and --pixel-size")
+        raise ParameterError("angles", "needs --focal-length-mm and --pixel-size")
     names = split_methods(methods)
     if method and names:
         raise ParameterError("methods", "give --method or --methods, not both")
