@@ -1,13 +1,45 @@
-"""Background level and noise of a frame.
+"""Background level and noise of a frame: an estimate that does not collapse.
 
-``global``: one sigma-clipped median over the frame with a MAD-based sigma
-(σ = 1.4826·MAD, 3σ clipping until stable, at most 10 rounds), computed on an
-evenly strided subsample of at most 2¹⁵ finite pixels for speed (the
-statistical error of the MAD σ is then about 0.5%).
+The estimator (one code path for the global value and for every mesh box):
 
-``mesh``: a local map like SExtractor/SEP: clipped statistics (see
-``_box_stats``) in boxes of ``box`` px, a ``filter``×``filter`` median filter over the mesh, then
-bicubic interpolation back to full resolution.
+1. **Quantisation.** If the finite pixel values are integer multiples of a
+   step ``q`` (8/12/16-bit data, BSCALE FITS, 12-bit data in the high bits of
+   16), each run of equal values in the sorted sample is spread evenly over
+   its bin ``[v - q/2, v + q/2]``. This is the empirical CDF interpolated
+   inside the bins, so quantiles are continuous even when the noise is below
+   1 ADU, and the spread includes the ``q²/12`` quantisation variance
+   (Sheppard's correction, added rather than removed: it *is* pixel noise).
+2. **Clipping.** If the lowest value holds more pixels than the next one (and
+   > 1 % of the sample), the distribution is taken as clipped there (black
+   level 0, negative noise cut to 0); likewise the highest value (saturation,
+   > 0.1 %). Quantiles are then only read above the clipped fraction.
+3. **Quantile pair.** ``σ = (Q(p2) - Q(p1)) / (z2 - z1)`` and
+   ``level = Q(p1) - σ·z1`` for a Gaussian, with ``z = Φ⁻¹(p)``. Unclipped:
+   ``p1 = Φ(-1), p2 = Φ(1)`` (σ = (P84.13 - P15.87)/2, level = their mean;
+   sources are mostly removed by step 4). Clipped below at fraction ``f``:
+   ``p1 = f + 0.02``, ``z2 = max(z1 + 1, 1)`` (the un-clipped side: about
+   P84.13 - P50 when half the pixels are clipped).
+4. **Clipping of sources.** Two more rounds with pixels outside
+   ``level ± 3σ`` removed (bright sources, hot and dead pixels).
+5. **Fallbacks.** A sample that is clipped on both sides or has < 16 pixels
+   gives the clipped standard deviation; σ is floored at ``q/√12`` for
+   quantised data. Only a frame whose finite pixels are all equal has σ = 0
+   (the caller skips it by name).
+
+``global``: that estimate on an evenly strided subsample of at most 2¹⁷
+finite, good pixels (statistical error of σ ≈ 0.4 %).
+
+``mesh``: a local map like SExtractor/SEP: the same estimate in boxes of
+``box`` px (every second pixel of boxes ≥ 32 px), boxes that fail (too few
+pixels, clipped on both sides, non-positive σ) filled box by box from their
+valid neighbours, a ``filter``×``filter`` median filter over the mesh, then
+bicubic interpolation to full resolution; the rms map is floored at the
+smallest mesh value (bicubic overshoot never makes it ≤ 0).
+
+Measured (benchmarks/detection.py, 1024² frames): σ within 2 % of the truth
+for 16-bit with offset, 8-bit with black level 0 (where the MAD σ was 0.4×
+and sep.Background's 0.6×), 12-bit with 0.4 ADU read noise (σ² + 1/12
+convention) and frames with 3 % hot/dead pixels.
 """
 
 from __future__ import annotations
@@ -16,7 +48,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MAX_SAMPLES = 1 << 15
+MAX_SAMPLES = 1 << 17
+_Z1 = -1.0  # Φ⁻¹(p1) of the unclipped quantile pair
+_MIN_PIX = 16
 
 
 @dataclass
@@ -26,6 +60,7 @@ class Background:
     mode: str
     global_level: float  #: scalar summary: median of the level
     global_rms: float  #: scalar summary: median of the rms
+    step: float = 0.0  #: quantisation step of the data (ADU), 0 for continuous data
 
     def at(self, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Level and rms at integer pixel positions."""
@@ -35,30 +70,138 @@ class Background:
         return self.level[rows, cols], self.rms[rows, cols]
 
 
+def _ndtr(z):
+    from scipy.special import ndtr
+
+    return ndtr(z)
+
+
+def _ndtri(p):
+    from scipy.special import ndtri
+
+    return ndtri(p)
+
+
+def quant_step(values: np.ndarray) -> float:
+    """Quantisation step of a sample: the smallest gap between distinct values if
+    every gap is an integer multiple of it, else 0 (continuous data)."""
+    u = np.unique(values)
+    if u.size < 2:
+        return 0.0
+    d = np.diff(u)
+    q = float(d.min())
+    r = d / q
+    if q > 0 and np.all(np.abs(r - np.round(r)) < 1e-3):
+        return q
+    return 0.0
+
+
+def clip_points(values: np.ndarray) -> tuple[float, float]:
+    """Values at which the sample is clipped (``-inf``/``inf`` if not): the lowest
+    value if it holds more pixels than the next and > 1 % of the sample; the
+    highest likewise (> 0.1 %)."""
+    u, c = np.unique(values, return_counts=True)
+    lo, hi = -np.inf, np.inf
+    if u.size >= 2:
+        n = values.size
+        if c[0] > c[1] and c[0] > 0.01 * n:
+            lo = float(u[0])
+        if c[-1] > c[-2] and c[-1] > 0.001 * n:
+            hi = float(u[-1])
+    return lo, hi
+
+
+def _dequantise(s: np.ndarray, q: float) -> np.ndarray:
+    """Spread each run of equal values of the row-sorted ``s`` (NaN last) evenly
+    over its bin of width ``q``."""
+    if q <= 0:
+        return s
+    m, k = s.shape
+    idx = np.broadcast_to(np.arange(k), (m, k))
+    new = np.ones((m, k), bool)
+    new[:, 1:] = s[:, 1:] != s[:, :-1]
+    start = np.maximum.accumulate(np.where(new, idx, 0), axis=1)
+    last = np.ones((m, k), bool)
+    last[:, :-1] = new[:, 1:]
+    end = np.minimum.accumulate(np.where(last, idx, k - 1)[:, ::-1], axis=1)[:, ::-1]
+    frac = (idx - start + 0.5) / (end - start + 1) - 0.5
+    return s + q * frac
+
+
+def _quantiles(s: np.ndarray, n: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Linear-interpolated quantile ``p`` (m,) of each sorted row with ``n`` valid values."""
+    pos = np.clip(p * (n - 1), 0, np.maximum(n - 1, 0))
+    i0 = np.floor(pos).astype(np.int64)
+    i1 = np.minimum(i0 + 1, np.maximum(n - 1, 0))
+    t = pos - i0
+    r = np.arange(s.shape[0])
+    return s[r, i0] * (1 - t) + s[r, i1] * t
+
+
+def robust_stats(
+    cells: np.ndarray, q: float = 0.0, clip_lo: float = -np.inf, clip_hi: float = np.inf
+) -> tuple[np.ndarray, np.ndarray]:
+    """Level and σ of each row of ``cells`` (m, k) (NaN = not a sample); see the
+    module docstring. Rows that cannot be estimated get NaN."""
+    cells = np.array(cells, dtype=np.float64, copy=True)
+    m = cells.shape[0]
+    level = np.full(m, np.nan)
+    sig = np.full(m, np.nan)
+    for it in range(3):
+        if it:
+            ok = np.isfinite(level) & (sig > 0)
+            lo = np.where(ok, level - 3 * sig, -np.inf)[:, None]
+            hi = np.where(ok, level + 3 * sig, np.inf)[:, None]
+            with np.errstate(invalid="ignore"):
+                cells[(cells < lo) | (cells > hi)] = np.nan
+        s = np.sort(cells, axis=1)
+        n = np.isfinite(s).sum(axis=1)
+        nn = np.maximum(n, 1)
+        f_lo = (s <= clip_lo).sum(axis=1) / nn
+        f_hi = (s >= clip_hi).sum(axis=1) / nn
+        sd = _dequantise(s, q)
+        p1 = np.maximum(_ndtr(_Z1), f_lo + 0.02)
+        z1 = _ndtri(np.minimum(p1, 0.999))
+        p2 = np.minimum(_ndtr(np.maximum(z1 + 1.0, 1.0)), 1.0 - f_hi - 0.02)
+        usable = (n >= _MIN_PIX) & (p2 - p1 >= 0.1)
+        p2 = np.where(usable, p2, np.minimum(p1 + 0.1, 0.999))
+        z2 = _ndtri(p2)
+        q1 = _quantiles(sd, n, p1)
+        q2 = _quantiles(sd, n, p2)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sg = (q2 - q1) / (z2 - z1)
+            lv = q1 - sg * z1
+            # Fallback: clipped on both sides, or a degenerate quantile pair.
+            bad = usable & ~(sg > 0)
+            fb = ~usable | bad
+            if fb.any():
+                cnt = np.isfinite(cells[fb]).sum(axis=1)
+                mean = np.nanmean(cells[fb], axis=1) if cnt.any() else np.full(fb.sum(), np.nan)
+                std = np.nanstd(cells[fb], axis=1) if cnt.any() else np.full(fb.sum(), np.nan)
+                keep = cnt >= 2
+                lv[fb] = np.where(keep, mean, np.nan)
+                sg[fb] = np.where(keep, np.hypot(std, q / np.sqrt(12.0)), np.nan)
+        level, sig = lv, sg
+    if q > 0:
+        sig = np.where(np.isfinite(sig), np.maximum(sig, q / np.sqrt(12.0)), sig)
+    return level, sig
+
+
 def clipped_stats(
     values: np.ndarray, nsigma: float = 3.0, max_iter: int = 5
 ) -> tuple[float, float]:
-    """Sigma-clipped median and MAD-based sigma of a 1-D array of finite values.
-
-    Clips at ``nsigma`` about the median until the median and sigma move by
-    less than 1e-3 sigma, or ``max_iter`` rounds.
-    """
-    v = values
-    med, sig = np.nan, np.nan
-    for _ in range(max_iter):
-        if v.size == 0:
-            break
-        new_med = float(np.median(v))
-        new_sig = 1.4826 * float(np.median(np.abs(v - new_med)))
-        if new_sig == 0:
-            # Quantised, nearly constant data: fall back to the standard deviation.
-            new_sig = float(np.std(v))
-        converged = abs(new_med - med) < 1e-3 * new_sig and abs(new_sig - sig) < 1e-3 * new_sig
-        med, sig = new_med, new_sig
-        if converged or sig == 0:
-            break
-        v = v[np.abs(v - med) <= nsigma * sig]
-    return med, sig
+    """Level and σ of a 1-D array of finite values with the module's estimator
+    (``nsigma``/``max_iter`` are kept for callers of the former clipped-MAD version)."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return np.nan, np.nan
+    if v.min() == v.max():
+        return float(v[0]), 0.0
+    q = quant_step(v)
+    lo, hi = clip_points(v)
+    level, sig = robust_stats(v[None, :], q, lo, hi)
+    return float(level[0]), float(sig[0])
 
 
 def _subsample(img: np.ndarray, bad: np.ndarray | None) -> np.ndarray:
@@ -67,17 +210,11 @@ def _subsample(img: np.ndarray, bad: np.ndarray | None) -> np.ndarray:
     ok = np.isfinite(sub)
     if bad is not None:
         ok &= ~bad[::step, ::step]
-    return sub[ok]
+    return sub[ok].astype(np.float64)
 
 
-def _box_stats(img: np.ndarray, bad: np.ndarray | None, box: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-box level and sigma, vectorised over all boxes.
-
-    Start from the median and MAD of each box, then three rounds of 3σ clipping
-    with the clipped mean and standard deviation (masked sums, no per-box
-    medians). σ is corrected for the 3σ truncation (÷0.9866). Boxes of 32 px or
-    more (even) are sampled every second pixel in each direction.
-    """
+def _box_cells(img: np.ndarray, bad: np.ndarray | None, box: int) -> tuple[np.ndarray, int, int]:
+    """(ny·nx, b²) samples of every box (NaN = invalid or outside the frame)."""
     h, w = img.shape
     ny, nx = -(-h // box), -(-w // box)
     step = 2 if box >= 32 and box % 2 == 0 else 1
@@ -87,25 +224,32 @@ def _box_stats(img: np.ndarray, bad: np.ndarray | None, box: int) -> tuple[np.nd
     pad = np.full((ny * b, nx * b), np.nan)
     sh, sw = sub.shape
     pad[:sh, :sw] = np.where(valid, sub, np.nan)
-    cells = pad.reshape(ny, b, nx, b).transpose(0, 2, 1, 3).reshape(ny, nx, b * b)
-    finite = np.isfinite(cells)
-    if finite.all():
-        med = np.median(cells, axis=2)
-        sig = 1.4826 * np.median(np.abs(cells - med[..., None]), axis=2)
-    else:
-        med = np.nanmedian(cells, axis=2)
-        sig = 1.4826 * np.nanmedian(np.abs(cells - med[..., None]), axis=2)
-    vals = np.where(finite, cells, 0.0)
-    level = med
-    for _ in range(3):
-        keep = finite & (np.abs(vals - level[..., None]) <= 3.0 * sig[..., None])
-        cnt = keep.sum(axis=2)
-        mean = (vals * keep).sum(axis=2) / np.maximum(cnt, 1)
-        var = ((vals - mean[..., None]) ** 2 * keep).sum(axis=2) / np.maximum(cnt - 1, 1)
-        ok = cnt > 2
-        level = np.where(ok, mean, level)
-        sig = np.where(ok, np.sqrt(var) / 0.9866, sig)
-    return level, sig
+    cells = pad.reshape(ny, b, nx, b).transpose(0, 2, 1, 3).reshape(ny * nx, b * b)
+    return cells, ny, nx
+
+
+def _fill(mesh: np.ndarray, ok: np.ndarray, fallback: float) -> np.ndarray:
+    """Replace invalid mesh nodes by the mean of their valid 8-neighbours, growing
+    inward until every node is filled (``fallback`` if none is valid)."""
+    mesh = np.where(ok, mesh, np.nan)
+    if ok.all():
+        return mesh
+    if not ok.any():
+        return np.full(mesh.shape, fallback)
+    for _ in range(sum(mesh.shape)):
+        todo = ~np.isfinite(mesh)
+        if not todo.any():
+            break
+        p = np.pad(mesh, 1, constant_values=np.nan)
+        h, w = mesh.shape
+        nb = np.stack(
+            [p[r : r + h, c : c + w] for r in range(3) for c in range(3) if (r, c) != (1, 1)]
+        )
+        with np.errstate(invalid="ignore"):
+            cnt = np.isfinite(nb).sum(axis=0)
+            mean = np.where(cnt > 0, np.nansum(nb, axis=0) / np.maximum(cnt, 1), np.nan)
+        mesh = np.where(todo, mean, mesh)
+    return np.where(np.isfinite(mesh), mesh, fallback)
 
 
 def estimate_background(
@@ -116,38 +260,42 @@ def estimate_background(
     filter_size: int = 3,
 ) -> Background:
     """Background level and noise (see module docstring). Raises ValueError on
-    a frame with no usable pixels."""
-    if mode == "global":
-        vals = _subsample(img, bad)
-        if vals.size == 0:
-            raise ValueError("frame has no finite pixels")
-        med, sig = clipped_stats(vals)
-        return Background(med, sig, "global", med, sig)
-    if mode != "mesh":
+    a frame with no usable pixels. ``global_rms == 0`` only for a constant frame."""
+    if mode not in ("global", "mesh"):
         raise ValueError(f"background mode must be 'global' or 'mesh', got '{mode}'")
+    vals = _subsample(img, bad)
+    if vals.size == 0:
+        raise ValueError("frame has no finite pixels")
+    if vals.min() == vals.max():
+        v = float(vals[0])
+        return Background(v, 0.0, mode, v, 0.0)
+    q = quant_step(vals)
+    lo, hi = clip_points(vals)
+    glev, gsig = robust_stats(vals[None, :], q, lo, hi)
+    gmed, grms = float(glev[0]), float(gsig[0])
+    if not np.isfinite(grms) or grms <= 0:
+        grms = float(np.hypot(np.std(vals), q / np.sqrt(12.0)))
+        gmed = float(np.mean(vals)) if not np.isfinite(gmed) else gmed
+    if mode == "global":
+        return Background(gmed, grms, "global", gmed, grms, q)
     from scipy.ndimage import median_filter
 
     if box < 4:
         raise ValueError(f"background box size must be at least 4 px, got {box}")
-    import warnings
-
-    with warnings.catch_warnings(), np.errstate(all="ignore"):
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med, sig = _box_stats(img, bad, box)
-    if not np.isfinite(med).any():
-        raise ValueError("frame has no finite pixels")
-    # Empty boxes take the global value, then the mesh is median-filtered (SExtractor BACK_FILTERSIZE).
-    gmed, gsig = np.nanmedian(med), np.nanmedian(sig)
-    med = np.where(np.isfinite(med), med, gmed)
-    sig = np.where(np.isfinite(sig), sig, gsig)
+    cells, ny, nx = _box_cells(img, bad, box)
+    med, sig = robust_stats(cells, q, lo, hi)
+    med, sig = med.reshape(ny, nx), sig.reshape(ny, nx)
+    ok = np.isfinite(med) & np.isfinite(sig) & (sig > 0)
+    med = _fill(med, ok, gmed)
+    sig = _fill(sig, ok, grms)
     if filter_size > 1:
         med = median_filter(med, size=filter_size, mode="nearest")
         sig = median_filter(sig, size=filter_size, mode="nearest")
     h, w = img.shape
-    # Interpolate box centres to pixels: bicubic on the mesh, box centres aligned.
     level = _upsample(med, (h, w), box)
-    rms = _upsample(sig, (h, w), box)
-    return Background(level, rms, "mesh", float(gmed), float(gsig))
+    floor = max(float(sig.min()), q / np.sqrt(12.0))
+    rms = np.maximum(_upsample(sig, (h, w), box), floor)
+    return Background(level, rms, "mesh", float(np.median(med)), float(np.median(sig)), q)
 
 
 def _upsample(mesh: np.ndarray, shape, box: int) -> np.ndarray:

@@ -1,4 +1,30 @@
-"""Thresholding and OpenCV connected components (8-connected)."""
+"""Thresholding, OpenCV connected components (8-connected) and deblending.
+
+* **Detection image.** With ``smooth`` (default) the background-subtracted
+  frame is convolved with SExtractor's ``default.conv`` 3×3 kernel, as a
+  *normalised* convolution over the valid pixels (masked, NaN and hot pixels
+  take no part; a masked pixel gets the mean of its valid neighbours, so a
+  hole in a spot core does not split it). The threshold is in units of the
+  raw-pixel background σ, as SExtractor's DETECT_THRESH (the filtered noise
+  is 0.375 σ, so 5 σ on the filtered image is a 13 σ matched-filter S/N).
+* **Deblending** (SExtractor, Bertin & Arnouts 1996 §2.2; Bertin's
+  ``deblend.c`` logic, our code): ``nthresh`` levels spaced exponentially
+  between the threshold and each component's peak; at every level a current
+  object whose pixels above the level fall into ≥ 2 *significant* branches
+  splits into those branches. A branch is significant if its detection-image
+  flux is ≥ ``cont`` × the whole component's and it has ≥ ``min_area`` pixels;
+  beyond SExtractor, its peak must also rise ≥ 3 σ (filtered noise incl.
+  shot noise) above the level where it separates, so noise on the flat top
+  of a large beam does not split it. Pixels of a split component below the
+  final branches go to the branch they are connected to (grown outward over
+  the component's pixels). Only components with ≥ 2 local maxima enter the
+  level loop.
+* **Cleaning** (SExtractor CLEAN, simplified): a component of ≥ 50 px models
+  its wings as a Gaussian with its own second moments × 1.5 and its peak; a
+  smaller, fainter component whose detection-image peak minus that wing is
+  below the threshold is dropped (noise or fringes on the wing of a large beam
+  or a bright star).
+"""
 
 from __future__ import annotations
 
@@ -11,26 +37,276 @@ from spotcli.flags import Flag
 
 #: SExtractor's default.conv: 3x3 "all-ground" kernel, FWHM = 2 px, normalised.
 SEXTRACTOR_KERNEL = np.array([[1, 2, 1], [2, 4, 2], [1, 2, 1]], dtype=np.float64) / 16.0
+#: noise of the filtered image / noise of a pixel (white noise): sqrt(Σ k²)
+KERNEL_NOISE = float(np.sqrt((SEXTRACTOR_KERNEL**2).sum()))
+#: a branch must rise this many filtered-noise σ above the level where it separates
+PROMINENCE = 3.0
+#: more than ``FLOOD_COMPONENTS`` small components (< 4·min_area px) covering more than
+#: ``FLOOD_COVER`` of the frame is a noise flood (Detection.warning)
+FLOOD_COVER = 0.005
+FLOOD_COMPONENTS = 100
+#: components of at least this many px clean the faint detections in their wings
+CLEAN_AREA = 50
+#: the wing model's variance is the component's second moments × this (heavier wings)
+CLEAN_INFLATE = 1.5
 
 
 @dataclass
 class Detection:
-    """Connected components of one frame, one entry per kept component."""
+    """Detected spots of one frame, one entry per kept (deblended) object."""
 
-    labels: np.ndarray  #: (H, W) int32 label image (0 = background, kept and dropped components)
-    label: np.ndarray  #: (n,) label id of each kept component
-    peak_x: np.ndarray  #: (n,) column of the brightest pixel
-    peak_y: np.ndarray  #: (n,) row of the brightest pixel
+    labels: np.ndarray  #: (H, W) int32 label image (0 = background; deblended objects)
+    label: np.ndarray  #: (n,) label id of each kept object in ``labels``
+    peak_x: np.ndarray  #: (n,) column of the brightest valid pixel
+    peak_y: np.ndarray  #: (n,) row of the brightest valid pixel
     peak: np.ndarray  #: (n,) brightest pixel value (ADU, background included)
-    npix: np.ndarray  #: (n,) component area in pixels
+    npix: np.ndarray  #: (n,) object area in pixels
     bbox: np.ndarray  #: (n, 4) x, y, width, height (OpenCV stats order)
-    flux: np.ndarray  #: (n,) background-subtracted sum over the component (ADU)
-    flag: np.ndarray  #: (n,) Flag.BORDER where the component touches the frame edge
+    flux: np.ndarray  #: (n,) background-subtracted sum over the object's valid pixels (ADU)
+    flag: np.ndarray  #: (n,) Flag.BORDER where the object touches the frame edge, DEBLENDED
     threshold: float  #: threshold used, ADU above background (scalar summary)
+    #: (n,) spot index (0-based, this frame) of the first object split from the same
+    #: component; a spot's own index if it was not deblended
+    parent: np.ndarray | None = None
+    warning: str | None = None  #: implausible-detection warning for this frame, or None
+    #: (H, W) bool: hot/dead pixels found by detection (excluded everywhere), or None
+    hot: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.parent is None:
+            self.parent = np.arange(self.label.size, dtype=np.int64)
 
     @property
     def n(self) -> int:
         return self.label.size
+
+
+def detection_image(img, level, bad=None, smooth=True) -> np.ndarray:
+    """Background-subtracted (and, with ``smooth``, 3×3-filtered) float64 image;
+    invalid pixels take the normalised-convolution value of their valid neighbours
+    (0 where there is none)."""
+    import cv2
+
+    sub = np.asarray(img, dtype=np.float64) - level
+    valid = np.isfinite(sub) if bad is None else np.isfinite(sub) & ~bad
+    sub = np.where(valid, sub, 0.0)
+    if smooth or not valid.all():
+        kern = SEXTRACTOR_KERNEL
+        num = cv2.filter2D(sub, cv2.CV_64F, kern, borderType=cv2.BORDER_REFLECT)
+        den = cv2.filter2D(
+            valid.astype(np.float64), cv2.CV_64F, kern, borderType=cv2.BORDER_REFLECT
+        )
+        with np.errstate(invalid="ignore", divide="ignore"):
+            filt = np.where(den > 1e-9, num / den, 0.0)
+        if smooth:
+            return filt
+        return np.where(valid, sub, filt)
+    return sub
+
+
+def _objects(labels: np.ndarray, nlab: int, values: np.ndarray, valid: np.ndarray):
+    """Per-label (1..nlab-1) area, bbox, brightest valid pixel (row, col) and flux."""
+    rows, cols = np.nonzero(labels)
+    lab = labels[rows, cols]
+    v = values[rows, cols]
+    ok = valid[rows, cols]
+    area = np.bincount(lab, minlength=nlab)
+    big = np.iinfo(np.int64).max
+    x0 = np.full(nlab, big)
+    y0 = np.full(nlab, big)
+    x1 = np.full(nlab, -1)
+    y1 = np.full(nlab, -1)
+    np.minimum.at(x0, lab, cols)
+    np.minimum.at(y0, lab, rows)
+    np.maximum.at(x1, lab, cols)
+    np.maximum.at(y1, lab, rows)
+    key = np.where(ok, v, -np.inf)
+    order = np.lexsort((-key, lab))
+    first = np.searchsorted(lab[order], np.arange(nlab))
+    first = np.minimum(first, max(lab.size - 1, 0))
+    pr = np.zeros(nlab, np.int64)
+    pc = np.zeros(nlab, np.int64)
+    if lab.size:
+        pr[:] = rows[order][first]
+        pc[:] = cols[order][first]
+    flux = np.bincount(lab, weights=np.where(ok, v, 0.0), minlength=nlab)
+    bbox = np.stack([x0, y0, x1 - x0 + 1, y1 - y0 + 1], axis=1)
+    return area, bbox, pr, pc, flux
+
+
+def deblend(
+    det: np.ndarray,
+    labels: np.ndarray,
+    ids: np.ndarray,
+    thresh,
+    noise,
+    nthresh: int = 32,
+    cont: float = 0.005,
+    min_area: int = 5,
+    gain: float = 1.0,
+    smooth: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Split merged components (module docstring). Returns ``(new_labels, root)``:
+    a label image with ids 1..m and, per new id (index 0 unused), the id in
+    ``labels`` of the component it came from; only components in ``ids`` are kept."""
+    import cv2
+
+    h, w = det.shape
+    nlab = int(labels.max()) + 1 if labels.size else 1
+    keep = np.zeros(nlab, bool)
+    keep[ids] = True
+    # Candidates: components with >= 2 local maxima of the detection image.
+    d32 = det.astype(np.float32)
+    mx = cv2.dilate(d32, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    inside = labels > 0
+    lm = inside & (d32 >= mx)
+    nmax = np.bincount(labels[lm], minlength=nlab)
+    cand = keep & (nmax >= 2)
+    cand[0] = False
+    leaf = np.zeros((h, w), np.int64)
+    root_of = [0]  # leaf id -> component id
+    if cand.any() and nthresh > 1:
+        region = cand[labels]
+        rr, cc = np.nonzero(region)
+        r0, r1, c0, c1 = rr.min(), rr.max() + 1, cc.min(), cc.max() + 1
+        lab_c = labels[r0:r1, c0:c1]
+        reg_c = region[r0:r1, c0:c1]
+        det_c = det[r0:r1, c0:c1]
+        t_c = thresh if np.ndim(thresh) == 0 else thresh[r0:r1, c0:c1]
+        n_c = noise if np.ndim(noise) == 0 else noise[r0:r1, c0:c1]
+        knoise = KERNEL_NOISE if smooth else 1.0
+        sig_c = knoise * np.sqrt(n_c**2 + np.maximum(det_c, 0.0) / max(gain, 1e-12))
+        # Per-component peak, threshold at the peak and total flux.
+        lr, lc = np.nonzero(reg_c)
+        ll = lab_c[lr, lc]
+        dv = det_c[lr, lc]
+        peak = np.full(nlab, -np.inf)
+        np.maximum.at(peak, ll, dv)
+        total = np.bincount(ll, weights=dv, minlength=nlab)
+        tt = np.full(nlab, np.inf)
+        tpix = np.broadcast_to(t_c, det_c.shape)[lr, lc]
+        np.minimum.at(tt, ll, tpix)
+        tt = np.where(np.isfinite(tt), np.maximum(tt, 1e-12), 1.0)
+        logr = np.log(np.maximum(peak, tt) / tt)
+        # Every candidate component starts as one leaf.
+        cid = np.flatnonzero(cand)
+        lut = np.zeros(nlab, np.int64)
+        lut[cid] = np.arange(1, cid.size + 1)
+        leaf_c = np.where(reg_c, lut[lab_c], 0)
+        root_of = [0, *cid.tolist()]
+        tpix_img = np.where(reg_c, tt[lab_c], np.inf)
+        lr_img = np.where(reg_c, logr[lab_c], 0.0)
+        for i in range(1, int(nthresh)):
+            level = tpix_img * np.exp(lr_img * (i / nthresh))
+            above = (reg_c & (det_c > level)).astype(np.uint8)
+            ns, sub = cv2.connectedComponents(above, connectivity=8, ltype=cv2.CV_32S)
+            if ns <= 2:
+                continue
+            sr, sc = np.nonzero(sub)
+            sl = sub[sr, sc]
+            area = np.bincount(sl, minlength=ns)
+            flux = np.bincount(sl, weights=det_c[sr, sc], minlength=ns)
+            speak = np.full(ns, -np.inf)
+            np.maximum.at(speak, sl, det_c[sr, sc])
+            # noise and level at each branch's peak
+            order = np.lexsort((-det_c[sr, sc], sl))
+            first = order[np.searchsorted(sl[order], np.arange(1, ns))]
+            pk_r, pk_c = sr[first], sc[first]
+            lvl_pk = level[pk_r, pk_c]
+            sig_pk = sig_c[pk_r, pk_c]
+            comp = lab_c[pk_r, pk_c]
+            parent_leaf = leaf_c[pk_r, pk_c]
+            signif = (
+                (area[1:] >= min_area)
+                & (flux[1:] >= cont * total[comp])
+                & (speak[1:] - lvl_pk >= PROMINENCE * sig_pk)
+                & (parent_leaf > 0)
+            )
+            cnt = np.bincount(parent_leaf[signif], minlength=len(root_of))
+            split = cnt >= 2
+            if not split.any():
+                continue
+            go = signif & split[parent_leaf]
+            new_ids = np.arange(len(root_of), len(root_of) + int(go.sum()))
+            root_of.extend(np.asarray(root_of)[parent_leaf[go]].tolist())
+            sub_new = np.zeros(ns, np.int64)
+            sub_new[1:][go] = new_ids
+            # Pixels of split leaves: those in a significant branch take its new id, the rest 0.
+            in_split = split[leaf_c]
+            leaf_c = np.where(in_split, sub_new[sub], leaf_c)
+        # Grow the final leaves over the unassigned pixels of their own component.
+        todo = reg_c & (leaf_c == 0)
+        k8 = np.ones((3, 3), np.uint8)
+        root_arr = np.asarray(root_of)
+        for _ in range(max(r1 - r0, c1 - c0)):
+            if not todo.any():
+                break
+            grown = cv2.dilate(leaf_c.astype(np.float32), k8).astype(np.int64)
+            okg = todo & (grown > 0) & (root_arr[grown] == lab_c)
+            if not okg.any():
+                break
+            leaf_c = np.where(okg, grown, leaf_c)
+            todo &= ~okg
+        leaf[r0:r1, c0:c1] = leaf_c
+    # Final label image: deblended leaves first (ids 1..), then untouched components.
+    root_arr = np.asarray(root_of, dtype=np.int64)
+    used = np.unique(leaf[leaf > 0])
+    split_comp = np.zeros(nlab, bool)
+    split_comp[root_arr[used]] = True
+    plain = np.flatnonzero(keep & ~split_comp)
+    plain = plain[plain > 0]
+    # Order: by component id, siblings together (component order = raster order).
+    roots = np.concatenate([root_arr[used], plain])
+    kind = np.concatenate([used, -plain])  # >0 leaf id, <0 component id
+    order = np.lexsort((np.abs(kind), roots))
+    roots, kind = roots[order], kind[order]
+    m = roots.size
+    leaf_lut = np.zeros(len(root_of), np.int64)
+    comp_lut = np.zeros(nlab, np.int64)
+    newid = np.arange(1, m + 1)
+    leaf_lut[kind[kind > 0]] = newid[kind > 0]
+    comp_lut[-kind[kind < 0]] = newid[kind < 0]
+    out = np.where(leaf > 0, leaf_lut[leaf], comp_lut[labels]).astype(np.int32)
+    out[(leaf == 0) & split_comp[labels]] = 0
+    return out, np.concatenate([[0], roots])
+
+
+def _clean(det, labels, nlab, ids, area, t) -> np.ndarray:
+    """Drop faint components explained by the wing of a large one (module docstring)."""
+    big = ids[area[ids - 1] >= CLEAN_AREA]
+    if big.size == 0:
+        return ids
+    rows, cols = np.nonzero(labels)
+    lab = labels[rows, cols]
+    v = det[rows, cols]
+    wv = np.maximum(v, 0.0)
+    m0 = np.bincount(lab, weights=wv, minlength=nlab)
+    mx = np.bincount(lab, weights=wv * cols, minlength=nlab) / np.maximum(m0, 1e-300)
+    my = np.bincount(lab, weights=wv * rows, minlength=nlab) / np.maximum(m0, 1e-300)
+    dx, dy = cols - mx[lab], rows - my[lab]
+    sxx = np.bincount(lab, weights=wv * dx * dx, minlength=nlab) / np.maximum(m0, 1e-300)
+    syy = np.bincount(lab, weights=wv * dy * dy, minlength=nlab) / np.maximum(m0, 1e-300)
+    sxy = np.bincount(lab, weights=wv * dx * dy, minlength=nlab) / np.maximum(m0, 1e-300)
+    pk = np.full(nlab, -np.inf)
+    np.maximum.at(pk, lab, v)
+    order = np.lexsort((-v, lab))
+    first = order[np.searchsorted(lab[order], np.arange(1, nlab))]
+    pr, pc = rows[first], cols[first]
+    tp = t if np.ndim(t) == 0 else t[pr, pc]
+    tp = np.broadcast_to(tp, pr.shape)
+    drop = np.zeros(nlab, bool)
+    small = ids[area[ids - 1] < CLEAN_AREA]
+    for c in big:
+        a, b, d = (CLEAN_INFLATE * q for q in (sxx[c], sxy[c], syy[c]))
+        det2 = a * d - b * b
+        if not det2 > 0:
+            continue
+        ex = pc[small - 1] - mx[c]
+        ey = pr[small - 1] - my[c]
+        r2 = (d * ex * ex - 2 * b * ex * ey + a * ey * ey) / det2
+        wing = pk[c] * np.exp(-0.5 * r2)
+        drop[small] |= (pk[small] < pk[c]) & (pk[small] - wing < tp[small - 1])
+    return ids[~drop[ids]]
 
 
 def detect(
@@ -39,30 +315,27 @@ def detect(
     bad: np.ndarray | None = None,
     threshold: float = 5.0,
     threshold_adu: float | None = None,
-    smooth: bool = False,
+    smooth: bool = True,
     min_area: int = 5,
     max_area: int | None = None,
+    *,
+    deblend_: bool = True,
+    deblend_nthresh: int = 32,
+    deblend_cont: float = 0.005,
+    gain: float = 1.0,
 ) -> Detection:
-    """Pixels above ``background + threshold·rms`` (or ``+ threshold_adu``),
-    optionally after SExtractor's 3x3 smoothing, grouped by
-    ``cv2.connectedComponentsWithStats`` (8-connected) and filtered by area."""
+    """Pixels of the detection image above ``threshold·rms`` (or ``threshold_adu``),
+    grouped by ``cv2.connectedComponentsWithStats`` (8-connected), filtered by area
+    and deblended (module docstring). ``bad`` pixels never set a peak or a flux."""
     import cv2
 
     h, w = img.shape
     img = np.asarray(img, dtype=np.float64)
     level, rms = background.level, background.rms
     t = threshold_adu if threshold_adu is not None else threshold * rms
-    if smooth:
-        sub = img - level
-        valid = np.isfinite(sub) if bad is None else np.isfinite(sub) & ~bad
-        sub[~valid] = 0.0
-        det = cv2.filter2D(sub, cv2.CV_64F, SEXTRACTOR_KERNEL, borderType=cv2.BORDER_REFLECT)
-        above = det > t
-    else:
-        # NaN compares False, so invalid pixels never pass the threshold.
-        above = img > level + t
-    if bad is not None:
-        above &= ~bad
+    valid = np.isfinite(img) if bad is None else np.isfinite(img) & ~bad
+    det = detection_image(img, level, bad, smooth)
+    above = det > t
     binary = above.view(np.uint8)
     nlab, labels, stats, _ = cv2.connectedComponentsWithStats(
         binary, connectivity=8, ltype=cv2.CV_32S
@@ -72,30 +345,50 @@ def detect(
     if max_area is not None:
         keep &= area <= max_area
     ids = np.nonzero(keep)[0] + 1
-    # Brightest pixel of each component: sort the labelled pixels by (label, -value).
-    rows, cols = np.nonzero(labels)
-    lab = labels[rows, cols]
-    vals = img[rows, cols] - (level if np.ndim(level) == 0 else level[rows, cols])
-    order = np.lexsort((-vals, lab))
-    first = np.searchsorted(lab[order], np.arange(1, nlab))
-    pr = np.zeros(nlab, dtype=np.int64)
-    pc = np.zeros(nlab, dtype=np.int64)
-    if nlab > 1 and rows.size:
-        pr[1:] = rows[order][first]
-        pc[1:] = cols[order][first]
-    flux = np.bincount(lab, weights=vals, minlength=nlab)
-    bbox = stats[ids, :4].astype(np.int64)
+    warning = None
+    small = area < 4 * max(min_area, 1)
+    cover = float(area[small].sum()) / max(valid.sum(), 1)
+    if cover > FLOOD_COVER and small.sum() > FLOOD_COMPONENTS:
+        warning = (
+            f"{int(small.sum())} small components cover {cover:.1%} of the frame: the noise"
+            " is probably underestimated or the background uneven; try --background mesh,"
+            " a higher --threshold or --threshold-adu"
+        )
+    if ids.size > 1:
+        ids = _clean(det, labels, nlab, ids, area, t)
+    sub = img - level
+    if deblend_ and ids.size:
+        labels, root = deblend(
+            det, labels, ids, t, rms, deblend_nthresh, deblend_cont, min_area, gain, smooth
+        )
+        nobj = root.size
+        obj = np.arange(1, nobj)
+    else:
+        root = np.arange(nlab)
+        nobj = nlab
+        obj = ids
+    oarea, bbox, pr, pc, flux = _objects(labels, nobj, sub, valid)
+    bbox = bbox[obj].astype(np.int64)
+    r = root[obj]
+    # siblings: the first object of each component is the parent of all
+    _, first_idx, inv = np.unique(r, return_index=True, return_inverse=True)
+    parent = first_idx[inv].astype(np.int64)
+    sizes = np.bincount(inv)
+    deblended = sizes[inv] > 1
     border = (bbox[:, 0] == 0) | (bbox[:, 1] == 0) | (bbox[:, 0] + bbox[:, 2] == w)
     border |= bbox[:, 1] + bbox[:, 3] == h
+    flag = np.where(border, int(Flag.BORDER), 0) | np.where(deblended, int(Flag.DEBLENDED), 0)
     return Detection(
         labels=labels,
-        label=ids,
-        peak_x=pc[ids],
-        peak_y=pr[ids],
-        peak=img[pr[ids], pc[ids]],
-        npix=area[ids - 1].astype(np.int64),
+        label=obj.astype(np.int64),
+        peak_x=pc[obj],
+        peak_y=pr[obj],
+        peak=img[pr[obj], pc[obj]],
+        npix=oarea[obj].astype(np.int64),
         bbox=bbox,
-        flux=flux[ids],
-        flag=np.where(border, int(Flag.BORDER), 0).astype(np.int64),
+        flux=flux[obj],
+        flag=flag.astype(np.int64),
         threshold=float(t) if np.ndim(t) == 0 else threshold * background.global_rms,
+        parent=parent,
+        warning=warning,
     )

@@ -37,16 +37,24 @@ def cut_batches(
     saturation: float = np.inf,
     camera: Camera | None = None,
     window_scale: float = 1.0,
+    hot: np.ndarray | None = None,
 ) -> list[tuple[np.ndarray, SpotBatch]]:
     """One :class:`SpotBatch` per distinct window size, with the indices (into
     the detection arrays) of the spots it holds. Windows are centred on the peak
     pixel; pixels outside the frame or bad are masked (``CLIPPED``, ``MASKED``).
     A mesh background is flattened inside each window (``data - map + map(peak)``)
-    so methods see a constant background ``batch.background``."""
+    so methods see a constant background ``batch.background``.
+
+    ``hot``: hot/dead pixels found by detection (already in ``bad``); a window
+    holding one gets ``BAD_PIXEL`` instead of ``MASKED``. Each batch carries
+    ``footprint`` (the spot's own pixels in ``det.labels``), ``others`` (pixels of
+    other detected objects, incl. deblended siblings) and ``neighbors`` (cutout
+    x, y of the other objects' peak pixels inside the window, NaN-padded)."""
     h, w = img.shape
     sizes = window_sizes(det, window, margin, window_scale)
     valid_img = np.isfinite(img) if bad is None else np.isfinite(img) & ~bad
     lvl_peak, rms_peak = background.at(det.peak_y, det.peak_x)
+    neighbours = neighbor_peaks(det, sizes)
     out = []
     for n in np.unique(sizes):
         idx = np.nonzero(sizes == n)[0]
@@ -66,12 +74,18 @@ def cut_batches(
             data = data - background.level[rr, cc] + lvl_peak[idx, None, None]
         lab = det.labels[rr, cc]
         own = det.label[idx][:, None, None]
+        footprint = inside & (lab == own)
+        others = inside & (lab != 0) & (lab != own)
         flag = det.flag[idx].copy()
         flag |= np.where((~inside).any(axis=(1, 2)), int(Flag.CLIPPED), 0)
-        flag |= np.where((inside & ~good).any(axis=(1, 2)), int(Flag.MASKED), 0)
-        flag |= np.where(
-            (inside & (lab != 0) & (lab != own)).any(axis=(1, 2)), int(Flag.NEIGHBOR), 0
-        )
+        if hot is not None:
+            hw = inside & hot[rr, cc]
+            flag |= np.where(hw.any(axis=(1, 2)), int(Flag.BAD_PIXEL), 0)
+            user_bad = inside & ~good & ~hw
+        else:
+            user_bad = inside & ~good
+        flag |= np.where(user_bad.any(axis=(1, 2)), int(Flag.MASKED), 0)
+        flag |= np.where(others.any(axis=(1, 2)), int(Flag.NEIGHBOR), 0)
         raw = img[rr, cc]
         flag |= np.where((good & (raw >= saturation)).any(axis=(1, 2)), int(Flag.SATURATED), 0)
         batch = SpotBatch(
@@ -86,6 +100,43 @@ def cut_batches(
             flag=flag,
             saturation=saturation,
             camera=camera or Camera(),
+            footprint=footprint,
+            others=others,
+            neighbors=neighbours[idx] if neighbours is not None else None,
         )
         out.append((idx, batch))
+    return out
+
+
+def neighbor_peaks(det: Detection, sizes: np.ndarray) -> np.ndarray:
+    """(n, K, 2) cutout (x, y) of the other objects' peak pixels inside each spot's
+    window (side ``sizes``, centred on its peak), NaN-padded; K >= 1, sorted by distance."""
+    from scipy.spatial import cKDTree
+
+    n = det.n
+    if n < 2:
+        return np.full((n, 1, 2), np.nan)
+    pts = np.c_[det.peak_x, det.peak_y].astype(np.float64)
+    half = sizes // 2
+    pairs = cKDTree(pts).query_pairs(float(half.max()), p=np.inf, output_type="ndarray")
+    if pairs.size == 0:
+        return np.full((n, 1, 2), np.nan)
+    i = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    j = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    d = np.abs(pts[j] - pts[i])
+    inwin = (d <= half[i][:, None]).all(axis=1)
+    i, j = i[inwin], j[inwin]
+    if i.size == 0:
+        return np.full((n, 1, 2), np.nan)
+    dist = np.hypot(*(pts[j] - pts[i]).T)
+    order = np.lexsort((dist, i))
+    i, j = i[order], j[order]
+    start = np.searchsorted(i, np.arange(n))
+    rank = np.arange(i.size) - start[i]
+    K = int(rank.max()) + 1
+    out = np.full((n, K, 2), np.nan)
+    x0 = det.peak_x - half
+    y0 = det.peak_y - half
+    out[i, rank, 0] = pts[j, 0] - x0[i]
+    out[i, rank, 1] = pts[j, 1] - y0[i]
     return out
