@@ -1,13 +1,26 @@
 """The frame loop: ingest → calibrate → detect → cut → centroid → table.
 
-Frames are processed independently: nothing is carried from one frame to the
-next except explicit inputs (settings, calibration frames, the parameters a
-method's ``calibrate`` hook fixed on the first frame). A frame that cannot be
-processed is recorded in ``RunResult.skipped`` and the run goes on.
+Frames are processed independently by :func:`process_frame` (a frame in, its
+rows as columns plus its statistics or the reason it was skipped out). Nothing
+is carried from one frame to the next except what :func:`execute` fixes before
+the loop: the settings, the calibration frames, the parameters a method's
+tuning hook measured, the size of the first frame and the output columns. That
+is what lets the same frames run serially, on a process pool (``jobs``) or on
+a Dask cluster (``scheduler``) with byte-identical output.
+
+Work is cut into units of up to :data:`UNIT_FRAMES` frames (a frame range of
+one file, or a few one-frame files) that do not depend on the number of jobs;
+workers read their frames themselves. Units come back in input order and their
+rows are streamed to the output (:func:`spotcli.io.tables.open_table`).
+
+A frame that cannot be processed is recorded in ``RunResult.skipped`` and the
+run goes on.
 """
 
 from __future__ import annotations
 
+import os
+import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
@@ -16,7 +29,7 @@ import numpy as np
 from spotcli.flags import Flag
 from spotcli.settings import Settings, check_frame
 
-#: Fixed leading columns of the centroid CSV (method extras follow).
+#: Fixed leading columns of the centroid table (method extras follow).
 COLUMNS = [
     "frame",
     "file",
@@ -32,10 +45,69 @@ COLUMNS = [
     "method",
 ]
 
+#: Frames per unit of work (the same whatever the number of jobs).
+UNIT_FRAMES = 4
+
+
+@dataclass(frozen=True)
+class Col:
+    """A declared output column: numpy dtype, unit (FITS TUNIT / ECSV) and meaning."""
+
+    dtype: str
+    unit: str
+    description: str
+
+
+#: Every column spotcli can write, declared once (like skimage's COL_DTYPES):
+#: the writer, the FITS/ECSV units, the reader's dtype restoration, the docs and
+#: the tests read this table. Method-specific extras not listed keep the dtype
+#: the method returns and have no unit. Pixel convention: 0-based, pixel i covers
+#: [i - 0.5, i + 0.5], x = column, y = row.
+SCHEMA: dict[str, Col] = {
+    "frame": Col("int64", "", "frame index in the whole input sequence (0-based)"),
+    "file": Col("object", "", "source file"),
+    "frame_in_file": Col("int64", "", "frame index within the file (0-based)"),
+    "spot": Col("int64", "", "spot index within the frame, in detection order"),
+    "x": Col("float64", "pix", "column of the spot centre (0-based)"),
+    "y": Col("float64", "pix", "row of the spot centre (0-based)"),
+    "flux": Col("float64", "adu", "background-subtracted flux"),
+    "background": Col("float64", "adu", "local background level"),
+    "peak": Col("float64", "adu", "peak pixel value (background included)"),
+    "npix": Col("int64", "pix", "pixels in the detected component"),
+    "flag": Col("int64", "", "bit flags (spotcli.flags.Flag)"),
+    "method": Col("object", "", "centroid method ('detect': detection only)"),
+    "parent": Col("int64", "", "detected component the spot was deblended from"),
+    "err_x": Col("float64", "pix", "1-sigma uncertainty of x"),
+    "err_y": Col("float64", "pix", "1-sigma uncertainty of y"),
+    "crlb_x": Col("float64", "pix", "Cramer-Rao bound of x under the camera model"),
+    "crlb_y": Col("float64", "pix", "Cramer-Rao bound of y under the camera model"),
+    "bbox_x": Col("int64", "pix", "bounding box: first column"),
+    "bbox_y": Col("int64", "pix", "bounding box: first row"),
+    "bbox_w": Col("int64", "pix", "bounding box: width"),
+    "bbox_h": Col("int64", "pix", "bounding box: height"),
+    "a": Col("float64", "pix", "RMS extent along the major axis"),
+    "b": Col("float64", "pix", "RMS extent along the minor axis"),
+    "theta": Col("float64", "deg", "major-axis angle from +x toward +y"),
+    "fwhm": Col("float64", "pix", "full width at half maximum"),
+    "ellipticity": Col("float64", "", "1 - b/a"),
+    "snr": Col("float64", "", "signal-to-noise ratio of the flux"),
+    "flux_err": Col("float64", "adu", "1-sigma uncertainty of flux"),
+    "sigma": Col("float64", "pix", "fitted Gaussian sigma"),
+    "sigma_x": Col("float64", "pix", "fitted Gaussian sigma along x"),
+    "sigma_y": Col("float64", "pix", "fitted Gaussian sigma along y"),
+    "ra": Col("float64", "deg", "right ascension (ICRS) from the frame's WCS"),
+    "dec": Col("float64", "deg", "declination (ICRS) from the frame's WCS"),
+    "date_obs": Col("object", "", "DATE-OBS as in the header"),
+    "mjd": Col("float64", "d", "MJD (UTC) at mid-exposure"),
+    "time_s": Col("float64", "s", "frame index / frame rate"),
+    "x_corr": Col("float64", "pix", "x with the S-curve correction"),
+    "y_corr": Col("float64", "pix", "y with the S-curve correction"),
+}
+
 
 @dataclass
 class RunResult:
-    table: object  #: pandas DataFrame (COLUMNS + extras)
+    table: object  #: pandas DataFrame (COLUMNS + extras); None when rows went to a file
     skipped: list = field(default_factory=list)  #: spotcli.io.Skipped entries
     frames: int = 0  #: frames processed
     spots: int = 0
@@ -44,9 +116,50 @@ class RunResult:
     method_params: dict = field(default_factory=dict)  #: parameters actually used
     calibrated: dict = field(
         default_factory=dict
-    )  #: parameters fixed by the method's calibrate hook
+    )  #: parameters fixed by the method's calibrate / tuning hook
     calibrated_on: str | None = None  #: where they were measured
     settings: dict = field(default_factory=dict)
+    method: str | None = None  #: method name ("detect" for detection only)
+    tuning: dict = field(default_factory=dict)  #: {param: {"value", "count", "scatter"}}
+    columns: list = field(default_factory=list)  #: output column names, in order
+    output: str | None = None  #: where the rows went
+    interrupted: bool = False
+    last_frame: dict | None = None  #: the last finished frame (file, frame_in_file, frame)
+    broken_pipe: bool = False  #: stdout's reader went away (the run stopped early, quietly)
+    warnings: list = field(default_factory=list)  #: the one-line warnings issued
+    wcs: dict = field(default_factory=dict)  #: the WCS used (spotcli.sky.wcs_summary)
+    jobs: int = 1
+    scheduler: str | None = None
+
+
+@dataclass
+class Job:
+    """Everything a worker needs to process frames (picklable, sent once)."""
+
+    settings: Settings
+    method: str | None
+    params: dict
+    cal: object  #: spotcli.io.Calibration
+    shape: tuple | None = None  #: the first frame's shape; others must match
+    schema: dict = field(default_factory=dict)  #: column -> numpy dtype str, in order
+    wcs: bool = True
+    frame_rate: float | None = None
+    window_scale: float = 1.0
+
+
+@dataclass
+class FrameOut:
+    """One frame's result: rows as columns, statistics, or why it was skipped."""
+
+    index: int
+    file: str
+    frame_in_file: int
+    n: int = 0
+    cols: dict | None = None
+    stats: dict | None = None
+    skip: str | None = None
+    warning: str | None = None
+    wcs: dict | None = None
 
 
 def frame_batches(data, bad, settings: Settings, saturation: float, window_scale: float = 1.0):
@@ -58,9 +171,16 @@ def frame_batches(data, bad, settings: Settings, saturation: float, window_scale
 
 
 def centroid_frame(batches, det, method: str | None, params: dict, settings: Settings) -> dict:
-    """Run ``method`` on every batch of a frame; columns as arrays in detection order."""
+    """Run ``method`` on every batch of a frame; columns as arrays in detection order.
+
+    Adds ``parent`` (the deblending parent, when detection gives it) and the
+    shape/photometry columns of :func:`spotcli.columns.spot_columns`."""
     from spotcli.centroid import run
 
+    try:
+        from spotcli.columns import spot_columns
+    except ImportError:  # pragma: no cover - before the columns module
+        spot_columns = None
     n = det.n
     cols: dict[str, np.ndarray] = {
         "x": det.peak_x.astype(np.float64),
@@ -68,135 +188,357 @@ def centroid_frame(batches, det, method: str | None, params: dict, settings: Set
         "flux": det.flux.astype(np.float64),
         "background": np.zeros(n),
         "peak": det.peak.astype(np.float64),
-        "npix": det.npix,
-        "flag": det.flag.copy(),
+        "npix": np.asarray(det.npix, dtype=np.int64),
+        "flag": det.flag.astype(np.int64),
     }
+    parent = getattr(det, "parent", None)
+    if parent is not None:
+        cols["parent"] = np.asarray(parent, dtype=np.int64)
+
+    def put(k, v, idx):
+        v = np.asarray(v)
+        if k not in cols:
+            cols[k] = np.full(n, np.nan if v.dtype.kind == "f" else 0, dtype=v.dtype)
+        cols[k][idx] = v
+
     for idx, batch in batches:
         cols["background"][idx] = batch.background
         cols["flag"][idx] = batch.flag
         if method is None:
-            continue
-        out = run(method, batch, **params)
-        if settings.crlb:
-            from spotcli.crlb import add_crlb
+            out = {}
+        else:
+            out = run(method, batch, **params)
+            if settings.crlb:
+                from spotcli.crlb import add_crlb
 
-            out = add_crlb(batch, out)
-        for k, v in out.items():
-            if k not in cols:
-                cols[k] = np.full(n, np.nan if v.dtype.kind == "f" else 0, dtype=v.dtype)
-            cols[k][idx] = v
+                out = add_crlb(batch, out)
+            for k, v in out.items():
+                put(k, v, idx)
+        if spot_columns is not None and batch.n:
+            ref = dict(out) if out else {"flux": cols["flux"][idx]}
+            for k, v in spot_columns(batch, ref).items():
+                put(k, v, idx)
     if method is None:
         cols.update(
-            bbox_x=det.bbox[:, 0],
-            bbox_y=det.bbox[:, 1],
-            bbox_w=det.bbox[:, 2],
-            bbox_h=det.bbox[:, 3],
+            bbox_x=det.bbox[:, 0].astype(np.int64),
+            bbox_y=det.bbox[:, 1].astype(np.int64),
+            bbox_w=det.bbox[:, 2].astype(np.int64),
+            bbox_h=det.bbox[:, 3].astype(np.int64),
         )
     return cols
 
 
-def run_centroid(
-    inputs: list[str],
-    method: str | None,
-    params: dict | None = None,
-    progress: Callable[[int, int | None], None] | None = None,
-    notify: Callable[[str], None] | None = None,
-    calibration_inputs: list[str] | None = None,
-    **settings,
-) -> RunResult:
-    """Centroid every spot of every frame of ``inputs`` with ``method``
-    (``None``: detection only, x/y are the peak pixel). A method with a
-    ``calibrate`` hook fills its unset parameters from the spots of
-    ``calibration_inputs`` (all their frames) or else the first frame with
-    spots. ``settings`` are
-    :class:`Settings` fields. Raises ``spotcli.io.InputError`` for unusable
-    arguments (missing paths, bad calibration frames); a bad frame or file is
-    skipped and reported, never fatal.
-    """
-    import pandas as pd
+# ------------------------------------------------------------------ one frame
 
+
+def process_frame(frame, job: Job) -> FrameOut:
+    """Detect and centroid one :class:`spotcli.io.Frame` under ``job``.
+
+    Never raises for a bad frame: the reason goes into ``FrameOut.skip``.
+    The columns follow ``job.schema`` (missing ones NaN / 0 / "")."""
     from spotcli import io
-    from spotcli.centroid import get
 
-    s = Settings(**settings)
-    m = get(method) if method is not None else None
-    params = dict(params or {})
-    paths = io.expand_inputs(inputs)
-    cal = io.Calibration.load(s.dark, s.flat, s.mask, hdu=s.hdu)
-    total = io.count_frames(paths, s.hdu)
-    result = RunResult(table=None, settings=asdict(s))
-    chunks = []
-    first_shape = None
-    pending_calibration = m is not None and m.calibrate is not None
-    if pending_calibration and calibration_inputs:
-        result.calibrated = _calibrate(m, params, _collect_batches(calibration_inputs, s, cal))
-        result.calibrated_on = "calibration frames " + ", ".join(calibration_inputs)
-        pending_calibration = False
-    done = 0
-    for item in io.iter_frames(paths, hdu=s.hdu, invert=s.invert, notify=notify):
-        if isinstance(item, io.Skipped):
-            result.skipped.append(item)
-            continue
-        frame = item
-        if first_shape is None:
-            check_frame(s, frame.data.shape)  # sizes that cannot fit: refuse before allocating
-        try:
-            if first_shape is None:
-                first_shape = frame.data.shape
-            elif frame.data.shape != first_shape:
-                raise ValueError(
-                    f"frame is {_wh(frame.data.shape)} but the first frame was {_wh(first_shape)};"
-                    " one run needs frames of one size"
-                )
-            data, bad = cal.apply(frame)
-            sat = s.saturation if s.saturation is not None else frame.saturation
-            bg, det, batches = frame_batches(data, bad, s, sat, m.window_scale if m else 1.0)
-            if pending_calibration and det.n:
-                result.calibrated = _calibrate(m, params, [b for _, b in batches])
-                result.calibrated_on = f"{frame.file} frame {frame.frame_in_file} ({det.n} spots)"
-                pending_calibration = False
-            cols = centroid_frame(batches, det, method, params, s)
-        except io.InputError:
-            raise
-        except ValueError as exc:
-            result.skipped.append(io.Skipped(frame.file, str(exc), frame.frame_in_file))
-            continue
-        except Exception as exc:  # a bug or resource limit must not lose the rest of the run
-            problem = f"internal error ({type(exc).__name__}: {exc})"
-            result.skipped.append(io.Skipped(frame.file, problem, frame.frame_in_file))
-            continue
+    s = job.settings
+    out = FrameOut(frame.index, frame.file, frame.frame_in_file)
+    try:
+        if job.shape is not None and frame.data.shape != tuple(job.shape):
+            raise ValueError(
+                f"frame is {_wh(frame.data.shape)} but the first frame was {_wh(job.shape)};"
+                " one run needs frames of one size"
+            )
+        data, bad = job.cal.apply(frame)
+        sat = s.saturation if s.saturation is not None else frame.saturation
+        bg, det, batches = frame_batches(data, bad, s, sat, job.window_scale)
+        cols = centroid_frame(batches, det, job.method, job.params, s)
         n = det.n
-        head = {
-            "frame": np.full(n, frame.index),
-            "file": np.full(n, frame.file, dtype=object),
-            "frame_in_file": np.full(n, frame.frame_in_file),
-            "spot": np.arange(n),
-            "method": np.full(n, method or "detect", dtype=object),
-        }
-        chunks.append(pd.DataFrame({**head, **cols}))
-        result.frames += 1
-        result.frame_stats.append(
-            {
-                "frame": frame.index,
-                "file": frame.file,
-                "frame_in_file": frame.frame_in_file,
-                "background": bg.global_level,
-                "noise": bg.global_rms,
-                "threshold": det.threshold,
-                "spots": n,
-                **{k: v for k, v in frame.meta.items() if k in ("DATE-OBS", "EXPTIME")},
-            }
+        out.warning = getattr(det, "warning", None)
+        extra = _sky_time(frame, job, cols, n, out)
+    except io.InputError:
+        raise
+    except ValueError as exc:
+        out.skip = str(exc)
+        return out
+    except Exception as exc:  # a bug or resource limit must not lose the rest of the run
+        out.skip = f"internal error ({type(exc).__name__}: {exc})"
+        return out
+    head = {
+        "frame": np.full(n, frame.index, dtype=np.int64),
+        "file": np.full(n, frame.file, dtype=object),
+        "frame_in_file": np.full(n, frame.frame_in_file, dtype=np.int64),
+        "spot": np.arange(n, dtype=np.int64),
+        "method": np.full(n, job.method or "detect", dtype=object),
+    }
+    allcols = {**head, **cols, **extra}
+    out.n = n
+    out.cols = conform(allcols, job.schema, n) if job.schema else allcols
+    out.stats = {
+        "frame": frame.index,
+        "file": frame.file,
+        "frame_in_file": frame.frame_in_file,
+        "background": bg.global_level,
+        "noise": bg.global_rms,
+        "threshold": det.threshold,
+        "spots": n,
+        **{k: v for k, v in frame.meta.items() if k in ("DATE-OBS", "EXPTIME")},
+    }
+    return out
+
+
+def _sky_time(frame, job: Job, cols: dict, n: int, out: FrameOut) -> dict:
+    """ra, dec from the frame's WCS; date_obs, mjd, time_s from its time keywords."""
+    extra: dict = {}
+    try:
+        from spotcli import sky
+    except ImportError:  # pragma: no cover - before the sky module
+        return extra
+    meta = frame.meta or {}
+    if job.wcs and meta.get("header") is not None:
+        w, warning = sky.frame_wcs(meta)
+        if warning and out.warning is None:
+            out.warning = warning
+        if w is not None:
+            extra["ra"], extra["dec"] = sky.radec(w, cols["x"], cols["y"])
+            out.wcs = sky.wcs_summary(w)
+    t = sky.frame_time(meta, job.frame_rate, frame.index)
+    for k, v in t.items():
+        if v is None:
+            continue
+        extra[k] = np.full(n, v, dtype=object if isinstance(v, str) else np.float64)
+    return extra
+
+
+def _fill(dtype: np.dtype, n: int):
+    if dtype.kind == "f":
+        return np.full(n, np.nan, dtype=dtype)
+    if dtype.kind == "O":
+        return np.full(n, "", dtype=object)
+    return np.zeros(n, dtype=dtype)
+
+
+def conform(cols: dict, schema: dict, n: int) -> dict:
+    """``cols`` in the order and dtypes of ``schema``; missing columns filled
+    (NaN, 0, ""), columns not in the schema dropped."""
+    out = {}
+    for k, dt in schema.items():
+        dt = np.dtype(dt)
+        v = cols.get(k)
+        if v is None:
+            out[k] = _fill(dt, n)
+        else:
+            v = np.asarray(v)
+            out[k] = v if v.dtype == dt else v.astype(dt)
+    return out
+
+
+# ------------------------------------------------------------------ the probe
+
+
+def _probe_schema(job: Job, first) -> dict:
+    """The run's columns (name -> dtype) before any row is written: the full
+    pipeline on a small synthetic frame with one bright spot (so a method's
+    extras are known even if the first real frames have no spots), plus the
+    sky/time columns the first real frame's header gives."""
+    from spotcli import io
+    from spotcli.io import Frame
+
+    yy, xx = np.mgrid[0:48, 0:48]
+    rng = np.random.default_rng(0)
+    img = 100.0 + rng.normal(0, 3.0, (48, 48))
+    img += 3e3 * np.exp(-((xx - 23.7) ** 2 + (yy - 24.2) ** 2) / (2 * 1.6**2))
+    probe = Job(
+        job.settings,
+        job.method,
+        job.params,
+        io.Calibration.load(),
+        None,
+        {},
+        False,
+        None,
+        job.window_scale,
+    )
+    s = job.settings
+    if isinstance(s.window, int) and s.window > 40 or s.margin > 20:
+        img = np.pad(img, 64, constant_values=100.0) + rng.normal(0, 3.0, (176, 176))
+    fr = Frame(img, "probe", 0, 0, {}, np.inf)
+    got = process_frame(fr, probe)
+    cols = dict(got.cols or {})
+    if not cols:
+        n = 0
+        cols = {k: np.empty(0, dtype=SCHEMA[k].dtype) for k in COLUMNS}
+    else:
+        n = got.n
+    if first is not None:
+        extra = _sky_time(first, job, {"x": np.zeros(1), "y": np.zeros(1)}, 1, FrameOut(0, "", 0))
+        cols.update(extra)
+    for k, v in list(cols.items()):
+        if k in SCHEMA and SCHEMA[k].dtype != str(np.asarray(v).dtype):
+            cols[k] = np.asarray(v).astype(SCHEMA[k].dtype) if n else np.empty(0, SCHEMA[k].dtype)
+    names = COLUMNS + [k for k in cols if k not in COLUMNS]
+    return {k: str(np.asarray(cols[k]).dtype) if k in cols else SCHEMA[k].dtype for k in names}
+
+
+# ------------------------------------------------------------------ sources and units
+
+
+def _sources(inputs) -> tuple[list, list[str]]:
+    """Sources (paths and :class:`spotcli.io.ArraySource`) in input order, and
+    their names for the ``file`` column."""
+    from spotcli import io
+
+    sources = io.expand_inputs(inputs)
+    return sources, [str(x) if isinstance(x, io.ArraySource) else os.fspath(x) for x in sources]
+
+
+def frame_counts(sources: list, hdu) -> list[int]:
+    """Frames in each source from headers only (:func:`spotcli.io.frame_counts`:
+    FITS NAXIS3, TIFF page count, video frame count); the frame indices follow
+    these counts, so a skipped file leaves a gap."""
+    from spotcli import io
+
+    return [max(int(c), 1) for c in io.frame_counts(sources, hdu)]
+
+
+def make_units(counts: list[int], size: int = UNIT_FRAMES) -> list[list[tuple]]:
+    """Units of work: lists of ``(source, start, stop)`` segments holding up to
+    ``size`` frames; the last segment of a file is open-ended (``stop=None``)
+    so a file with more frames than its header said is still read in full."""
+    units: list[list[tuple]] = []
+    cur: list[tuple] = []
+    held = 0
+    for k, c in enumerate(counts):
+        if c <= 1:
+            cur.append((k, 0, None))
+            held += 1
+            if held >= size:
+                units.append(cur)
+                cur, held = [], 0
+            continue
+        if cur:
+            units.append(cur)
+            cur, held = [], 0
+        for start in range(0, c, size):
+            stop = start + size if start + size < c else None
+            units.append([(k, start, stop)])
+    if cur:
+        units.append(cur)
+    return units
+
+
+def read_segment(source, name: str, start: int, stop, offset: int, s: Settings, notices: list):
+    """Frames ``start:stop`` of one source, read by the worker itself (Frame, or
+    one Skipped for the rest of an unreadable source).
+
+    ``frame.index = offset + frame_in_file`` (offset = frames of the sources
+    before, from their header counts)."""
+    from spotcli import io
+    from spotcli.io.formats import ReadError, open_source
+    from spotcli.io.frames import _frame, _unexpected
+
+    told: set[str] = set()
+
+    def tell(msg):
+        if msg and msg not in told:
+            told.add(msg)
+            notices.append(msg)
+
+    done = start
+    try:
+        opened = open_source(source, s.hdu)
+        try:
+            for plane in opened.planes(start):
+                if stop is not None and plane.index >= stop:
+                    return
+                frame = _frame(plane, name, offset + plane.index, s.invert, tell)
+                done = plane.index + 1
+                yield frame
+        finally:
+            opened.close()
+    except (KeyboardInterrupt, GeneratorExit):
+        raise
+    except Exception as exc:  # one bad file never stops the run
+        problem = exc.problem if isinstance(exc, ReadError) else _unexpected(exc)
+        yield io.Skipped(name, problem, done if done else None)
+
+
+@dataclass
+class UnitOut:
+    frames: list  #: FrameOut and spotcli.io.Skipped, in order
+    notices: list
+
+
+def run_unit(job: Job, unit: list, sources: list, names: list, offsets: list) -> UnitOut:
+    """Process one unit of work (in the calling process or a worker)."""
+    from spotcli import io
+
+    notices: list = []
+    got: list = []
+    for k, start, stop in unit:
+        for item in read_segment(
+            sources[k], names[k], start, stop, offsets[k], job.settings, notices
+        ):
+            if isinstance(item, io.Skipped):
+                got.append(item)
+            else:
+                got.append(process_frame(item, job))
+    return UnitOut(got, notices)
+
+
+# ------------------------------------------------------------------ tuning
+
+
+def _tune(m, params: dict, s: Settings, frames, warn, result: RunResult) -> None:
+    """Fix a method's unset parameters before the (parallel) loop.
+
+    With :mod:`spotcli.centroid.tuning`: the eligible spots (high SNR,
+    isolated, unflagged) of frames in order until ``tune_min_spots``, then
+    ``tuning.tune``; a warning when fewer were found. Without it: the
+    method's ``calibrate`` hook on the first frame with spots."""
+    try:
+        from spotcli.centroid import tuning
+    except ImportError:
+        tuning = None
+    need = int(getattr(s, "tune_min_spots", 32) or 1)
+    batches, count, where = [], 0, []
+    for frame, data, bad in frames:
+        sat = s.saturation if s.saturation is not None else frame.saturation
+        try:
+            _, det, bl = frame_batches(data, bad, s, sat, m.window_scale)
+        except ValueError:
+            continue
+        if not det.n:
+            continue
+        if tuning is None:
+            batches = [b for _, b in bl]
+            result.calibrated = _calibrate(m, params, batches)
+            result.calibrated_on = f"{frame.file} frame {frame.frame_in_file} ({det.n} spots)"
+            return
+        for _, b in bl:
+            ok = np.asarray(tuning.eligible(b), dtype=bool)
+            if ok.any():
+                batches.append(b.take(np.flatnonzero(ok)))
+                count += int(ok.sum())
+        where.append(frame)
+        if count >= need:
+            break
+    if tuning is None:
+        raise ValueError(f"no spots found to calibrate method '{m.name}'")
+    if not count:
+        raise ValueError(f"no isolated high-SNR spots found to tune method '{m.name}'")
+    res = tuning.tune(m.name, params, batches)
+    result.tuning = res
+    for k, v in res.items():
+        if params.get(k) is None:
+            params[k] = result.calibrated[k] = v["value"]
+    first, last = where[0], where[-1]
+    span = f"{first.file} frame {first.frame_in_file}"
+    if last is not first:
+        span += f" to {last.file} frame {last.frame_in_file}"
+    result.calibrated_on = f"{span} ({count} spots)"
+    if count < need:
+        warn(
+            f"tuned {', '.join(res)} of method '{m.name}' on only {count} isolated spots "
+            f"(tune_min_spots = {need}); give more frames with --tune-frames"
         )
-        done += 1
-        if progress:
-            progress(done, total)
-    table = pd.concat(chunks, ignore_index=True) if chunks else pd.DataFrame(columns=COLUMNS)
-    extras = [c for c in table.columns if c not in COLUMNS]
-    result.table = table[COLUMNS + extras]
-    result.spots = len(table)
-    result.failed = int((table["flag"].astype(np.int64) & int(Flag.FAILED)).astype(bool).sum())
-    result.method_params = {**(m.defaults() if m else {}), **params}
-    return result
 
 
 def _calibrate(method, params: dict, batches: list) -> dict:
@@ -220,21 +562,100 @@ def _calibrate(method, params: dict, batches: list) -> dict:
     return fixed
 
 
-def _collect_batches(inputs, s: Settings, cal) -> list:
+def _calibrated_frames(sources, names, counts, s: Settings, cal, limit: int = 10_000):
+    """(frame, data, bad) of the run's frames in order, read lazily (for tuning)."""
     from spotcli import io
 
-    out = []
-    for item in io.iter_frames(io.expand_inputs(inputs), hdu=s.hdu, invert=s.invert):
-        if isinstance(item, io.Skipped):
-            raise io.InputError(item.file, item.problem)
-        data, bad = cal.apply(item)
-        sat = s.saturation if s.saturation is not None else item.saturation
-        out += [b for _, b in frame_batches(data, bad, s, sat)[2]]
-    return out
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(int).tolist()
+    seen = 0
+    for k, src in enumerate(sources):
+        for item in read_segment(src, names[k], 0, None, offsets[k], s, []):
+            if isinstance(item, io.Skipped):
+                break
+            data, bad = cal.apply(item)
+            yield item, data, bad
+            seen += 1
+            if seen >= limit:
+                return
+
+
+def _first_frame(sources, names, counts, s: Settings):
+    """The first readable frame of the run (its size is the run's size)."""
+    from spotcli import io
+
+    for k, src in enumerate(sources):
+        for item in read_segment(src, names[k], 0, 1, 0, s, []):
+            if not isinstance(item, io.Skipped):
+                return item
+            break
+    return None
+
+
+# ------------------------------------------------------------------ the run
+
+
+def run_centroid(
+    inputs: list,
+    method: str | None,
+    params: dict | None = None,
+    progress: Callable[[int, int | None], None] | None = None,
+    notify: Callable[[str], None] | None = None,
+    calibration_inputs: list[str] | None = None,
+    **settings,
+) -> RunResult:
+    """Centroid every spot of every frame of ``inputs`` with ``method``
+    (``None``: detection only, x/y are the peak pixel), serially, and keep the
+    whole table in ``RunResult.table``. The collect-everything form of
+    :func:`execute` for old callers."""
+    jobs = settings.pop("jobs", 1)
+    return execute(
+        inputs,
+        method,
+        params,
+        output=None,
+        jobs=jobs,
+        progress=progress,
+        notify=notify,
+        tune_inputs=calibration_inputs,
+        **settings,
+    )
 
 
 def _wh(shape) -> str:
     return f"{shape[1]}x{shape[0]}"
+
+
+class _Stop(KeyboardInterrupt):
+    """SIGTERM (or SIGINT) turned into an exception in the main thread."""
+
+
+def _install_signals():
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, _frame):
+        raise _Stop(signum)
+
+    old = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            old[sig] = signal.signal(sig, handler)
+        except (ValueError, OSError):
+            pass
+    return old
+
+
+def _restore_signals(old) -> None:
+    import signal
+
+    for sig, h in (old or {}).items():
+        try:
+            signal.signal(sig, h)
+        except (ValueError, OSError, TypeError):
+            pass
 
 
 def execute(
@@ -263,34 +684,255 @@ def execute(
     (format from the extension or ``fmt``), ``"-"`` for stdout, or ``None`` to keep
     the table in ``RunResult.table`` (the API). Rows are streamed in input order
     as frames finish; files are replaced atomically, with a ``.meta.json``
-    sidecar. ``calibration`` is a loaded S-curve calibration (adds x_corr,
-    y_corr). ``tune_inputs`` are the frames for a method's tuning hook.
-    Raises :class:`spotcli.errors.SpotcliError` subclasses; on an interrupt
-    writes the partial file and raises :class:`spotcli.errors.Interrupted`.
+    sidecar. ``jobs``: worker processes (``"auto"`` = usable cores, 1 = in this
+    process); ``scheduler``: ``"local"`` (a Dask LocalCluster of ``jobs``
+    workers) or ``"tcp://host:port"`` (an existing dask.distributed cluster;
+    workers read the frames themselves, so the inputs must be on a shared file
+    system). Output bytes are the same whatever ``jobs`` and ``scheduler``.
+    ``calibration`` is a loaded S-curve calibration (adds x_corr, y_corr).
+    ``tune_inputs`` are the frames for a method's tuning hook (default: the
+    run's first frames). ``warn(msg)`` gets one-line warnings (without the
+    ``warning:`` prefix); default: stderr.
 
-    (Interface stub: the scale-out work fills in jobs/scheduler/streaming.)
+    Raises :class:`spotcli.errors.SpotcliError` subclasses; on SIGINT/SIGTERM
+    stops the workers, writes the finished frames' rows to ``run.partial.csv``
+    and ``run.partial.meta.json`` (``"interrupted": true``), leaves ``output``
+    untouched and raises :class:`spotcli.errors.Interrupted`.
     """
-    result = run_centroid(
-        list(inputs),
+    from spotcli import io, parallel
+    from spotcli.centroid import get
+    from spotcli.errors import Interrupted, ParameterError
+
+    warned: set[str] = set()
+    result = RunResult(table=None)
+
+    def say(msg: str) -> None:
+        if msg in warned:
+            return
+        warned.add(msg)
+        result.warnings.append(msg)
+        if warn is not None:
+            warn(msg)
+        else:
+            print(f"warning: {msg}", file=sys.stderr)
+
+    s = Settings(**settings)
+    m = get(method) if method is not None else None
+    params = dict(params or {})
+    sources, names = _sources(inputs)
+    cal = io.Calibration.load(s.dark, s.flat, s.mask, hdu=s.hdu)
+    counts = frame_counts(sources, s.hdu)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(int).tolist()
+    total = int(sum(counts)) or None
+    result.settings = asdict(s)
+    result.method = method or "detect"
+    njobs = parallel.resolve_jobs(jobs)
+    result.jobs, result.scheduler = njobs, scheduler
+
+    first = _first_frame(sources, names, counts, s)
+    if first is not None:
+        check_frame(s, first.data.shape)
+    if m is not None and m.calibrate is not None:
+        if tune_inputs:
+            tsrc, tnames = _sources(tune_inputs)
+            tcounts = frame_counts(tsrc, s.hdu)
+            frames = _calibrated_frames(tsrc, tnames, tcounts, s, cal)
+            label = "tuning frames " + ", ".join(map(str, tnames))
+        else:
+            frames = _calibrated_frames(sources, names, counts, s, cal)
+            label = None
+        try:
+            _tune(m, params, s, frames, say, result)
+        except io.InputError:
+            raise
+        except ValueError as exc:
+            if tune_inputs:
+                raise ParameterError("tune_inputs", str(exc)) from None
+            raise ParameterError(f"method:{m.name}", str(exc)) from None
+        if label:
+            result.calibrated_on = f"{label}: {result.calibrated_on}"
+    result.method_params = {**(m.defaults() if m else {}), **params}
+    job = Job(
+        s,
         method,
         params,
-        progress=progress,
-        notify=notify,
-        calibration_inputs=tune_inputs,
-        **settings,
+        cal,
+        None if first is None else tuple(first.data.shape),
+        {},
+        wcs,
+        frame_rate,
+        m.window_scale if m else 1.0,
     )
+    job.schema = _probe_schema(job, first)
     if calibration is not None:
-        from spotcli.calibrate import apply_calibration
+        job.schema.update(x_corr="float64", y_corr="float64")
+    result.columns = list(job.schema)
 
-        result.table = apply_calibration(result.table, calibration, force=True)
+    meta = {"method": result.method, **{k: v for k, v in result.settings.items()}}
+    writer = None
     if output is not None:
-        import os
+        from spotcli.io.tables import open_table
 
-        from spotcli.io import atomic_write_csv, write_json
-        from spotcli.report import sidecar
+        writer = open_table(output, fmt, meta=meta)
+        result.output = output
+    regw = None
+    if regions is not None:
+        try:
+            from spotcli.io.regions import RegionWriter
+        except ImportError:
+            raise ParameterError("regions", "region files need spotcli.io.regions") from None
+        regw = RegionWriter(regions)
 
-        atomic_write_csv(result.table, output)
+    units = make_units(counts)
+    chunks: list = []  # kept only when output is None (the API)
+    dead: set[str] = set()
+    det_warned = False
+    done = 0
+    old = _install_signals()
+    try:
+        it = parallel.ordered_map(job, units, sources, names, offsets, njobs, scheduler)
+        for unit_out in it:
+            for msg in unit_out.notices:
+                if notify is not None:
+                    notify(msg)
+            rows = []
+            for fo in unit_out.frames:
+                if isinstance(fo, io.Skipped):
+                    if fo.file not in dead:
+                        dead.add(fo.file)
+                        result.skipped.append(fo)
+                    continue
+                if fo.file in dead:
+                    continue
+                if fo.skip is not None:
+                    result.skipped.append(io.Skipped(fo.file, fo.skip, fo.frame_in_file))
+                    continue
+                if fo.warning and not det_warned:
+                    det_warned = True  # one detection warning per run
+                    say(fo.warning)
+                if fo.wcs and not result.wcs:
+                    result.wcs = fo.wcs
+                result.frames += 1
+                result.spots += fo.n
+                if fo.n:
+                    result.failed += int(np.count_nonzero(fo.cols["flag"] & int(Flag.FAILED)))
+                    rows.append(fo.cols)
+                result.frame_stats.append(fo.stats)
+                result.last_frame = {
+                    "frame": fo.index,
+                    "file": fo.file,
+                    "frame_in_file": fo.frame_in_file,
+                }
+                done += 1
+            if rows:
+                chunk = {
+                    k: np.concatenate([r[k] for r in rows]) for k in job.schema if k in rows[0]
+                }
+                if calibration is not None:
+                    chunk = _apply_calibration(chunk, calibration)
+                if writer is not None:
+                    writer.write(chunk)
+                    if writer.broken_pipe:
+                        result.broken_pipe = True
+                        break
+                else:
+                    chunks.append(chunk)
+                if regw is not None:
+                    regw.add(_frame_df(chunk))
+            if progress:
+                progress(done, total)
+    except KeyboardInterrupt:
+        result.interrupted = True
+        _restore_signals(old)
+        old = None
+        where = _finish_partial(writer, output, result, extra_meta)
+        last = result.last_frame
+        after = (
+            f"after frame {last['frame']} ({last['file']} frame {last['frame_in_file']})"
+            if last
+            else "before any frame finished"
+        )
+        kept = f"; {result.frames} frames' rows kept in {where}" if where else ""
+        exc = Interrupted(where or output, f"interrupted {after}{kept}")
+        exc.result = result
+        raise exc from None
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    finally:
+        _restore_signals(old)
+    if regw is not None:
+        regw.close()
+    if writer is not None:
+        writer.close()
         if output != "-":
-            meta = sidecar(result, **(extra_meta or {}))
-            write_json(os.path.splitext(output)[0] + ".meta.json", meta)
+            from spotcli.io import write_json
+
+            write_json(_sidecar_path(output), _sidecar(result, extra_meta))
+    else:
+        result.table = _table(chunks, job.schema, calibration is not None)
     return result
+
+
+def _apply_calibration(chunk: dict, calibration: dict) -> dict:
+    from spotcli.calibrate import apply_calibration
+
+    df = apply_calibration(_frame_df(chunk), calibration, force=True)
+    return {k: df[k].to_numpy() for k in df.columns}
+
+
+def _frame_df(chunk: dict):
+    import pandas as pd
+
+    return pd.DataFrame(chunk, copy=False)
+
+
+def _table(chunks: list, schema: dict, calibrated: bool):
+    import pandas as pd
+
+    if not chunks:
+        return pd.DataFrame({k: np.empty(0, dtype=dt) for k, dt in schema.items()})
+    cols = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+    return pd.DataFrame(cols, copy=False)
+
+
+def _sidecar_path(output: str) -> str:
+    return os.path.splitext(os.fspath(output))[0] + ".meta.json"
+
+
+def _sidecar(result: RunResult, extra_meta: dict | None) -> dict:
+    from spotcli.report import sidecar
+
+    extra = dict(extra_meta or {})
+    extra.setdefault("columns", result.columns)
+    extra.setdefault("jobs", result.jobs)
+    if result.scheduler:
+        extra.setdefault("scheduler", result.scheduler)
+    if result.tuning:
+        extra.setdefault("tuning", result.tuning)
+    if result.wcs:
+        extra.setdefault("wcs", result.wcs)
+    if result.warnings:
+        extra.setdefault("warnings", result.warnings)
+    if result.interrupted:
+        extra["interrupted"] = True
+        extra["last_frame"] = result.last_frame
+    return sidecar(result, **extra)
+
+
+def _finish_partial(writer, output, result: RunResult, extra_meta) -> str | None:
+    """On an interrupt: the rows so far to ``run.partial.<ext>`` (+ sidecar)."""
+    if writer is None or output == "-":
+        return None
+    from spotcli.io import write_json
+    from spotcli.io.tables import partial_path
+
+    part = partial_path(output)
+    try:
+        writer.close(to=part)
+        write_json(_sidecar_path(part), _sidecar(result, extra_meta))
+    except Exception:
+        writer.abort()
+        return None
+    return part

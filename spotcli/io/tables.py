@@ -1,0 +1,528 @@
+"""The one table reader and writer of spotcli: CSV, Parquet, FITS binary table, ECSV.
+
+Every command that writes or reads a result table goes through here
+(``centroid``, ``detect``, ``apply``, ``repeatability``, ``calibrate``). The
+format follows ``fmt`` or else the file's extension (``.csv``, ``.parquet`` /
+``.pq``, ``.fits`` / ``.fit`` / ``.fts``, ``.ecsv``); ``'-'`` is stdout (CSV).
+
+- :func:`read_table` reads any of them into a pandas DataFrame. Columns declared
+  in :data:`spotcli.pipeline.SCHEMA` get their declared dtype back, so a
+  CSV column of integral floats (``2``) is float64 again.
+- :func:`write_table` writes a whole DataFrame atomically.
+- :func:`open_table` is the streaming writer: ``.write(df)`` per chunk of rows,
+  ``.close()`` moves the temporary file onto the destination (atomic replace),
+  ``.abort()`` drops it. CSV and Parquet rows go to disk as they are written
+  (memory stays bounded); FITS and ECSV are written by astropy at ``close``
+  from the rows kept so far (astropy has no appending table writer).
+
+CSV floats are the shortest text that reads back as the identical float64
+(pyarrow's formatter, like Python's ``repr``: ``0.1``, ``2``, ``1e+20``,
+``nan``, ``inf``), so a CSV and a Parquet file of one run agree exactly. It is
+9x faster than pandas ``to_csv`` (0.03 s against 0.29 s for 40k rows × 14
+columns, benchmarks/bench_scale.py). Strings are quoted only when needed.
+
+Output problems raise :class:`spotcli.errors.OutputError` with one line naming
+the output: a folder that does not exist, the path is a directory, no
+permission, disk full (ENOSPC), file too large (EFBIG).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import json
+import os
+import sys
+import tempfile
+
+import numpy as np
+
+from spotcli.errors import InputError, OutputError
+
+#: extension -> format
+EXTENSIONS = {
+    ".csv": "csv",
+    ".parquet": "parquet",
+    ".pq": "parquet",
+    ".fits": "fits",
+    ".fit": "fits",
+    ".fts": "fits",
+    ".ecsv": "ecsv",
+}
+FORMATS = ("csv", "parquet", "fits", "ecsv")
+
+
+def table_format(path, fmt: str | None = None) -> str:
+    """The format of ``path``: ``fmt`` if given, else from the extension (CSV if unknown)."""
+    if fmt is not None:
+        f = str(fmt).lower()
+        if f == "pq":
+            f = "parquet"
+        if f not in FORMATS:
+            from spotcli.errors import ParameterError
+
+            raise ParameterError("fmt", f"unknown table format '{fmt}' (use {', '.join(FORMATS)})")
+        return f
+    name = os.fspath(path).lower()
+    if name.endswith(".gz"):
+        name = name[:-3]
+    return EXTENSIONS.get(os.path.splitext(name)[1], "csv")
+
+
+def partial_path(path) -> str:
+    """``run.csv`` -> ``run.partial.csv`` (the rows of an interrupted run)."""
+    root, ext = os.path.splitext(os.fspath(path))
+    return f"{root}.partial{ext}"
+
+
+# ---------------------------------------------------------------- errors
+
+
+def _output_error(path, exc: OSError) -> OutputError:
+    code = getattr(exc, "errno", None)
+    if code == errno.ENOSPC:
+        problem = "cannot write: no space left on device (ENOSPC)"
+    elif code == errno.EFBIG:
+        problem = "cannot write: file too large for this file system (EFBIG)"
+    elif code == errno.EDQUOT:
+        problem = "cannot write: disk quota exceeded (EDQUOT)"
+    elif code == errno.EISDIR:
+        problem = "cannot write: it is a directory"
+    elif code in (errno.EACCES, errno.EPERM):
+        problem = "cannot write: permission denied"
+    else:
+        problem = f"cannot write: {exc.strerror or exc}"
+    return OutputError(os.fspath(path), problem)
+
+
+def _check_destination(path: str) -> str:
+    """The destination folder; OutputError if ``path`` cannot become a file."""
+    if os.path.isdir(path):
+        raise OutputError(path, "cannot write: it is a directory (give a file name)")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise OutputError(path, f"cannot write: folder {folder} does not exist")
+    return folder
+
+
+def _umask() -> int:
+    old = os.umask(0)
+    os.umask(old)
+    return old
+
+
+# ---------------------------------------------------------------- CSV formatting
+
+
+def _arrow_table(df):
+    import pyarrow as pa
+
+    if isinstance(df, dict):
+        cols = {k: _arrow_col(v) for k, v in df.items()}
+        return pa.table(cols)
+    return pa.Table.from_pandas(df, preserve_index=False)
+
+
+def _arrow_col(v):
+    import pyarrow as pa
+
+    v = np.asarray(v)
+    if v.dtype == object:
+        return pa.array([None if x is None else str(x) for x in v], type=pa.string())
+    return pa.array(v)
+
+
+def _needs_quotes(s: str) -> bool:
+    return any(c in s for c in ',"\n\r') or s != s.strip()
+
+
+def _csv_header(names) -> bytes:
+    out = []
+    for n in names:
+        n = str(n)
+        out.append('"' + n.replace('"', '""') + '"' if _needs_quotes(n) else n)
+    return (",".join(out) + "\n").encode()
+
+
+def _csv_bytes(table) -> bytes:
+    """Rows of a pyarrow table as CSV text (no header), strings quoted only if needed."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.csv as pcsv
+
+    quote = "none"
+    for col in table.columns:
+        if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
+            uniq = pc.unique(col).to_pylist()
+            if any(u is not None and _needs_quotes(u) for u in uniq):
+                quote = "needed"
+                break
+    buf = pa.BufferOutputStream()
+    opts = pcsv.WriteOptions(include_header=False, quoting_style=quote, delimiter=",")
+    pcsv.write_csv(table, buf, opts)
+    return buf.getvalue().to_pybytes()
+
+
+def format_csv(df, header: bool = True) -> bytes:
+    """A DataFrame (or dict of columns) as CSV bytes (round-trip floats, ``nan``)."""
+    t = _arrow_table(df)
+    body = _csv_bytes(t) if t.num_rows else b""
+    return (_csv_header(t.column_names) if header else b"") + body
+
+
+# ---------------------------------------------------------------- reading
+
+
+def _coerce(df):
+    """Declared columns back to their declared dtypes (CSV loses float-ness of ``2``)."""
+    from spotcli.pipeline import SCHEMA
+
+    for name in df.columns:
+        col = SCHEMA.get(name)
+        if col is None or len(df) == 0:
+            continue
+        kind = np.dtype(col.dtype).kind
+        with contextlib.suppress(ValueError, TypeError):
+            if kind == "f" and df[name].dtype.kind in "iub":
+                df[name] = df[name].astype(np.float64)
+            elif kind in "iu" and df[name].dtype.kind == "f":
+                v = df[name].to_numpy()
+                if np.isfinite(v).all() and (v == np.round(v)).all():
+                    df[name] = v.astype(col.dtype)
+    return df
+
+
+def read_table(path, fmt: str | None = None):
+    """Read a table written by spotcli (or any CSV/Parquet/FITS/ECSV table) as a DataFrame.
+
+    Raises :class:`spotcli.errors.InputError` naming the file for a missing,
+    empty or unreadable file.
+    """
+    import pandas as pd
+
+    p = os.fspath(path)
+    f = table_format(p, fmt)
+    if p != "-" and not os.path.exists(p):
+        raise InputError(p, "no such file")
+    if p != "-" and os.path.isdir(p):
+        raise InputError(p, "is a directory, not a table")
+    try:
+        if f == "csv":
+            src = sys.stdin if p == "-" else p
+            df = pd.read_csv(src, float_precision="round_trip", keep_default_na=True)
+        elif f == "parquet":
+            import pyarrow.parquet as pq
+
+            df = pq.read_table(p).to_pandas()
+        else:
+            from astropy.table import Table
+
+            from spotcli.io.readers import quiet_astropy
+
+            with quiet_astropy():
+                t = Table.read(p, format="fits" if f == "fits" else "ascii.ecsv")
+            for name in t.colnames:
+                if t[name].dtype.kind == "S":
+                    t[name] = t[name].astype(str)
+            df = t.to_pandas()
+    except pd.errors.EmptyDataError:
+        raise InputError(p, "empty file (no header line)") from None
+    except (OSError, ValueError, UnicodeDecodeError, pd.errors.ParserError) as exc:
+        from spotcli.errors import one_line
+
+        kind = {"csv": "CSV", "parquet": "Parquet", "fits": "FITS table", "ecsv": "ECSV"}[f]
+        raise InputError(p, f"cannot read as {kind}: {one_line(exc, 200)}") from None
+    except Exception as exc:  # e.g. pyarrow.ArrowInvalid
+        from spotcli.errors import one_line
+
+        raise InputError(
+            p, f"cannot read table ({type(exc).__name__}: {one_line(exc, 200)})"
+        ) from None
+    for name in df.columns:
+        if df[name].dtype != object and str(df[name].dtype).startswith("string"):
+            df[name] = df[name].astype(object)
+    return _coerce(df)
+
+
+# ---------------------------------------------------------------- writing
+
+
+def _units(names, meta: dict | None) -> dict:
+    from spotcli.pipeline import SCHEMA
+
+    units = dict((meta or {}).get("units") or {})
+    for n in names:
+        if n not in units and n in SCHEMA and SCHEMA[n].unit:
+            units[n] = SCHEMA[n].unit
+    return units
+
+
+def _astropy_table(df, meta: dict | None):
+    from astropy.table import Table
+
+    t = Table.from_pandas(df)
+    for n in t.colnames:
+        if t[n].dtype == object:
+            t[n] = np.array([str(x) for x in t[n]], dtype=str)
+    for n, u in _units(t.colnames, meta).items():
+        if n in t.colnames:
+            t[n].unit = u
+    return t
+
+
+def _write_astropy(df, tmp: str, f: str, meta: dict | None) -> None:
+    """FITS: a SPOTS binary table with TUNITn, short settings as keywords and
+    the whole run description as JSON in ``COMMENT SPOTMETA`` cards. ECSV: the
+    run description in the YAML header."""
+    from spotcli.io.readers import quiet_astropy
+    from spotcli.io.writers import to_jsonable
+
+    t = _astropy_table(df, meta)
+    info = to_jsonable({k: v for k, v in (meta or {}).items() if k != "units"}, finite=True)
+    with quiet_astropy():
+        if f == "fits":
+            from astropy.io import fits
+
+            hdu = fits.BinTableHDU(t, name="SPOTS")
+            for k, v in info.items():
+                if isinstance(v, bool | int | float) or (isinstance(v, str) and len(v) <= 60):
+                    if len(k) <= 8 and k.upper() not in hdu.header:
+                        hdu.header[k.upper()] = v
+            text = json.dumps(info, separators=(",", ":"))
+            for i in range(0, len(text), 60):
+                hdu.header.add_comment("SPOTMETA " + text[i : i + 60])
+            fits.HDUList([fits.PrimaryHDU(), hdu]).writeto(tmp, overwrite=True)
+        else:
+            t.meta.update(info)
+            t.write(tmp, format="ascii.ecsv", overwrite=True)
+
+
+def fits_table_meta(path) -> dict:
+    """The run description stored in a spotcli FITS table (the SPOTMETA comment cards)."""
+    from astropy.io import fits
+
+    with fits.open(os.fspath(path)) as hdul:
+        cards = [
+            str(c)[len("SPOTMETA ") :]
+            for c in hdul[1].header.get("COMMENT", [])
+            if str(c).startswith("SPOTMETA ")
+        ]
+    return json.loads("".join(cards)) if cards else {}
+
+
+class TableWriter:
+    """Streaming table output; see :func:`open_table`."""
+
+    def __init__(self, path, fmt: str | None = None, meta: dict | None = None, append=False):
+        self.path = os.fspath(path)
+        self.fmt = table_format(self.path, fmt)
+        self.meta = dict(meta or {})
+        self.append = append
+        self.rows = 0
+        self.closed = False
+        self.broken_pipe = False
+        self._names = None
+        self._pending: list = []  # FITS/ECSV rows (as pyarrow tables)
+        self._pq = None
+        self._fh = None
+        self.tmp = None
+        if self.path == "-":
+            if self.fmt != "csv":
+                raise OutputError("-", f"stdout takes CSV only, not {self.fmt}")
+            self._fh = sys.stdout.buffer
+            return
+        folder = _check_destination(self.path)
+        if append:
+            if self.fmt != "csv":
+                raise OutputError(self.path, "appending works for CSV only")
+            try:
+                self._fh = open(self.path, "ab")
+            except OSError as exc:
+                raise _output_error(self.path, exc) from None
+            if self._fh.tell() > 0:
+                import pandas as pd
+
+                with contextlib.suppress(Exception):
+                    self._names = list(pd.read_csv(self.path, nrows=0).columns)
+            return
+        base = os.path.basename(self.path)
+        try:
+            fd, self.tmp = tempfile.mkstemp(prefix=f".{base}.", suffix=".tmp", dir=folder)
+        except OSError as exc:
+            raise _output_error(self.path, exc) from None
+        os.close(fd)
+        if self.fmt == "csv":
+            self._fh = open(self.tmp, "wb")
+
+    # -- writing
+    def write(self, df) -> None:
+        """Append rows (a DataFrame or a dict of equal-length columns)."""
+        if self.closed or self.broken_pipe:
+            return
+        t = _arrow_table(df)
+        if self._names is None:
+            self._names = list(t.column_names)
+            header = True
+        else:
+            if list(t.column_names) != self._names:
+                t = _reorder(t, self._names)
+            header = False
+        try:
+            if self.fmt == "csv":
+                data = (_csv_header(self._names) if header else b"") + (
+                    _csv_bytes(t) if t.num_rows else b""
+                )
+                self._fh.write(data)
+                if self.path == "-" or self.append:
+                    self._fh.flush()
+            elif self.fmt == "parquet":
+                import pyarrow.parquet as pq
+
+                if self._pq is None:
+                    self._schema = t.schema.with_metadata(_pq_meta(self.meta))
+                    self._pq = pq.ParquetWriter(self.tmp, self._schema)
+                if t.num_rows or self.rows == 0:
+                    self._pq.write_table(t.cast(self._schema))
+            else:
+                self._pending.append(t)
+        except BrokenPipeError:
+            self._pipe_closed()
+            return
+        except OSError as exc:
+            self.abort()
+            raise _output_error(self.path, exc) from None
+        self.rows += t.num_rows
+
+    def _pipe_closed(self) -> None:
+        """stdout's reader went away: stop writing, and keep Python quiet at exit."""
+        self.broken_pipe = True
+        with contextlib.suppress(OSError):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            os.close(devnull)
+
+    def close(self, to: str | None = None) -> str | None:
+        """Finish the file and move it onto the destination (or onto ``to``). Returns the path."""
+        if self.closed:
+            return None
+        self.closed = True
+        dest = self.path if to is None else os.fspath(to)
+        try:
+            if self.path == "-":
+                if not self.broken_pipe:
+                    if self._names is None:
+                        self._fh.write(b"")
+                    with contextlib.suppress(BrokenPipeError):
+                        self._fh.flush()
+                return None
+            if self.fmt == "csv":
+                if self._names is None and not self.append:
+                    self._fh.write(b"")  # no rows, no columns: an empty file
+                self._fh.flush()
+                if not self.append:
+                    os.fsync(self._fh.fileno())
+                self._fh.close()
+                if self.append:
+                    return dest
+            elif self.fmt == "parquet":
+                if self._pq is None:
+                    import pyarrow as pa
+                    import pyarrow.parquet as pq
+
+                    pq.write_table(pa.table({}), self.tmp)
+                else:
+                    self._pq.close()
+            else:
+                import pyarrow as pa
+
+                df = (
+                    pa.concat_tables(self._pending).to_pandas()
+                    if self._pending
+                    else _empty_frame(self._names)
+                )
+                self._pending = []
+                _write_astropy(df, self.tmp, self.fmt, self.meta)
+            mode = os.stat(dest).st_mode & 0o7777 if os.path.exists(dest) else 0o666 & ~_umask()
+            os.chmod(self.tmp, mode)
+            os.replace(self.tmp, dest)
+            self.tmp = None
+            return dest
+        except OSError as exc:
+            self._drop()
+            raise _output_error(dest, exc) from None
+        except BaseException:
+            self._drop()
+            raise
+
+    def abort(self) -> None:
+        """Drop what was written; the destination is left as it was."""
+        self.closed = True
+        self._drop()
+
+    def _drop(self) -> None:
+        with contextlib.suppress(Exception):
+            if self._pq is not None:
+                self._pq.close()
+        with contextlib.suppress(Exception):
+            if self._fh is not None and self.path != "-":
+                self._fh.close()
+        if self.tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(self.tmp)
+            self.tmp = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, et, ev, tb):
+        if et is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def _reorder(t, names):
+    import pyarrow as pa
+
+    cols = []
+    for n in names:
+        if n in t.column_names:
+            cols.append(t.column(n))
+        else:
+            cols.append(pa.nulls(t.num_rows))
+    return pa.table(cols, names=names)
+
+
+def _empty_frame(names):
+    import pandas as pd
+
+    return pd.DataFrame(columns=names or [])
+
+
+def _pq_meta(meta: dict) -> dict:
+    from spotcli.io.writers import to_jsonable
+
+    return {b"spotcli": json.dumps(to_jsonable(meta, finite=True)).encode()}
+
+
+def open_table(path, fmt: str | None = None, meta: dict | None = None, append: bool = False):
+    """A streaming :class:`TableWriter` onto ``path`` ('-' = stdout, CSV).
+
+    ``meta`` (the run's settings; ``"units"``: column -> unit overrides) goes into
+    the FITS header, the ECSV header and the Parquet schema metadata. ``append``
+    (CSV only) adds rows to an existing file, flushed at each write, with the
+    header only if the file is new (``watch``). Raises OutputError at once for
+    an output that cannot be written.
+    """
+    return TableWriter(path, fmt, meta, append)
+
+
+def write_table(df, path, fmt: str | None = None, meta: dict | None = None) -> None:
+    """Write a whole DataFrame atomically (``'-'``: CSV to stdout)."""
+    w = open_table(path, fmt, meta)
+    try:
+        w.write(df)
+    except BaseException:
+        w.abort()
+        raise
+    w.close()
