@@ -127,8 +127,10 @@ def cli(ctx, config):
 # The commands, added explicitly (no import fallbacks: a missing module is an error).
 for _cmd in (centroid, detect, methods_cmd, simulate, repeatability, calibrate, apply_cmd):
     cli.add_command(_cmd)
-# Lab engineer: `show` and `watch` register here, one line each:
-#   from spotcli.cli.show import show;   cli.add_command(show)
+from spotcli.cli.show import show  # noqa: E402
+
+cli.add_command(show)
+# Lab engineer: `watch` registers here:
 #   from spotcli.cli.watch import watch; cli.add_command(watch)
 
 

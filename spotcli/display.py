@@ -1,0 +1,306 @@
+"""Pictures of a frame with its spots (``spotcli show``).
+
+The frame is read back from the table's ``file`` / ``frame_in_file`` columns
+(:func:`spotcli.io.read_frame`) and drawn with a zscale interval and an asinh
+stretch (astropy.visualization; zscale as IRAF's, Tody 1986). Axes are the
+package pixel convention: 0-based, pixel centres on integers, x = column to the
+right, y = row downwards (``imshow(origin="upper")``, extent ±0.5 around the
+centres). Markers are coloured by flag (no flag, warnings, FAILED); spots with
+``a``, ``b``, ``theta`` are drawn as their 2σ ellipse (the D4σ/2 beam radius for
+iso11146), others as a circle of 2σ from ``fwhm`` or a fixed radius. An
+optional grid of zoomed cutouts shows a few spots with their fitted centres.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from spotcli.errors import InputError, OutputError, ParameterError
+from spotcli.flags import Flag, describe
+
+#: marker colours (colour-blind safe, visible on a grey image)
+COLORS = {"ok": "#00e05a", "warning": "#ffb000", "failed": "#ff3b30"}
+LABELS = {"ok": "no flag", "warning": "warning flags", "failed": "FAILED"}
+
+
+def _table(results):
+    import pandas as pd
+
+    if isinstance(results, pd.DataFrame):
+        return results
+    try:
+        from spotcli.io.tables import read_table
+    except ImportError:  # tables not available yet
+        return pd.read_csv(os.fspath(results))
+    return read_table(results)
+
+
+def _classes(flag: np.ndarray) -> np.ndarray:
+    failed = (flag & int(Flag.FAILED)) != 0
+    return np.where(failed, "failed", np.where(flag != 0, "warning", "ok"))
+
+
+def _shape_params(t):
+    """(semi-axis a, semi-axis b, angle deg) of the drawn shape of each row."""
+    n = len(t)
+
+    def col(name):
+        return t[name].to_numpy(float) if name in t.columns else np.full(n, np.nan)
+
+    a, b, th = col("a"), col("b"), col("theta")
+    r = col("fwhm") / 1.1774
+    r = np.where(np.isfinite(r) & (r > 0), r, 5.0)
+    ell = np.isfinite(a) & np.isfinite(b) & np.isfinite(th) & (a > 0)
+    sa = np.where(ell, 2 * a, r)
+    sb = np.where(ell, 2 * b, r)
+    ang = np.where(ell, th, 0.0)
+    return np.maximum(sa, 1.5), np.maximum(sb, 1.5), ang
+
+
+def _positions(t):
+    x = t["x"].to_numpy(float)
+    y = t["y"].to_numpy(float)
+    if "peak_x" in t.columns and "peak_y" in t.columns:
+        bad = ~(np.isfinite(x) & np.isfinite(y))
+        x = np.where(bad, t["peak_x"].to_numpy(float), x)
+        y = np.where(bad, t["peak_y"].to_numpy(float), y)
+    return x, y
+
+
+def _norm(data):
+    from astropy.visualization import AsinhStretch, ImageNormalize, ZScaleInterval
+
+    finite = data[np.isfinite(data)]
+    if finite.size == 0:
+        return None
+    lo, hi = ZScaleInterval().get_limits(finite)
+    if not hi > lo:  # flat frames: min/max
+        lo, hi = float(finite.min()), float(finite.max()) + 1e-9
+    # zscale clips a bright beam's core; extend the top to the brightest pixel so that
+    # the asinh stretch compresses rather than saturates it
+    hi = max(hi, float(np.percentile(finite, 99.9)))
+    return ImageNormalize(vmin=lo, vmax=hi, stretch=AsinhStretch(0.1), clip=True)
+
+
+def show(
+    results,
+    frame: int | None = None,
+    output="show.png",
+    cutouts: int = 0,
+    *,
+    width: float = 8.0,
+    dpi: int = 150,
+    title: str | None = None,
+    hdu=None,
+) -> dict:
+    """Draw frame ``frame`` (the table's global ``frame`` index; default the first)
+    with its spots into ``output`` (PNG, PDF or SVG by extension).
+
+    ``results``: a table path (any format :func:`spotcli.io.tables.read_table`
+    reads) or a DataFrame. ``cutouts``: the number of zoomed spots (the
+    brightest) shown next to the frame. The figure is ``width`` inches wide at
+    ``dpi`` (PNG size ``width·dpi`` px wide; the height follows the frame's
+    aspect). Returns ``{"frame", "file", "frame_in_file", "spots", "size"}``.
+    """
+    from spotcli import io
+    from spotcli.calibrate.plot import _plt
+
+    t = _table(results)
+    for c in ("x", "y", "file", "frame_in_file"):
+        if c not in t.columns:
+            raise InputError(
+                getattr(results, "name", str(results)) if not hasattr(results, "columns") else None,
+                f"the table has no '{c}' column (need a spotcli centroid/detect table)",
+            )
+    if len(t) == 0:
+        raise InputError(None, "the table has no rows: nothing to show")
+    if cutouts < 0:
+        raise ParameterError("cutouts", f"must be >= 0, got {cutouts}")
+    frames = t["frame"].to_numpy() if "frame" in t.columns else np.zeros(len(t), dtype=int)
+    if frame is None:
+        frame = int(frames.min())
+    sel = t[frames == frame]
+    if len(sel) == 0:
+        have = np.unique(frames)
+        span = f"{have.min()}..{have.max()}" if len(have) > 1 else f"{have[0]}"
+        raise ParameterError("frame", f"frame {frame} is not in the table (frames {span})")
+    file = str(sel["file"].iloc[0])
+    k = int(sel["frame_in_file"].iloc[0])
+    img = io.read_frame(file, k, hdu=hdu).data.astype(np.float64)
+    h, w = img.shape
+
+    plt = _plt()
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Ellipse
+    from matplotlib.ticker import MaxNLocator
+
+    ncut = min(int(cutouts), len(sel))
+    ccols = 2 if ncut > 3 else 1
+    crows = int(np.ceil(ncut / ccols)) if ncut else 0
+    frac = 0.64 if ncut else 0.9  # share of the width for the frame
+    fig_h = float(np.clip(width * frac * h / w + 1.0, 3.0, 3.0 * width))
+    fig = plt.figure(figsize=(width, fig_h), dpi=dpi, layout="constrained")
+    if ncut:
+        outer = fig.add_gridspec(1, 2, width_ratios=[frac, 1 - frac])
+        ax = fig.add_subplot(outer[0, 0])
+        gs = outer[0, 1].subgridspec(max(crows, 3 if ccols == 1 else 2), ccols)
+    else:
+        ax = fig.add_subplot(1, 1, 1)
+    norm = _norm(img)
+    ax.imshow(
+        img,
+        cmap="gray",
+        norm=norm,
+        origin="upper",
+        interpolation="nearest",
+        extent=(-0.5, w - 0.5, h - 0.5, -0.5),
+    )
+    x, y = _positions(sel)
+    cls = _classes(
+        sel["flag"].to_numpy(np.int64) if "flag" in sel.columns else np.zeros(len(sel), np.int64)
+    )
+    sa, sb, ang = _shape_params(sel)
+    lw = 0.9 if len(sel) < 300 else 0.5
+    drawn = np.isfinite(x) & np.isfinite(y)
+    for i in np.flatnonzero(drawn):
+        ax.add_patch(
+            Ellipse(
+                (x[i], y[i]),
+                2 * sa[i],
+                2 * sb[i],
+                angle=ang[i],
+                fill=False,
+                ec=COLORS[cls[i]],
+                lw=lw,
+            )
+        )
+    if drawn.sum() <= 2000:
+        ax.plot(x[drawn], y[drawn], "+", ms=4, mew=0.6, color="#00bfff", alpha=0.9)
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.set_xlabel("x (column, px)")
+    ax.set_ylabel("y (row, px)")
+    handles = []
+    for c in ("ok", "warning", "failed"):
+        m = cls == c
+        if m.any():
+            label = f"{LABELS[c]}: {int(m.sum())}"
+            if c == "failed" and (m & ~drawn).any():
+                label += f" ({int((m & ~drawn).sum())} not drawn)"
+            handles.append(
+                Line2D([], [], ls="none", marker="o", mfc="none", mec=COLORS[c], label=label)
+            )
+    handles.append(Line2D([], [], ls="none", marker="+", color="#00bfff", label="centre"))
+    ax.legend(
+        handles=handles,
+        loc="lower left",
+        bbox_to_anchor=(0.0, 1.0),
+        ncol=len(handles),
+        fontsize=7,
+        frameon=False,
+        borderaxespad=0.2,
+        handletextpad=0.3,
+        columnspacing=1.0,
+    )
+    method = str(sel["method"].iloc[0]) if "method" in sel.columns else ""
+    name = os.path.basename(file) + (f"[{k}]" if k else "")
+    fig.suptitle(
+        title or f"{name}  ·  frame {frame}  ·  {len(sel)} spots  ·  method {method}", fontsize=9
+    )
+
+    if ncut:
+        flux = sel["flux"].to_numpy(float) if "flux" in sel.columns else np.ones(len(sel))
+        order = np.argsort(-np.where(drawn & np.isfinite(flux), flux, -np.inf), kind="stable")[
+            :ncut
+        ]
+        for j, i in enumerate(order):
+            cax = fig.add_subplot(gs[j // ccols, j % ccols])
+            half = max(4.0, 3.0 * max(sa[i], sb[i]))
+            x0, x1 = int(np.floor(x[i] - half)), int(np.ceil(x[i] + half))
+            y0, y1 = int(np.floor(y[i] - half)), int(np.ceil(y[i] + half))
+            cx0, cy0 = max(x0, 0), max(y0, 0)
+            cut = img[cy0 : min(y1, h - 1) + 1, cx0 : min(x1, w - 1) + 1]
+            if cut.size == 0:
+                cax.axis("off")
+                continue
+            cax.imshow(
+                cut,
+                cmap="gray",
+                norm=_norm(cut),
+                origin="upper",
+                interpolation="nearest",
+                extent=(cx0 - 0.5, cx0 + cut.shape[1] - 0.5, cy0 + cut.shape[0] - 0.5, cy0 - 0.5),
+            )
+            cax.add_patch(
+                Ellipse(
+                    (x[i], y[i]),
+                    2 * sa[i],
+                    2 * sb[i],
+                    angle=ang[i],
+                    fill=False,
+                    ec=COLORS[cls[i]],
+                    lw=0.9,
+                )
+            )
+            cax.plot([x[i]], [y[i]], "+", ms=9, mew=1.2, color="#00bfff")
+            cax.set_xlim(x0 - 0.5, x1 + 0.5)
+            cax.set_ylim(y1 + 0.5, y0 - 0.5)
+            cax.tick_params(labelsize=6, length=2, pad=1)
+            for axis in (cax.xaxis, cax.yaxis):
+                axis.set_major_locator(MaxNLocator(4, integer=True))
+            spot = int(sel["spot"].iloc[i]) if "spot" in sel.columns else int(i)
+            fl = int(sel["flag"].iloc[i]) if "flag" in sel.columns else 0
+            label = f"spot {spot}  ({x[i]:.2f}, {y[i]:.2f})"
+            if fl:
+                label += "\n" + describe(fl).replace("|", " ").lower()
+            cax.set_title(label, fontsize=6, pad=2)
+    _save_fixed(fig, output, dpi)
+    return {
+        "frame": int(frame),
+        "file": file,
+        "frame_in_file": k,
+        "spots": int(len(sel)),
+        "size": (int(round(width * dpi)), int(round(fig_h * dpi))),
+    }
+
+
+def _cut_norm(cut):
+    """A cutout: asinh from the median (background) to the peak, so the core is not clipped."""
+    from astropy.visualization import AsinhStretch, ImageNormalize
+
+    lo, hi = float(np.nanmedian(cut)), float(np.nanmax(cut))
+    return ImageNormalize(
+        vmin=lo, vmax=hi if hi > lo else lo + 1.0, stretch=AsinhStretch(0.2), clip=True
+    )
+
+
+def _save_fixed(fig, path, dpi) -> None:
+    """Save atomically at the figure's own size (no tight bbox: the size is predictable)."""
+    import tempfile
+
+    import matplotlib.pyplot as plt
+
+    path = os.fspath(path)
+    d = os.path.dirname(os.path.abspath(path))
+    ext = os.path.splitext(path)[1].lower() or ".png"
+    if ext not in (".png", ".pdf", ".svg", ".jpg", ".jpeg"):
+        plt.close(fig)
+        raise ParameterError(
+            "output", f"{path}: unsupported picture format '{ext}' (png, pdf, svg, jpg)"
+        )
+    if not os.path.isdir(d):
+        plt.close(fig)
+        raise OutputError(path, f"cannot write: folder {d} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=ext, dir=d)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=dpi)
+        os.replace(tmp, path)
+    except (OSError, ValueError) as exc:
+        raise OutputError(path, f"cannot write the picture ({exc})") from None
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
