@@ -19,7 +19,7 @@ import pytest
 import tifffile
 from astropy.io import fits
 
-from spotcli import io
+from spotcli import errors, io
 from spotcli.io import Calibration, Frame, InputError, Skipped
 
 # ----------------------------------------------------------------------------- helpers
@@ -824,3 +824,101 @@ def test_to_jsonable_finite_turns_non_finite_into_none():
     assert io.to_jsonable(obj, finite=True) == {"a": None, "b": [1.0, None], "3": None, "c": 2}
     kept = io.to_jsonable(obj)
     assert np.isnan(kept["a"]) and kept["b"] == [1.0, np.inf] and kept["3"] == -np.inf
+
+
+# ----------------------------------------------------------------------------- lab pairing
+
+
+def _sweep_files(folder, K=3, npos=30, step=0.1):
+    """A noise-free 1-D sweep, one FITS file per frame; returns the file list."""
+    from spotcli.simulate import render_frame
+
+    folder.mkdir()
+    p = np.repeat(np.arange(npos), K)
+    for f, pos in enumerate(p):
+        x, y = 9.0 + pos * step, 11.3 + 0.4 * pos * step
+        img = render_frame((24, 24), x, y, 0.6, 0.6, 1000.0).astype(np.float32)
+        fits.PrimaryHDU(img).writeto(folder / f"f{f:03d}.fits")
+    return sorted(str(q) for q in folder.iterdir())
+
+
+def _centroid_table(files) -> pd.DataFrame:
+    """frame, x, y of the brightest spot of each frame (7x7 centre of gravity)."""
+    rows = []
+    for item in io.iter_frames(files):
+        if isinstance(item, Skipped):
+            continue
+        d = item.data
+        r, c = np.unravel_index(np.argmax(d), d.shape)
+        w = d[r - 3 : r + 4, c - 3 : c + 4]
+        yy, xx = np.mgrid[r - 3 : r + 4, c - 3 : c + 4]
+        rows.append((item.index, (w * xx).sum() / w.sum(), (w * yy).sum() / w.sum()))
+    return pd.DataFrame(rows, columns=["frame", "x", "y"])
+
+
+def test_sweep_with_a_corrupt_file_pairs_by_frame_index(tmp_path):
+    from spotcli.calibrate import scurve as S
+
+    files = _sweep_files(tmp_path / "sweep")
+    full = _centroid_table(files)
+    ref, _ = S.calibrate_sweep(full, S.commanded_from_step(full["frame"], 0.1, 3), order=2)
+    (tmp_path / "sweep" / "f040.fits").write_bytes(b"broken" * 500)  # position 13 loses a frame
+    cut = _centroid_table(files)
+    assert 40 not in set(cut["frame"]) and cut["frame"].max() == 89  # a gap, not a renumbering
+    said = []
+    cmd = S.commanded_from_step(cut["frame"], 0.1, 3, warn=said.append)
+    assert said == [
+        "1 of 90 sweep frames have no centroid row (frame 40: a skipped input or no spot "
+        "found); paired by frame number, 1 of 30 positions average fewer than 3 frames"
+    ]
+    calib, pts = S.calibrate_sweep(cut, cmd, order=2, warn=said.append)
+    # the same positions: identical noise-free frames, so the same fit as without the gap
+    for axis in ("x", "y"):
+        a, b = calib["axes"][axis], ref["axes"][axis]
+        assert a["affine"]["slope"] == pytest.approx(b["affine"]["slope"], abs=1e-9)
+        assert a["harmonic"]["sin"] == pytest.approx(b["harmonic"]["sin"], abs=1e-9)
+    assert calib["conditions"]["frames_used"] == 89
+    assert pts.loc[pts["position"] == 13, "n"].item() == 2
+    # a positions table: the commanded frame without a centroid row is named in a warning
+    sweep = pd.DataFrame({"frame": np.arange(90), "x_cmd": np.repeat(np.arange(30), 3) * 0.1})
+    said.clear()
+    via_table, _ = S.calibrate_sweep(cut, S.commanded_from_table(sweep), order=2, warn=said.append)
+    assert len(said) == 1 and said[0].startswith("1 of 90 commanded frames have no centroid row")
+    assert "(frame 40:" in said[0] and via_table["warnings"] == said
+    assert via_table["axes"]["x"]["harmonic"]["sin"] == pytest.approx(
+        ref["axes"]["x"]["harmonic"]["sin"], abs=1e-9
+    )
+
+
+def test_pairing_refuses_frames_without_commanded_position(tmp_path, capfd):
+    from spotcli.calibrate import scurve as S
+
+    t = pd.DataFrame({"frame": np.arange(12), "x": np.arange(12) * 0.1, "y": 5.0})
+    sweep = pd.DataFrame({"frame": np.r_[0:5, 6:12], "x_cmd": np.r_[0:5, 6:12] * 0.1})
+    with pytest.raises(S.CalibrationError, match=r"1 of 12 frames .* no commanded position"):
+        S.calibrate_sweep(t, S.commanded_from_table(sweep))
+    assert issubclass(S.CalibrationError, errors.CalibrationError)
+    # the last frames missing cannot be told from a wrong K: refused, not guessed
+    with pytest.raises(S.CalibrationError, match="or its last frames are missing"):
+        S.commanded_from_step(np.arange(11), 0.1, 3)
+    # without a warn callback the warning is one 'warning:' line on stderr
+    S.commanded_from_step(np.r_[0:4, 5:12], 0.1, 3)
+    err = capfd.readouterr().err
+    assert err.startswith("warning: 1 of 12 sweep frames") and err.count("\n") == 1
+
+
+def test_repeatability_warns_about_gaps(capfd):
+    from spotcli.calibrate.repeatability import repeatability
+
+    frames = np.r_[0:10, 12:20]
+    t = pd.DataFrame({"frame": frames, "x": 5.0 + 0.01 * np.sin(frames), "y": 7.0, "flag": 0})
+    said = []
+    _, stats = repeatability(t, memory=2, warn=said.append)
+    assert said == [
+        "2 of 20 frames of the run have no centroid row (frame 10-11: a skipped input or no "
+        "spot found); tracks bridge gaps of up to --memory 2 frames and the Allan deviation "
+        "leaves out the blocks that contain them"
+    ]
+    assert len(stats) == 1 and stats["last_frame"].item() == 19 and stats["frames"].item() == 18
+    repeatability(t.assign(frame=np.arange(18)))
+    assert capfd.readouterr().err == ""

@@ -171,15 +171,40 @@ def track_stats(linked, min_frames: int = 2, taus=None):
 
 
 def repeatability(
-    table, radius: float = 1.0, memory: int = 1, min_frames: int = 2, on_merge: str = "error"
+    table,
+    radius: float = 1.0,
+    memory: int = 1,
+    min_frames: int = 2,
+    on_merge: str = "error",
+    warn=None,
 ):
     """Link a single-method centroid table and return ``(linked, stats)``.
 
     With ``on_merge="drop"`` merging tracks are left out (track -1) instead of
-    raising :class:`spotcli.calibrate.tracks.TrackMergeError`.
+    raising :class:`spotcli.calibrate.tracks.TrackMergeError`. Frame numbers
+    are input-sequence indices: frames inside the run with no row (a skipped
+    input, or no spot found) stay gaps in time, never renumbered; they are
+    reported once through ``warn`` (default: a ``warning:`` line on stderr).
     """
-    from spotcli.calibrate.tracks import add_tracks
+    from spotcli.calibrate.tracks import add_tracks, frame_list, missing_frames
 
+    if len(table):
+        f = table["frame"].to_numpy()
+        gone = missing_frames(f, int(np.min(f)))
+        if gone.size:
+            span = int(np.max(f) - np.min(f) + 1)
+            msg = (
+                f"{gone.size} of {span} frames of the run have no centroid row (frame "
+                f"{frame_list(gone)}: a skipped input or no spot found); tracks bridge gaps of "
+                f"up to --memory {memory} frames and the Allan deviation leaves out the blocks "
+                "that contain them"
+            )
+            if warn is not None:
+                warn(msg)
+            else:
+                import sys
+
+                print(f"warning: {msg}", file=sys.stderr)
     linked = add_tracks(usable(table), radius=radius, memory=memory, on_merge=on_merge)
     return linked, track_stats(linked, min_frames=min_frames)
 

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from spotcli import errors as _errors
 from spotcli.flags import Flag
 
 FORMAT = "spotcli-calibration"
@@ -52,8 +53,24 @@ VERSION = 1
 AXES = ("x", "y")
 
 
-class CalibrationError(ValueError):
-    """The sweep cannot be calibrated (message says why and what to change)."""
+class CalibrationError(_errors.CalibrationError, ValueError):
+    """The sweep cannot be calibrated (message says why and what to change).
+
+    A :class:`spotcli.errors.CalibrationError` (exit 2); ``where`` (the file)
+    is usually added by the caller, which knows it.
+    """
+
+    def __init__(self, problem: str, where=None):
+        super().__init__(where, problem)
+
+
+def _warner(warn):
+    """``warn(msg)``, or by default one ``warning:`` line on stderr."""
+    if warn is not None:
+        return warn
+    import sys
+
+    return lambda msg: print(f"warning: {msg}", file=sys.stderr)
 
 
 def phase(x) -> np.ndarray:
@@ -119,15 +136,24 @@ def delta_axis(axis_cal: dict, phi, model: str) -> np.ndarray:
 # ---------------------------------------------------------------- commanded positions
 
 
-def commanded_from_step(frames, step: float, frames_per_position: int, settle: int = 0):
+def commanded_from_step(
+    frames, step: float, frames_per_position: int, settle: int = 0, first_frame: int = 0, warn=None
+):
     """Commanded position of each frame of an evenly stepped sweep.
 
-    Frame ``f`` belongs to position ``p = (f - f_first) // K`` with commanded
+    Frame ``f`` belongs to position ``p = (f - first_frame) // K`` with commanded
     coordinate ``c = p · step`` (a 1-D sweep; its direction on the detector is
-    fitted). Raises :class:`CalibrationError` if the frames are not a whole
-    number of positions.
+    fitted). Frame numbers are input-sequence indices (``spotcli.io``; 0 = the
+    first input frame), so a skipped input leaves a gap and the frames after it
+    keep their position. Frames of the sweep with no centroid row are reported
+    through ``warn`` (default: a ``warning:`` line on stderr); their positions
+    are averaged over the frames that remain. Raises :class:`CalibrationError`
+    if the frames do not span a whole number of positions (wrong K, or the last
+    frames of the sweep are missing) or a frame precedes ``first_frame``.
     """
     import pandas as pd
+
+    from spotcli.calibrate.tracks import frame_list, missing_frames
 
     K = int(frames_per_position)
     if K < 1:
@@ -135,21 +161,34 @@ def commanded_from_step(frames, step: float, frames_per_position: int, settle: i
     if not step:
         raise CalibrationError("--step must be non-zero")
     f = np.unique(np.asarray(frames, dtype=np.int64))
-    nframes = int(f.max() - f.min() + 1)
+    if f.size == 0:
+        raise CalibrationError("the centroid table has no rows")
+    first = int(first_frame)
+    if f.min() < first:
+        raise CalibrationError(f"frame {f.min()} comes before the sweep's first frame {first}")
+    nframes = int(f.max() - first + 1)
     if nframes % K:
         raise CalibrationError(
-            f"the centroid CSV spans {nframes} frames ({f.min()}..{f.max()}), not a whole "
+            f"the centroid table spans {nframes} frames ({first}..{f.max()}), not a whole "
             f"number of positions of --frames-per-position {K} ({nframes / K:.2f}); "
-            "the sweep does not match the frames"
+            "the sweep does not match the frames, or its last frames are missing"
         )
-    allf = np.arange(f.min(), f.max() + 1)
-    p = (allf - f.min()) // K
+    allf = np.arange(first, f.max() + 1)
+    p = (allf - first) // K
+    gone = missing_frames(f, first)
+    if gone.size:
+        short = np.unique((gone - first) // K)
+        _warner(warn)(
+            f"{gone.size} of {nframes} sweep frames have no centroid row (frame "
+            f"{frame_list(gone)}: a skipped input or no spot found); paired by frame "
+            f"number, {short.size} of {nframes // K} positions average fewer than {K} frames"
+        )
     return pd.DataFrame(
         {
             "frame": allf,
             "position": p,
             "cmd_0": p * float(step),
-            "settled": (allf - f.min()) % K >= settle,
+            "settled": (allf - first) % K >= settle,
         }
     )
 
@@ -226,9 +265,15 @@ def commanded_from_table(
     return out
 
 
-def _attach(table, commanded, settle: int):
-    """Join the commanded positions to the centroid rows; check they match."""
+def _attach(table, commanded, settle: int, warn=None):
+    """Join the commanded positions to the centroid rows by frame number (or file).
+
+    Refuses centroid frames without a commanded position; warns about commanded
+    frames without a centroid row (a skipped input), refuses when that is most.
+    """
     import pandas as pd
+
+    from spotcli.calibrate.tracks import frame_list
 
     key = "frame" if "frame" in commanded.columns else "file"
     cmd = commanded.copy()
@@ -252,17 +297,33 @@ def _attach(table, commanded, settle: int):
             f"{len(missing)} of {len(have)} frames of the centroid CSV have no commanded "
             f"position (e.g. {key} {ex}); the sweep does not match the frames"
         )
-    unused = (~cmd[key].isin(set(have))).sum()
+    lost = ~cmd[key].isin(set(have))
+    unused = int(lost.sum())
     if unused > len(cmd) // 2:
         raise CalibrationError(
             f"{unused} of {len(cmd)} commanded frames have no centroid; the sweep does not "
             "match the frames"
         )
+    if unused and key == "frame" and "settled" in commanded.columns:
+        pass  # commanded_from_step already said which frames are missing
+    elif unused:
+        which = (
+            frame_list(cmd.loc[lost, key])
+            if key == "frame"
+            else ", ".join(map(str, cmd.loc[lost, key].iloc[:3])) + (" ..." if unused > 3 else "")
+        )
+        _warner(warn)(
+            f"{unused} of {len(cmd)} commanded {key}s have no centroid row ({key} {which}: "
+            "a skipped input or no spot found); the others are paired by "
+            f"{key}, the positions concerned average fewer frames"
+        )
     merged = pd.merge(table, cmd, on=key, how="inner", validate="many_to_one")
     return merged[merged["settled"]], int(unused)
 
 
-def position_means(table, commanded, radius: float = 1.0, memory: int = 1, settle: int = 0):
+def position_means(
+    table, commanded, radius: float = 1.0, memory: int = 1, settle: int = 0, warn=None
+):
     """Average the frames of every (track, position): ``n``, ``x``, ``y``,
     ``std_x``, ``std_y``, ``sem_x``, ``sem_y`` and the commanded ``cmd_*``.
 
@@ -275,7 +336,7 @@ def position_means(table, commanded, radius: float = 1.0, memory: int = 1, settl
     t = usable(table)
     if t.empty:
         raise CalibrationError("no centroid rows with a position (all FAILED?)")
-    t, unused = _attach(t, commanded, settle)
+    t, unused = _attach(t, commanded, settle, warn)
     if t["frame"].duplicated().any():
         t = t.assign(track=link_tracks(t["frame"].to_numpy(), t["x"], t["y"], radius, memory))
     else:
@@ -564,8 +625,13 @@ def calibrate_sweep(
     settle: int = 0,
     null_p: float = 1e-3,
     conditions: dict | None = None,
+    warn=None,
 ):
     """Calibrate the S-curve of one method from a sweep.
+
+    Centroid rows are paired with ``commanded`` by frame number (the input-
+    sequence index) or file; gaps are reported through ``warn`` (default: a
+    ``warning:`` line on stderr) and kept in ``calibration["warnings"]``.
 
     ``table`` is a centroid table (one method, or pick it with ``method``);
     ``commanded`` comes from :func:`commanded_from_step` or
@@ -580,7 +646,14 @@ def calibrate_sweep(
     if model not in ("harmonic", "lut"):
         raise CalibrationError(f"--model must be harmonic or lut, got '{model}'")
     table, method = select_method(table, method)
-    means = position_means(table, commanded, radius=radius, memory=memory, settle=settle)
+    said: list[str] = []
+    out = _warner(warn)
+
+    def tell(msg: str) -> None:
+        said.append(msg)
+        out(msg)
+
+    means = position_means(table, commanded, radius=radius, memory=memory, settle=settle, warn=tell)
     pa = _affine_design(means).shape[1]
     ph = order * (2 if cos else 1)
     terms = f"order {order}" + (" with cosine terms" if cos else "")
@@ -635,6 +708,7 @@ def calibrate_sweep(
         "null_p": float(null_p),
         "axes": result_axes,
         "conditions": cond,
+        "warnings": said,
     }
     return calib, points
 

@@ -20,6 +20,33 @@ class TrackMergeError(ValueError):
     """Two tracks come within the link radius of each other."""
 
 
+def missing_frames(frames, first: int = 0, last: int | None = None) -> np.ndarray:
+    """Frame numbers in ``first..last`` (default: the largest present) with no row.
+
+    Frame numbers are input-sequence indices (``spotcli.io``): a skipped input
+    or a frame without a detected spot leaves a gap, and later frames keep their
+    numbers, so pairing by frame number stays correct across the gap.
+    """
+    f = np.unique(np.asarray(frames, dtype=np.int64))
+    if f.size == 0:
+        return f
+    last = int(f.max()) if last is None else int(last)
+    every = np.arange(int(first), last + 1)
+    return every[~np.isin(every, f)]
+
+
+def frame_list(frames, limit: int = 6) -> str:
+    """'3, 7-9, 12 and 4 more' for a sorted set of frame numbers."""
+    f = np.unique(np.asarray(frames, dtype=np.int64))
+    if f.size == 0:
+        return "none"
+    starts = np.flatnonzero(np.r_[True, np.diff(f) != 1])
+    ends = np.r_[starts[1:], f.size] - 1
+    runs = [f"{f[a]}" if a == b else f"{f[a]}-{f[b]}" for a, b in zip(starts, ends, strict=True)]
+    more = len(runs) - limit
+    return ", ".join(runs[:limit]) + (f" and {more} more" if more > 0 else "")
+
+
 def link_tracks(
     frame, x, y, radius: float = 1.0, memory: int = 1, on_merge: str = "error"
 ) -> np.ndarray:
@@ -30,7 +57,8 @@ def link_tracks(
     instead, so the other tracks of a real run can still be used.
 
     ``frame`` is the frame number of each detection (any integers; a missing
-    frame number counts as a missed frame). A track last seen in frame ``f0``
+    frame number, e.g. a skipped input, counts as a missed frame: the input-
+    sequence index of ``spotcli.io`` leaves that gap instead of renumbering). A track last seen in frame ``f0``
     can continue in frame ``f`` if ``f - f0 - 1 <= memory``. The track position
     used for matching is its last measured position (follows slow drift and
     sweeps whose step per frame is below ``radius``).
