@@ -373,3 +373,14 @@ def test_frame_counts_read_headers_only(tmp_path):
         tracemalloc.stop()
     assert counts == [n, 20]
     assert peak < h * w * 8, f"counting allocated {peak} bytes"  # < one float64 frame
+
+
+def test_laserbeamsize_npy_equals_its_tiff(real_data_dir):
+    """issue 12: the .npy laserbeamsize ships was rejected; it holds the TIFF's pixels."""
+    folder = real_data_dir / "laserbeamsize"
+    npy, tif = folder / "astigmatic_beam_profile.npy", folder / "astigmatic_beam_profile.tif"
+    (f,) = items_of([npy])
+    assert isinstance(f, Frame), str(f)
+    assert f.data.shape == (512, 640) and f.meta["dtype"] == "float64"
+    assert np.array_equal(f.data, tifffile.imread(tif).astype(np.float64))
+    assert str(npy) in [str(p) for p in io.expand_inputs([str(folder)])]
