@@ -168,11 +168,11 @@ def _kernel():
     equation="eq. 47-48: d_k(i_k + sqrt(i_k/K))/I_s > α_n, α_{n+1} = α_n + β; CG eq. 41, 49",
     params=(
         Param("threshold", None, "W0 threshold above background in ADU (default: k·noise)"),
-        Param("k", 3.0, "W0 threshold in units of the background noise when not given"),
-        Param("beta", 0.0005, "accuracy-control step β (px)"),
-        Param("alpha0", 0.0, "initial control threshold α_0 (px)"),
-        Param("eps", 0.005, "stop when the centroid moves by <= eps (px)"),
-        Param("max_iter", 50, "iteration cap", int),
+        Param("k", 3.0, "W0 threshold in units of the background noise when not given", low=0),
+        Param("beta", 0.0005, "accuracy-control step β (px)", low=0),
+        Param("alpha0", 0.0, "initial control threshold α_0 (px)", low=0),
+        Param("eps", 0.005, "stop when the centroid moves by <= eps (px)", low=0, low_open=True),
+        Param("max_iter", 50, "iteration cap", int, low=1),
         Param("skip", False, "don't test ε on iterations that left the window unchanged", bool),
     ),
 )

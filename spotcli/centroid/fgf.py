@@ -98,8 +98,8 @@ from spotcli.flags import Flag
     paper="paper 003 §2.3-2.4 (Wan et al. 2018)",
     equation="min Σ [I (ln I - ln S)]², eq. 12-17; U = {SNR > T}, eq. 19-21",
     params=(
-        Param("T", 3.0, "SNR threshold of the second pass (paper 003 §3.2)"),
-        Param("min_pixels", 5, "minimum pixels in U (paper 003 §3.2)", int),
+        Param("T", 3.0, "SNR threshold of the second pass (paper 003 §3.2)", low=0),
+        Param("min_pixels", 5, "minimum pixels in U (paper 003 §3.2)", int, low=1),
         Param(
             "snr",
             "residual",
@@ -107,7 +107,7 @@ from spotcli.flags import Flag
             str,
             ("residual", "noise"),
         ),
-        Param("grow_k", 3.0, "pixels added to make eq. 15 solvable must exceed grow_k x noise"),
+        Param("grow_k", 3.0, "pixels added to make eq. 15 solvable must exceed grow_k x noise", low=0),
         Param(
             "fallback",
             True,
@@ -115,7 +115,7 @@ from spotcli.flags import Flag
             " false = paper behaviour)",
             bool,
         ),
-        Param("rse_max", 0.2, "fallback: an axis is ill-determined when SE(m)/m > rse_max"),
+        Param("rse_max", 0.2, "fallback: an axis is ill-determined when SE(m)/m > rse_max", low=0, low_open=True),
         Param(
             "err",
             False,

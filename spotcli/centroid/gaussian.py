@@ -45,12 +45,12 @@ from spotcli.flags import Flag
 
 _FIT_PARAMS = (
     Param("model", "integrated", "pixel model", str, ("integrated", "point")),
-    Param("sigma", None, "fix both widths to this value in px (default: free)"),
-    Param("max_iter", 50, "LM iteration cap (Flag.NOT_CONVERGED when hit)", int),
-    Param("tol", 1e-6, "stop when centre and width steps are below this (px)"),
-    Param("sigma_min", 0.15, "lower bound of the widths (px); collapse detection"),
-    Param("sigma_max", None, "upper bound of the widths (px, default: min(h, w) / 4)"),
-    Param("collapse_sigma", 0.3, "refit width when a collapse happens and no batch median exists"),
+    Param("sigma", None, "fix both widths to this value in px (default: free)", low=0, low_open=True),
+    Param("max_iter", 50, "LM iteration cap (Flag.NOT_CONVERGED when hit)", int, low=1),
+    Param("tol", 1e-6, "stop when centre and width steps are below this (px)", low=0, low_open=True),
+    Param("sigma_min", 0.15, "lower bound of the widths (px); collapse detection", low=0, low_open=True),
+    Param("sigma_max", None, "upper bound of the widths (px, default: min(h, w) / 4)", low=0, low_open=True),
+    Param("collapse_sigma", 0.3, "refit width when a collapse happens and no batch median exists", low=0, low_open=True),
 )
 
 

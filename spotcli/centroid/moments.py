@@ -86,7 +86,7 @@ def cg(batch):
     equation="x = Σ (I-T)·x / Σ (I-T) over I > T",
     params=(
         Param("threshold", None, "absolute threshold T in ADU (default: background + k·noise)"),
-        Param("k", 3.0, "threshold in units of the background noise when T is not given"),
+        Param("k", 3.0, "threshold in units of the background noise when T is not given", low=0),
     ),
 )
 def cgt(batch, threshold=None, k=3.0):
@@ -117,8 +117,8 @@ def wcg(batch):
     paper="baseline; paper 000 §III (filtered CG)",
     equation="x = CG(median3x3(I) - T)",
     params=(
-        Param("size", 3, "median filter size (odd)", int),
-        Param("k", 3.0, "threshold in units of the background noise"),
+        Param("size", 3, "median filter size (odd)", int, low=1, odd=True),
+        Param("k", 3.0, "threshold in units of the background noise", low=0),
         Param("threshold", None, "absolute threshold T in ADU (default: background + k·noise)"),
     ),
 )
@@ -225,10 +225,11 @@ def _fcg_kernel():
     equation="x_{k+1} = Σ I·W_k·x / Σ I·W_k, W_k = exp(-r_k²/2s²)",
     params=(
         Param(
-            "sigma", None, "weight sigma in px (default: RMS width from second moments, >= 1 px)"
+            "sigma", None, "weight sigma in px (default: RMS width from second moments, >= 1 px)",
+            low=0, low_open=True,
         ),
-        Param("tol", 1e-4, "stop when the shift is below this (px)"),
-        Param("max_iter", 50, "iteration cap", int),
+        Param("tol", 1e-4, "stop when the shift is below this (px)", low=0, low_open=True),
+        Param("max_iter", 50, "iteration cap", int, low=1),
     ),
 )
 def iwcog(batch, sigma=None, tol=1e-4, max_iter=50):

@@ -386,10 +386,10 @@ def _noise_var(batch, data) -> np.ndarray:
     paper="paper 000 (Meng et al. 2023) §II-B",
     equation="eq. 10 (PCC), eq. 11 (Δ = (ind - mN/2)/N)",
     params=(
-        Param("sigma", None, "template sigma in px (default: calibrated Gaussian-fit sigma)"),
-        Param("N", 20, "subdivision: shifts on a 1/N px grid", int),
-        Param("search", 1.0, "search half-width in px around the peak pixel (0: eq. 11 range)"),
-        Param("size", 0, "spot image side in px (0: 2·ceil(3σ)+1, at most the cutout)", int),
+        Param("sigma", None, "template sigma in px (default: calibrated Gaussian-fit sigma)", low=0, low_open=True),
+        Param("N", 20, "subdivision: shifts on a 1/N px grid", int, low=1),
+        Param("search", 1.0, "search half-width in px around the peak pixel (0: eq. 11 range)", low=0),
+        Param("size", 0, "spot image side in px (0: 2·ceil(3σ)+1, at most the cutout)", int, low=0),
         Param("refine", False, "parabola through the PCC peak (beyond the paper)", bool),
         Param(
             "sampling",
@@ -399,8 +399,8 @@ def _noise_var(batch, data) -> np.ndarray:
             ("point", "integrated"),
         ),
         Param("check", True, "flag no-spot / template-sigma mismatch as FAILED", bool),
-        Param("sigma_tol", 0.25, "tolerated relative template-sigma error for the check"),
-        Param("min_snr", 5.0, "minimum matched-template S/N for the check"),
+        Param("sigma_tol", 0.25, "tolerated relative template-sigma error for the check", low=0, low_open=True),
+        Param("min_snr", 5.0, "minimum matched-template S/N for the check", low=0),
     ),
     tune=calibrate,
 )
