@@ -605,3 +605,574 @@ def lm_batch(
             out_status[k] = COLLAPSE
         else:
             out_status[k] = status
+
+
+# ----------------------------------------------------------------------------- general model
+# Joint fits of blended groups (k components, one shared background and one
+# shared PSF shape) and rotated elliptical Gaussians. Parameter layout:
+#   p[0] = b, p[1 : 1 + ns] = shape, then (A_j, x_j, y_j) at 1 + ns + 3 j,
+# component 0 the primary spot. Shapes: ROUND (ns = 1: σ), AXES (ns = 2: σx, σy),
+# ELLIPTICAL (ns = 3: covariance cxx, cyy, cxy in px²); ns = 0: widths fixed.
+
+ROUND = 0
+AXES = 1
+ELLIPTICAL = 2
+#: most components in one joint fit
+KMAX = 4
+PMAX = 1 + 3 + 3 * KMAX
+
+
+@numba.njit(cache=True)
+def _gprep(p, nc, ns, shape, fsig, integrated, h, w, EX, DX, SX, EY, DY, SY, PR):
+    """Per-component 1-D profiles (separable shapes) or the precision matrix
+    (elliptical); False if the covariance is not positive definite."""
+    if shape == ELLIPTICAL:
+        cxx = p[1]
+        cyy = p[2]
+        cxy = p[3]
+        det = cxx * cyy - cxy * cxy
+        if not (det > 1e-12 * cxx * cyy) or not (cxx > 0.0):
+            return False
+        PR[0] = cyy / det
+        PR[1] = cxx / det
+        PR[2] = -cxy / det
+        PR[3] = 1.0 / (2.0 * math.pi * math.sqrt(det))
+        return True
+    if ns == 0:
+        sx = fsig
+        sy = fsig
+    elif ns == 1:
+        sx = p[1]
+        sy = p[1]
+    else:
+        sx = p[1]
+        sy = p[2]
+    for j in range(nc):
+        base = 1 + ns + 3 * j
+        _axis(w, p[base + 1], sx, integrated, EX[j], DX[j], SX[j])
+        _axis(h, p[base + 2], sy, integrated, EY[j], DY[j], SY[j])
+    return True
+
+
+@numba.njit(cache=True)
+def _gmodel(m, p, nc, ns, shape, fsig, integrated, W, MU, JJ):
+    """Model ``MU[r, c]`` and Jacobian ``JJ[r * w + c, :P]`` of every masked pixel;
+    False if the shape is invalid (one call per evaluation: per-pixel calls
+    cost more than the model itself).
+
+    Elliptical: ``Σ_nodes w f(node)`` over a Gauss–Legendre grid inside the
+    pixel (one node at the centre for point sampling) with
+    ``∂ln f/∂x0 = (C⁻¹d)_x``, ``∂ln f/∂cxx = ½((C⁻¹d)_x² - C⁻¹_xx)``,
+    ``∂ln f/∂cxy = (C⁻¹d)_x (C⁻¹d)_y - C⁻¹_xy``. The node exponentials are
+    factored about the pixel centre, ``q(X + u) = q(X) + 2 uᵀC⁻¹X + q(u)``,
+    so a pixel costs 1 + 2·nodes exponentials instead of nodes².
+    """
+    EX, DX, SX, EY, DY, SY, PR, gu, gw, J, WQ, FU, FV = W
+    h, w = m.shape
+    if not _gprep(p, nc, ns, shape, fsig, integrated, h, w, EX, DX, SX, EY, DY, SY, PR):
+        return False
+    P = 1 + ns + 3 * nc
+    nq = gu.shape[0]
+    pxx = PR[0]
+    pyy = PR[1]
+    pxy = PR[2]
+    if shape == ELLIPTICAL:
+        nrm = PR[3]
+        for a in range(nq):
+            for b in range(nq):
+                ua = gu[a]
+                ub = gu[b]
+                WQ[a, b] = (
+                    gw[a]
+                    * gw[b]
+                    * nrm
+                    * math.exp(-0.5 * (pxx * ub * ub + 2.0 * pxy * ub * ua + pyy * ua * ua))
+                )
+    for r in range(h):
+        for c in range(w):
+            if not m[r, c]:
+                continue
+            row = r * w + c
+            for i in range(P):
+                JJ[row, i] = 0.0
+            JJ[row, 0] = 1.0
+            mu = p[0]
+            if shape != ELLIPTICAL:
+                for j in range(nc):
+                    base = 1 + ns + 3 * j
+                    A = p[base]
+                    ex = EX[j, c]
+                    ey = EY[j, r]
+                    e = ex * ey
+                    mu += A * e
+                    JJ[row, base] = e
+                    JJ[row, base + 1] = A * DX[j, c] * ey
+                    JJ[row, base + 2] = A * ex * DY[j, r]
+                    if ns == 2:
+                        JJ[row, 1] += A * SX[j, c] * ey
+                        JJ[row, 2] += A * ex * SY[j, r]
+                    elif ns == 1:
+                        JJ[row, 1] += A * (SX[j, c] * ey + ex * SY[j, r])
+                MU[r, c] = mu
+                continue
+            for j in range(nc):
+                base = 1 + ns + 3 * j
+                A = p[base]
+                X = c - p[base + 1]
+                Y = r - p[base + 2]
+                Ux = pxx * X + pxy * Y
+                Uy = pxy * X + pyy * Y
+                e0 = math.exp(-0.5 * (X * Ux + Y * Uy))
+                if e0 == 0.0:
+                    continue
+                for b in range(nq):
+                    FU[b] = math.exp(-gu[b] * Ux)
+                    FV[b] = math.exp(-gu[b] * Uy)
+                f = 0.0
+                fx = 0.0
+                fy = 0.0
+                fa = 0.0
+                fb = 0.0
+                fc = 0.0
+                for a in range(nq):
+                    ua = gu[a]
+                    for b in range(nq):
+                        ub = gu[b]
+                        v = e0 * FU[b] * FV[a] * WQ[a, b]
+                        ux = Ux + pxx * ub + pxy * ua
+                        uy = Uy + pxy * ub + pyy * ua
+                        f += v
+                        fx += v * ux
+                        fy += v * uy
+                        fa += v * ux * ux
+                        fb += v * uy * uy
+                        fc += v * ux * uy
+                mu += A * f
+                JJ[row, base] = f
+                JJ[row, base + 1] = A * fx
+                JJ[row, base + 2] = A * fy
+                JJ[row, 1] += A * 0.5 * (fa - pxx * f)
+                JJ[row, 2] += A * 0.5 * (fb - pyy * f)
+                JJ[row, 3] += A * (fc - pxy * f)
+            MU[r, c] = mu
+    return True
+
+
+@numba.njit(cache=True)
+def _geval(d, m, wt, p, nc, ns, shape, fsig, integrated, mode, W, MU, JJ, H, g):
+    """Cost, normal matrix ``H`` (upper triangle) and gradient of the general
+    model, as :func:`_eval`; ``inf`` if the shape is invalid."""
+    h, w = d.shape
+    P = 1 + ns + 3 * nc
+    for i in range(P):
+        g[i] = 0.0
+        for j in range(i, P):
+            H[i, j] = 0.0
+    if not _gmodel(m, p, nc, ns, shape, fsig, integrated, W, MU, JJ):
+        return np.inf
+    cost = 0.0
+    for r in range(h):
+        for c in range(w):
+            if not m[r, c]:
+                continue
+            mu = MU[r, c]
+            row = r * w + c
+            z = d[r, c]
+            if mode == POISSON:
+                lam = mu if mu > 1e-9 else 1e-9
+                if z > 0.0:
+                    cost += lam - z * math.log(lam)
+                else:
+                    cost += lam
+                q = 1.0 / lam
+                res = z - lam
+            else:
+                q = 1.0 if mode == LS else wt[r, c]
+                res = z - mu
+                cost += q * res * res
+            qr = q * res
+            for i in range(P):
+                ji = JJ[row, i]
+                g[i] += qr * ji
+                qj = q * ji
+                for k in range(i, P):
+                    H[i, k] += qj * JJ[row, k]
+    return cost
+
+
+@numba.njit(cache=True)
+def _ginverse(M, act, na, L, Mi):
+    """``Mi[:na, :na] = inv(M[act][:, act])`` (any size); False if not PD."""
+    if not _chol_factor(M, act, na, L):
+        return False
+    col = np.zeros(na)
+    for t in range(na):
+        for i in range(na):
+            col[i] = 1.0 if i == t else 0.0
+        _chol_subst(L, na, col)
+        for i in range(na):
+            Mi[i, t] = col[i]
+    return True
+
+
+@numba.njit(cache=True)
+def _gsandwich(d, m, p, nc, ns, shape, fsig, integrated, W, MU, JJ, act, na, H, L, vb, ig, out):
+    """Diagonal of ``H⁻¹ (Σ v J Jᵀ) H⁻¹`` of an unweighted general fit (see :func:`_sandwich`)."""
+    h, w = d.shape
+    Hi = np.zeros((na, na))
+    if not _ginverse(H, act, na, L, Hi):
+        return False
+    _gmodel(m, p, nc, ns, shape, fsig, integrated, W, MU, JJ)
+    B = np.zeros((na, na))
+    Ja = np.zeros(na)
+    for r in range(h):
+        for c in range(w):
+            if not m[r, c]:
+                continue
+            mu = MU[r, c]
+            for i in range(na):
+                Ja[i] = JJ[r * w + c, act[i]]
+            if ig >= 0.0:
+                v = vb + max(mu - p[0], 0.0) * ig
+            else:
+                lev = 0.0
+                for i in range(na):
+                    t = 0.0
+                    for j in range(na):
+                        t += Hi[i, j] * Ja[j]
+                    lev += Ja[i] * t
+                res = d[r, c] - mu
+                v = res * res / max(1.0 - lev, 1e-3)
+            for i in range(na):
+                vi = v * Ja[i]
+                for j in range(i + 1):
+                    B[i, j] += vi * Ja[j]
+    for a in range(na):
+        for b in range(a):
+            B[b, a] = B[a, b]
+    for i in range(na):
+        s = 0.0
+        for a in range(na):
+            for b in range(na):
+                s += Hi[i, a] * B[a, b] * Hi[b, i]
+        out[act[i]] = s
+    return True
+
+
+@numba.njit(cache=True)
+def _gstart(d, m, valid, sat_peak, nbr, nc, ns, shape, fsig, lo_s, hi_s, region, p6, p):
+    """Start of the general fit: the moment start of :func:`_start` over the
+    pixels nearer to the primary than to any neighbour (its Voronoi cell), the
+    neighbours at their peaks with the primary's width, flux from their peak
+    pixel. The primary's reference is the brightest valid pixel nearer the
+    window centre than to any neighbour peak."""
+    h, w = d.shape
+    xc = 0.5 * (w - 1)
+    yc = 0.5 * (h - 1)
+    best = -np.inf
+    rx = xc
+    ry = yc
+    for r in range(h):
+        for c in range(w):
+            if not valid[r, c]:
+                continue
+            d0 = (c - xc) ** 2 + (r - yc) ** 2
+            mine = True
+            for j in range(1, nc):
+                if (c - nbr[j - 1, 0]) ** 2 + (r - nbr[j - 1, 1]) ** 2 < d0:
+                    mine = False
+                    break
+            if mine and d[r, c] > best:
+                best = d[r, c]
+                rx = c
+                ry = r
+    for r in range(h):
+        for c in range(w):
+            d0 = (c - rx) ** 2 + (r - ry) ** 2
+            mine = True
+            for j in range(1, nc):
+                if (c - nbr[j - 1, 0]) ** 2 + (r - nbr[j - 1, 1]) ** 2 < d0:
+                    mine = False
+                    break
+            region[r, c] = mine
+    mv = m & region
+    vv = valid & region
+    if not _start(d, mv, vv, sat_peak, fsig, fsig, lo_s, hi_s, p6):
+        return False
+    b = p6[5]
+    s = math.sqrt(p6[3] * p6[4])
+    p[0] = b
+    if shape == ELLIPTICAL:
+        p[1] = p6[3] * p6[3]
+        p[2] = p6[4] * p6[4]
+        p[3] = 0.0
+        sx = p6[3]
+        sy = p6[4]
+    elif ns == 2:
+        p[1] = p6[3]
+        p[2] = p6[4]
+        sx = p6[3]
+        sy = p6[4]
+    elif ns == 1:
+        p[1] = s
+        sx = s
+        sy = s
+    else:
+        sx = fsig
+        sy = fsig
+    base = 1 + ns
+    p[base] = p6[0]
+    p[base + 1] = p6[1]
+    p[base + 2] = p6[2]
+    for j in range(1, nc):
+        base = 1 + ns + 3 * j
+        x = nbr[j - 1, 0]
+        y = nbr[j - 1, 1]
+        c = min(max(int(round(x)), 0), w - 1)
+        r = min(max(int(round(y)), 0), h - 1)
+        amp = d[r, c] - b if valid[r, c] else p6[0] / (2.0 * math.pi * sx * sy)
+        p[base] = max(2.0 * math.pi * sx * sy * amp, 0.05 * p6[0])
+        p[base + 1] = x
+        p[base + 2] = y
+    return True
+
+
+@numba.njit(cache=True)
+def lm_general(
+    data,
+    mask,
+    valid,
+    wts,
+    sat_peak,
+    nbr,
+    ncomp,
+    shape,
+    fixed_s,
+    integrated,
+    gu,
+    gw,
+    mode,
+    max_iter,
+    tol,
+    sig_lo,
+    sig_hi,
+    b_lo,
+    noise_model,
+    out_p,
+    out_var,
+    out_cost,
+    out_iter,
+    out_status,
+    out_npix,
+):
+    """Fit every spot with the general model (see the section comment).
+
+    ``nbr`` (n, KMAX-1, 2) cutout (x, y) of the neighbours, ``ncomp[k]`` the
+    components of spot ``k`` (1 = no neighbour); ``fixed_s[k] > 0`` fixes the
+    (round) width. Outputs as :func:`lm_batch` in the layout above, status of
+    the primary; the LM loop (projected bounds, damping, convergence test) is
+    the one of :func:`lm_batch`.
+    """
+    n, h, w = data.shape
+    EX = np.zeros((KMAX, w))
+    DX = np.zeros((KMAX, w))
+    SX = np.zeros((KMAX, w))
+    EY = np.zeros((KMAX, h))
+    DY = np.zeros((KMAX, h))
+    SY = np.zeros((KMAX, h))
+    PR = np.zeros(4)
+    J = np.zeros(PMAX)
+    nq = gu.shape[0]
+    W = (EX, DX, SX, EY, DY, SY, PR, gu, gw, J, np.zeros((nq, nq)), np.zeros(nq), np.zeros(nq))
+    MU = np.zeros((h, w))
+    JJ = np.zeros((h * w, PMAX))
+    H = np.zeros((PMAX, PMAX))
+    g = np.zeros(PMAX)
+    Hn = np.zeros((PMAX, PMAX))
+    gn = np.zeros(PMAX)
+    Hd = np.zeros((PMAX, PMAX))
+    L = np.zeros((PMAX, PMAX))
+    dp = np.zeros(PMAX)
+    p = np.zeros(PMAX)
+    pn = np.zeros(PMAX)
+    p6 = np.zeros(6)
+    act = np.zeros(PMAX, dtype=np.int64)
+    act2 = np.zeros(PMAX, dtype=np.int64)
+    var = np.zeros(PMAX)
+    lo = np.empty(PMAX)
+    hi = np.empty(PMAX)
+    region = np.zeros((h, w), dtype=np.bool_)
+    for k in range(n):
+        d = data[k]
+        m = mask[k]
+        wt = wts[k] if mode == WLS else wts[0]
+        for i in range(PMAX):
+            out_p[k, i] = np.nan
+            out_var[k, i] = np.nan
+        out_cost[k] = np.nan
+        out_iter[k] = 0
+        npix = 0
+        for r in range(h):
+            for c in range(w):
+                if m[r, c]:
+                    npix += 1
+        out_npix[k] = npix
+        nc = ncomp[k]
+        fs = fixed_s[k]
+        if fs > 0:
+            ns = 0
+        elif shape == ELLIPTICAL:
+            ns = 3
+        elif shape == AXES:
+            ns = 2
+        else:
+            ns = 1
+        P = 1 + ns + 3 * nc
+        if npix < max(5, P):
+            out_status[k] = FAILED
+            continue
+        if not _gstart(
+            d, m, valid[k], sat_peak[k], nbr[k], nc, ns, shape, fs, sig_lo, sig_hi, region, p6, p
+        ):
+            out_status[k] = FAILED
+            continue
+        lo[0] = b_lo
+        hi[0] = np.inf
+        for i in range(1, 1 + ns):
+            if shape == ELLIPTICAL:
+                lo[i] = sig_lo * sig_lo if i < 3 else -np.inf
+                hi[i] = sig_hi * sig_hi if i < 3 else np.inf
+            else:
+                lo[i] = sig_lo
+                hi[i] = sig_hi
+        for j in range(nc):
+            base = 1 + ns + 3 * j
+            lo[base] = 1e-12
+            hi[base] = np.inf
+            e = 0.5 if j == 0 else 2.0
+            lo[base + 1] = -e
+            hi[base + 1] = w - 1.0 + e
+            lo[base + 2] = -e
+            hi[base + 2] = h - 1.0 + e
+        for i in range(P):
+            p[i] = min(max(p[i], lo[i]), hi[i])
+            act[i] = i
+        cost = _geval(d, m, wt, p, nc, ns, shape, fs, integrated, mode, W, MU, JJ, H, g)
+        if not np.isfinite(cost):
+            out_status[k] = FAILED
+            continue
+        lam = 1e-3
+        status = MAXITER
+        it = 0
+        while it < max_iter:
+            it += 1
+            for i in range(P):
+                for j in range(i, P):
+                    Hd[i, j] = H[i, j]
+                Hd[i, i] = H[i, i] * (1.0 + lam) + 1e-30
+            nb = 0
+            for j in range(P):
+                if (p[j] <= lo[j] and g[j] < 0.0) or (p[j] >= hi[j] and g[j] > 0.0):
+                    continue
+                act2[nb] = j
+                nb += 1
+            if nb == 0:
+                status = OK
+                break
+            if not _chol_solve(Hd, g, act2, nb, L, dp):
+                lam *= 10.0
+                if lam > 1e12:
+                    status = FAILED
+                    break
+                continue
+            for i in range(P):
+                pn[i] = p[i]
+            for i in range(nb):
+                pn[act2[i]] = min(max(p[act2[i]] + dp[i], lo[act2[i]]), hi[act2[i]])
+            cn = _geval(d, m, wt, pn, nc, ns, shape, fs, integrated, mode, W, MU, JJ, Hn, gn)
+            if cn <= cost:
+                step = 0.0
+                for j in range(nc):
+                    base = 1 + ns + 3 * j
+                    step = max(step, abs(pn[base + 1] - p[base + 1]))
+                    step = max(step, abs(pn[base + 2] - p[base + 2]))
+                for i in range(1, 1 + ns):
+                    ds = abs(pn[i] - p[i])
+                    if shape == ELLIPTICAL:  # dσ ≈ dC / 2σ
+                        ds = ds / (2.0 * math.sqrt(max(p[1], p[2])))
+                    step = max(step, ds)
+                for i in range(P):
+                    p[i] = pn[i]
+                    g[i] = gn[i]
+                    for j in range(i, P):
+                        H[i, j] = Hn[i, j]
+                dec = cost - cn
+                rel = dec / max(abs(cost), 1e-300)
+                cost = cn
+                if step < tol and (lam <= 1e-2 or rel < 1e-13):
+                    status = OK
+                    break
+                lam = max(lam * 0.1, 1e-9)
+            else:
+                lam *= 10.0
+                if lam > 1e10:
+                    status = OK
+                    break
+        out_iter[k] = it
+        for i in range(P):
+            out_p[k, i] = p[i]
+        out_cost[k] = cost
+        Mi = np.zeros((P, P))
+        if not _ginverse(H, act, P, L, Mi):
+            out_status[k] = FAILED
+            continue
+        for i in range(P):
+            out_var[k, i] = Mi[i, i]
+        if mode == POISSON:
+            _gmodel(m, p, nc, ns, shape, fs, integrated, W, MU, JJ)
+            s = 0.0
+            for r in range(h):
+                for c in range(w):
+                    if m[r, c]:
+                        lam_ = max(MU[r, c], 1e-9)
+                        s += (d[r, c] - lam_) ** 2 / lam_
+            out_cost[k] = s
+        elif mode == LS:
+            vb, ig = noise_model[k, 0], noise_model[k, 1]
+            if not _gsandwich(
+                d, m, p, nc, ns, shape, fs, integrated, W, MU, JJ, act, P, H, L, vb, ig, var
+            ):
+                out_status[k] = FAILED
+                continue
+            for i in range(P):
+                out_var[k, i] = var[i]
+        # widths of the primary for the bound tests
+        if ns == 0:
+            wa = fs
+            wb = fs
+        elif shape == ELLIPTICAL:
+            mm = 0.5 * (p[1] + p[2])
+            dd = math.sqrt((0.5 * (p[1] - p[2])) ** 2 + p[3] * p[3])
+            wa = math.sqrt(mm + dd)
+            wb = math.sqrt(max(mm - dd, 0.0))
+        elif ns == 2:
+            wa = max(p[1], p[2])
+            wb = min(p[1], p[2])
+        else:
+            wa = p[1]
+            wb = p[1]
+        base = 1 + ns
+        if status == FAILED:
+            out_status[k] = FAILED
+        elif not (p[base] > 1e-9):
+            out_status[k] = FAILED
+        elif (
+            p[base + 1] < 0.0 or p[base + 1] > w - 1.0 or p[base + 2] < 0.0 or p[base + 2] > h - 1.0
+        ):
+            out_status[k] = EDGE
+        elif ns > 0 and wa >= 0.98 * sig_hi:
+            out_status[k] = WIDE
+        elif ns > 0 and wb <= 1.02 * sig_lo:
+            out_status[k] = COLLAPSE
+        else:
+            out_status[k] = status

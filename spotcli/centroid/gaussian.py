@@ -41,6 +41,7 @@ import numpy as np
 
 from spotcli.batch import Camera
 from spotcli.centroid.registry import Param, register
+from spotcli.errors import ParameterError
 from spotcli.flags import Flag
 
 _FIT_PARAMS = (
@@ -51,6 +52,20 @@ _FIT_PARAMS = (
     Param("sigma_min", 0.15, "lower bound of the widths (px); collapse detection", low=0, low_open=True),
     Param("sigma_max", None, "upper bound of the widths (px, default: min(h, w) / 4)", low=0, low_open=True),
     Param("collapse_sigma", 0.3, "refit width when a collapse happens and no batch median exists", low=0, low_open=True),
+    Param(
+        "shape",
+        "axes",
+        "'axes' = sigma_x, sigma_y along x/y; 'round' = one sigma; 'elliptical' = rotated"
+        " (adds a, b, theta)",
+        str,
+        ("round", "axes", "elliptical"),
+    ),
+    Param("joint", True, "fit detected neighbours in the window jointly (shared background)", bool),
+    Param(
+        "max_group", 4, "most spots in one joint fit (the spot plus max_group-1 neighbours)", int,
+        low=1, high=4,
+    ),
+    Param("quad", 4, "Gauss-Legendre nodes per pixel axis of the rotated integrated model", int, low=1),
 )
 
 
@@ -74,6 +89,10 @@ def fit_batch(
     collapse_sigma: float = 0.3,
     start=None,
     err: str = "robust",
+    shape: str = "axes",
+    joint: bool = True,
+    max_group: int = 4,
+    quad: int = 4,
 ) -> dict[str, np.ndarray]:
     """Batched Gaussian fit shared by ``gf`` and ``mle``.
 
@@ -102,6 +121,18 @@ def fit_batch(
         raise ValueError(f"parameter 'sigma' must be > 0, got {sigma}")
     if int(max_iter) < 1:
         raise ValueError(f"parameter 'max_iter' must be >= 1, got {max_iter}")
+    if shape not in ("round", "axes", "elliptical"):
+        raise ParameterError("shape", f"must be round, axes or elliptical, got '{shape}'")
+    if sigma is not None and shape == "elliptical":
+        raise ParameterError(
+            "sigma", "fixes a round width; it cannot be combined with shape=elliptical"
+        )
+    if not 1 <= int(max_group) <= 4:
+        raise ParameterError("max_group", f"must be 1-4, got {max_group}")
+    if not 1 <= int(quad) <= 16:
+        raise ParameterError("quad", f"must be 1-16, got {quad}")
+    if start is not None and shape != "axes":
+        raise ParameterError("start", "is only supported for axis-aligned fits")
     n = batch.n
     h, w = batch.shape
     cam = batch.camera
@@ -189,8 +220,103 @@ def fit_batch(
         )
         return P, V, C, it, stt, npx
 
-    P, V, C, it, stt, npx = run(None, fsx)
+    kshape = {"round": k.ROUND, "axes": k.AXES, "elliptical": k.ELLIPTICAL}[shape]
+    nbr, ncomp = _groups(batch, joint, max_group, k.KMAX)
+    if integ and kshape == k.ELLIPTICAL:
+        u, wq = np.polynomial.legendre.leggauss(int(quad))
+        gu, gw = 0.5 * u, 0.5 * wq
+    else:
+        gu, gw = np.zeros(1), np.ones(1)
+
+    def run_general(sel, fs_sel, nc_sel, shp):
+        m = len(sel)
+        PP = np.empty((m, k.PMAX))
+        VV = np.empty((m, k.PMAX))
+        C = np.empty(m)
+        it = np.empty(m, dtype=np.int64)
+        stt = np.empty(m, dtype=np.int64)
+        npx = np.empty(m, dtype=np.int64)
+        k.lm_general(
+            data[sel],
+            fitmask[sel],
+            valid[sel],
+            wts[sel] if kmode == k.WLS else wts,
+            sat_peak[sel],
+            nbr[sel],
+            nc_sel,
+            shp,
+            fs_sel,
+            integ,
+            gu,
+            gw,
+            kmode,
+            int(max_iter),
+            float(tol),
+            s_lo,
+            s_hi,
+            b_lo,
+            nm[sel],
+            PP,
+            VV,
+            C,
+            it,
+            stt,
+            npx,
+        )
+        ns = 0 if (m and fs_sel[0] > 0) else {k.ROUND: 1, k.AXES: 2, k.ELLIPTICAL: 3}[shp]
+        b0 = 1 + ns
+        P = np.stack([PP[:, b0], PP[:, b0 + 1], PP[:, b0 + 2], PP[:, 1], PP[:, 1], PP[:, 0]], 1)
+        V = np.stack([VV[:, b0], VV[:, b0 + 1], VV[:, b0 + 2], VV[:, 1], VV[:, 1], VV[:, 0]], 1)
+        if ns == 0:
+            P[:, 3] = P[:, 4] = fs_sel
+        elif ns >= 2:
+            P[:, 4], V[:, 4] = PP[:, 2], VV[:, 2]
+        cov = np.stack([P[:, 3] ** 2, P[:, 4] ** 2, np.zeros(m)], 1)
+        if ns == 3:
+            cov = PP[:, 1:4].copy()
+            P[:, 3], P[:, 4] = (
+                np.sqrt(np.clip(cov[:, 0], 0, None)),
+                np.sqrt(np.clip(cov[:, 1], 0, None)),
+            )
+        return P, V, C, it, stt, npx, cov
+
+    def fit(sel, fs_sel, nc_sel, shp):
+        """Route each spot: the 6-parameter kernel for single axis-aligned fits
+        (the fast path), the general kernel for groups and other shapes."""
+        m = len(sel)
+        P, V = np.empty((m, 6)), np.empty((m, 6))
+        C, cov = np.empty(m), np.empty((m, 3))
+        it, stt, npx = (np.empty(m, dtype=np.int64) for _ in range(3))
+        fast = (nc_sel == 1) & ((shp == k.AXES) | (fs_sel > 0))
+        if fast.any():
+            f = np.flatnonzero(fast)
+            r = run(sel[f], fs_sel[f])
+            P[f], V[f], C[f], it[f], stt[f], npx[f] = r
+            cov[f] = np.stack([r[0][:, 3] ** 2, r[0][:, 4] ** 2, np.zeros(len(f))], 1)
+        for nc_v in np.unique(nc_sel[~fast]):  # one kernel call per group size keeps P fixed
+            f = np.flatnonzero(~fast & (nc_sel == nc_v))
+            r = run_general(sel[f], fs_sel[f], nc_sel[f], shp)
+            P[f], V[f], C[f], it[f], stt[f], npx[f], cov[f] = r
+        return P, V, C, it, stt, npx, cov
+
+    allidx = np.arange(n)
+    P, V, C, it, stt, npx, cov = fit(allidx, fsx, ncomp, kshape)
     flag = np.zeros(n, dtype=np.int64)
+    # a joint fit that failed outright falls back to the single-spot fit
+    redo = np.flatnonzero((ncomp > 1) & (stt == k.FAILED))
+    if redo.size:
+        r = fit(redo, fsx[redo], np.ones(len(redo), dtype=np.int64), kshape)
+        P[redo], V[redo], C[redo], stt[redo], npx[redo], cov[redo] = (
+            r[0],
+            r[1],
+            r[2],
+            r[4],
+            r[5],
+            r[6],
+        )
+        it[redo] += r[3]
+        ncomp = ncomp.copy()
+        ncomp[redo] = 1
     coll = (stt == k.COLLAPSE) | ((stt == k.FAILED) & (fsx <= 0))
     if coll.any():
         healthy = (stt == k.OK) | (stt == k.MAXITER)
@@ -198,8 +324,10 @@ def fit_batch(
         s_fix = float(np.median(sg)) if sg.size >= 5 else float(collapse_sigma)
         s_fix = max(s_fix, 1.5 * s_lo)
         sel = np.flatnonzero(coll)
-        P2, V2, C2, it2, stt2, npx2 = run(sel, np.full(len(sel), s_fix))
-        P[sel], V[sel], C[sel], stt[sel], npx[sel] = P2, V2, C2, stt2, npx2
+        shp2 = k.AXES if kshape == k.ELLIPTICAL else kshape
+        r = fit(sel, np.full(len(sel), s_fix), ncomp[sel], shp2)
+        P2, V2, C2, it2, stt2, npx2, cov2 = r
+        P[sel], V[sel], C[sel], stt[sel], npx[sel], cov[sel] = P2, V2, C2, stt2, npx2, cov2
         it[sel] += it2
         flag[sel] |= np.where(stt2 == k.FAILED, 0, int(Flag.SIGMA_COLLAPSE))
     failed = (stt == k.FAILED) | (stt == k.EDGE) | (stt == k.WIDE)
@@ -220,7 +348,7 @@ def fit_batch(
         bg = P[:, 5]
     sx, sy = P[:, 3], P[:, 4]
     nan = np.where(failed, np.nan, 1.0)
-    return {
+    out = {
         "x": (P[:, 1] + batch.x0) * nan,
         "y": (P[:, 2] + batch.y0) * nan,
         "flag": flag,
@@ -233,7 +361,38 @@ def fit_batch(
         "iterations": it,
         "err_x": np.sqrt(V[:, 1]) * nan,
         "err_y": np.sqrt(V[:, 2]) * nan,
+        "ncomp": ncomp,
     }
+    if kshape == k.ELLIPTICAL:
+        from spotcli.model import axes
+
+        a, b, th = axes(cov[:, 0], cov[:, 1], cov[:, 2])
+        out["a"], out["b"], out["theta"] = a * nan, b * nan, th * nan
+    return out
+
+
+def _groups(batch, joint: bool, max_group: int, kmax: int):
+    """Neighbours to fit jointly: ``(nbr (n, kmax-1, 2), ncomp (n,))``.
+
+    The ``max_group - 1`` neighbours of ``batch.neighbors`` nearest the window
+    centre (the spot detection centred the cutout on), finite ones only.
+    """
+    n = batch.n
+    h, w = batch.shape
+    nbr = np.full((n, kmax - 1, 2), np.nan)
+    ncomp = np.ones(n, dtype=np.int64)
+    nb = batch.neighbors
+    if not joint or nb is None or nb.shape[1] == 0 or max_group < 2:
+        return nbr, ncomp
+    ok = np.all(np.isfinite(nb), axis=2)
+    d2 = np.where(ok, (nb[..., 0] - 0.5 * (w - 1)) ** 2 + (nb[..., 1] - 0.5 * (h - 1)) ** 2, np.inf)
+    order = np.argsort(d2, axis=1, kind="stable")[:, : min(max_group, kmax) - 1]
+    take = np.take_along_axis(nb, order[:, :, None], axis=1)
+    good = np.take_along_axis(ok, order, axis=1)
+    nbr[:, : take.shape[1]] = np.where(good[:, :, None], take, np.nan)
+    # the kernel reads neighbours 0..ncomp-2: sorting put the finite ones first
+    ncomp += good.sum(axis=1)
+    return nbr, ncomp
 
 
 @register(
@@ -269,6 +428,10 @@ def gf(
     sigma_min=0.15,
     sigma_max=None,
     collapse_sigma=0.3,
+    shape="axes",
+    joint=True,
+    max_group=4,
+    quad=4,
     weights="none",
     err="auto",
 ):
@@ -287,6 +450,10 @@ def gf(
         sigma_max=sigma_max,
         collapse_sigma=collapse_sigma,
         err=err,
+        shape=shape,
+        joint=joint,
+        max_group=max_group,
+        quad=quad,
     )
 
 
@@ -306,6 +473,10 @@ def mle(
     sigma_min=0.15,
     sigma_max=None,
     collapse_sigma=0.3,
+    shape="axes",
+    joint=True,
+    max_group=4,
+    quad=4,
 ):
     """Poisson + Gaussian read-noise MLE using the camera model
     (``batch.camera``: gain e⁻/ADU, read noise e⁻, offset ADU).
@@ -324,6 +495,10 @@ def mle(
         sigma_min=sigma_min,
         sigma_max=sigma_max,
         collapse_sigma=collapse_sigma,
+        shape=shape,
+        joint=joint,
+        max_group=max_group,
+        quad=quad,
     )
 
 
