@@ -99,7 +99,7 @@ SETTINGS: tuple[Setting, ...] = (
     ),
     Setting("back_size", int, 64, "Mesh box size (px); at most the frame size.", Bounds(low=4)),
     Setting("back_filter", int, 3, "Median filter over the mesh (boxes).", Bounds(low=1)),
-    Setting("threshold", float, 5.0, "Detection threshold in sigma above background.", P),
+    Setting("threshold", float, 3.0, "Detection threshold in sigma above background.", P),
     Setting(
         "threshold_adu",
         float,
