@@ -852,8 +852,8 @@ def execute(
             if last
             else "before any frame finished"
         )
-        kept = f"; {result.frames} frames' rows kept in {where}" if where else ""
-        exc = Interrupted(where or output, f"interrupted {after}{kept}")
+        kept = f"; the rows of {result.frames} finished frames are in {where}" if where else ""
+        exc = Interrupted(None if output == "-" else output, f"interrupted {after}{kept}")
         exc.result = result
         raise exc from None
     except BaseException:
@@ -864,6 +864,9 @@ def execute(
         _restore_signals(old)
     if regw is not None:
         regw.close()
+    if result.broken_pipe:
+        writer.close()
+        raise BrokenPipeError(32, "stdout closed by the reader")  # the CLI ends quietly, exit 0
     if writer is not None:
         writer.close()
         if output != "-":

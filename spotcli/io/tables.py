@@ -115,21 +115,26 @@ def _umask() -> int:
 
 
 def _arrow_table(df):
+    """A pyarrow table of a DataFrame or a dict of columns; NaN stays NaN (not null)."""
     import pyarrow as pa
 
     if isinstance(df, dict):
-        cols = {k: _arrow_col(v) for k, v in df.items()}
-        return pa.table(cols)
-    return pa.Table.from_pandas(df, preserve_index=False)
+        items = list(df.items())
+    else:
+        items = [(str(c), df[c].to_numpy()) for c in df.columns]
+    return pa.table({k: _arrow_col(v) for k, v in items})
 
 
 def _arrow_col(v):
     import pyarrow as pa
 
     v = np.asarray(v)
-    if v.dtype == object:
-        return pa.array([None if x is None else str(x) for x in v], type=pa.string())
-    return pa.array(v)
+    if v.dtype == object or v.dtype.kind in "UST":
+        return pa.array(
+            [None if x is None or (isinstance(x, float) and x != x) else str(x) for x in v],
+            type=pa.string(),
+        )
+    return pa.array(v, from_pandas=False)
 
 
 def _needs_quotes(s: str) -> bool:
@@ -209,7 +214,9 @@ def read_table(path, fmt: str | None = None):
     try:
         if f == "csv":
             src = sys.stdin if p == "-" else p
-            df = pd.read_csv(src, float_precision="round_trip", keep_default_na=True)
+            # pandas >= 3 parses floats exactly by default (and deprecates the option)
+            kw = {} if int(pd.__version__.split(".")[0]) >= 3 else {"float_precision": "round_trip"}
+            df = pd.read_csv(src, **kw)
         elif f == "parquet":
             import pyarrow.parquet as pq
 

@@ -1,0 +1,189 @@
+"""spotcli.io.tables: every format round-trips exactly, streaming equals one-shot,
+output errors are one line naming the output, and the old file survives them."""
+
+import errno
+import io
+import os
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from spotcli.errors import InputError, OutputError
+from spotcli.io.tables import (
+    fits_table_meta,
+    format_csv,
+    open_table,
+    partial_path,
+    read_table,
+    table_format,
+    write_table,
+)
+
+FORMATS = ["csv", "parquet", "fits", "ecsv"]
+EXT = {"csv": ".csv", "parquet": ".parquet", "fits": ".fits", "ecsv": ".ecsv"}
+
+
+def _table(n=50, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0, 1000, n)
+    x[:8] = [0.1, 1 / 3, 2.0, -0.0, 1e-300, 1e20, np.nan, np.inf]
+    return pd.DataFrame(
+        {
+            "frame": np.arange(n, dtype=np.int64) // 7,
+            "file": np.array(["a.fits", "b, c.fits", 'q"uote.fits'] * n, dtype=object)[:n],
+            "x": x,
+            "y": rng.normal(0, 1, n),
+            "flux": np.round(rng.uniform(0, 1e4, n)),  # integral floats stay floats
+            "flag": rng.integers(0, 1024, n).astype(np.int64),
+            "method": np.array(["cg"] * n, dtype=object),
+        }
+    )
+
+
+def _same(a, b):
+    assert list(a.columns) == list(b.columns)
+    for c in a.columns:
+        va, vb = a[c].to_numpy(), b[c].to_numpy()
+        if va.dtype.kind == "f":
+            assert vb.dtype.kind == "f", c
+            # bit-identical, NaN included (-0.0 keeps its sign)
+            assert np.array_equal(va.view(np.int64), vb.astype(np.float64).view(np.int64)), c
+        elif va.dtype.kind in "iu":
+            assert np.array_equal(va, vb), c
+        else:
+            assert [str(v) for v in va] == [str(v) for v in vb], c
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_every_format_round_trips_exactly(tmp_path, fmt):
+    df = _table()
+    path = tmp_path / f"t{EXT[fmt]}"
+    write_table(df, path, meta={"threshold": 5.0, "method": "cg"})
+    back = read_table(path)
+    _same(df, back)
+    assert table_format(path) == fmt
+
+
+def test_csv_floats_are_python_round_trip_text():
+    df = _table()
+    text = format_csv(df).decode()
+    lines = text.splitlines()
+    assert lines[0] == "frame,file,x,y,flux,flag,method"
+    col = [line.rsplit(",", 4)[0].rsplit(",", 1)[1] for line in lines[1:]]  # file may hold a ,
+    got = np.array([float(v) for v in col])
+    assert np.array_equal(got, df.x.to_numpy(), equal_nan=True)
+    assert col[:2] == [repr(0.1), repr(1 / 3)]
+    assert '"b, c.fits"' in text and '"q""uote.fits"' in text
+
+
+def test_streaming_writer_equals_one_shot_and_parquet_equals_csv(tmp_path):
+    df = _table(200, seed=3)
+    for fmt in FORMATS:
+        one = tmp_path / f"one{EXT[fmt]}"
+        write_table(df, one)
+        many = tmp_path / f"many{EXT[fmt]}"
+        w = open_table(many)
+        for i in range(0, 200, 37):
+            w.write(df.iloc[i : i + 37])
+        assert not many.exists()  # nothing visible before close
+        w.close()
+        _same(read_table(one), read_table(many))
+        if fmt == "csv":
+            assert one.read_bytes() == many.read_bytes()
+    _same(read_table(tmp_path / "one.csv"), read_table(tmp_path / "one.parquet"))
+
+
+def test_fits_table_has_units_and_run_settings(tmp_path):
+    from astropy.table import Table
+
+    df = _table()
+    path = tmp_path / "t.fits"
+    write_table(df, path, meta={"threshold": 5.0, "method": "cg", "settings": {"gain": 2.0}})
+    t = Table.read(path)
+    assert str(t["x"].unit) == "pix" and str(t["flux"].unit) == "adu"
+    meta = fits_table_meta(path)
+    assert meta["settings"] == {"gain": 2.0} and meta["threshold"] == 5.0
+
+
+def test_ecsv_keeps_metadata(tmp_path):
+    from astropy.table import Table
+
+    path = tmp_path / "t.ecsv"
+    write_table(_table(), path, meta={"threshold": 5.0, "settings": {"gain": 2.0}})
+    t = Table.read(path, format="ascii.ecsv")
+    assert t.meta["threshold"] == 5.0 and t.meta["settings"]["gain"] == 2.0
+    assert str(t["x"].unit) == "pix"
+
+
+def test_abort_keeps_the_old_file_and_leaves_no_temp(tmp_path):
+    path = tmp_path / "t.csv"
+    path.write_text("old\n")
+    w = open_table(path)
+    w.write(_table())
+    w.abort()
+    assert path.read_text() == "old\n"
+    assert os.listdir(tmp_path) == ["t.csv"]
+
+
+def test_output_is_a_directory_or_missing_folder(tmp_path):
+    with pytest.raises(OutputError, match="is a directory") as e:
+        open_table(tmp_path)
+    assert str(tmp_path) in str(e.value) and "\n" not in str(e.value)
+    with pytest.raises(OutputError, match="does not exist"):
+        open_table(tmp_path / "nope" / "t.csv")
+
+
+@pytest.mark.parametrize(
+    ("code", "text"), [(errno.ENOSPC, "no space left"), (errno.EFBIG, "too large")]
+)
+@pytest.mark.parametrize("fmt", ["csv", "parquet"])
+def test_disk_full_and_file_too_large_are_one_line(tmp_path, monkeypatch, code, text, fmt):
+    import pyarrow.parquet as pq
+
+    path = tmp_path / f"t{EXT[fmt]}"
+    path.write_text("old\n")
+
+    def boom(*a, **k):
+        raise OSError(code, os.strerror(code))
+
+    w = open_table(path)
+    if fmt == "csv":
+        monkeypatch.setattr(w, "_fh", type("F", (), {"write": boom, "close": lambda s: None})())
+    else:
+        monkeypatch.setattr(pq.ParquetWriter, "write_table", boom)
+    with pytest.raises(OutputError, match=text) as e:
+        w.write(_table())
+    assert str(e.value).startswith(str(path)) and "\n" not in str(e.value)
+    assert path.read_text() == "old\n"
+    assert sorted(os.listdir(tmp_path)) == [path.name]
+
+
+def test_append_adds_rows_and_one_header(tmp_path):
+    path = tmp_path / "w.csv"
+    df = _table(10)
+    for part in (df.iloc[:4], df.iloc[4:]):
+        w = open_table(path, append=True)
+        w.write(part)
+        w.close()
+    _same(read_table(path), df)
+
+
+def test_read_errors_name_the_file(tmp_path):
+    with pytest.raises(InputError, match="no such file"):
+        read_table(tmp_path / "missing.csv")
+    (tmp_path / "empty.csv").write_text("")
+    with pytest.raises(InputError, match="empty") as e:
+        read_table(tmp_path / "empty.csv")
+    assert "empty.csv" in str(e.value)
+    (tmp_path / "bad.parquet").write_bytes(b"not parquet")
+    with pytest.raises(InputError, match="bad.parquet"):
+        read_table(tmp_path / "bad.parquet")
+
+
+def test_partial_path_and_stdout(capsysbinary):
+    assert partial_path("out/run.csv") == "out/run.partial.csv"
+    assert partial_path("run.parquet") == "run.partial.parquet"
+    write_table(_table(10), "-")
+    out = capsysbinary.readouterr().out
+    _same(pd.read_csv(io.BytesIO(out)), _table(10))
