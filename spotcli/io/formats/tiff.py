@@ -34,6 +34,7 @@ EXTENSIONS = (".tif", ".tiff")
 BAD_MAGIC = "not a valid TIFF file (bad header)"
 
 _MAGIC = (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+")
+_CHECK_REDUCED = 64  #: files with at most this many pages are checked for thumbnails
 
 
 def sniff(head: bytes, name: str) -> bool:
@@ -173,7 +174,13 @@ def load(path: str, hdu=None) -> Opened:
             ij = tif.imagej_metadata if tif.is_imagej else None
             images = int((ij or {}).get("images", 1))
             labels = (ij or {}).get("Labels") if ij else None
-            keep = [k for k in range(npages) if not getattr(pages[k], "is_reduced", False)]
+            # reduced-resolution pages (thumbnails) are left out; parsing every IFD
+            # costs ~1 ms a page, so only short files are checked (long stacks hold frames)
+            keep = (
+                [k for k in range(npages) if not getattr(pages[k], "is_reduced", False)]
+                if npages <= _CHECK_REDUCED
+                else range(npages)
+            )
     except BaseException:
         tif.close()
         raise
