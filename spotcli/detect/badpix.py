@@ -5,7 +5,7 @@ A pixel ``v`` with 3×3 median ``m`` (centre included), local background ``b``
 and background noise ``σ`` is
 
 * **hot** if ``v - m > k·σ_v`` *and* along the row or the column its two
-  neighbours are too faint for an optical spot: ``mean2 - b < ρ·(v - b) - σ``,
+  neighbours are too faint for an optical spot: ``mean2 - b < ρ·(v - b) - σ/2``,
   where ``ρ = 0.024`` is the neighbour-to-centre ratio of a pixel-integrated
   Gaussian of σ = 0.25 px centred on the pixel (a σ = 0.3 px spot gives 0.053,
   σ = 0.5 px 0.23), so an undersampled spot whose light is mostly in one pixel
@@ -60,6 +60,6 @@ def find_bad_pixels(
     mean_h = cv2.filter2D(filled, cv2.CV_32F, kh, borderType=cv2.BORDER_REFLECT_101)
     mean_v = cv2.filter2D(filled, cv2.CV_32F, kh.T, borderType=cv2.BORDER_REFLECT_101)
     mean2 = np.minimum(mean_h, mean_v) - lvl
-    hot = (filled - med > k * sig_v) & (mean2 < RHO_MIN * ex_v - np.sqrt(rms2))
+    hot = (filled - med > k * sig_v) & (mean2 < RHO_MIN * ex_v - 0.5 * np.sqrt(rms2))
     dead = med - filled > k * sig_m
     return (hot | dead) & valid
