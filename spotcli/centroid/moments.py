@@ -3,11 +3,14 @@
 These are the classic baselines the four seed papers compare against
 (paper 000 §III, paper 001 eq. 1-2 and §II, paper 002 eq. 1, paper 003 §1).
 All return frame coordinates in the package convention (0-based, pixel centres
-on integers, x = column, y = row).
+on integers, x = column, y = row). Every method masks the pixels of other
+detected spots in its cutout (``batch.others``, :func:`isolated`); the
+NEIGHBOR flag stays.
 """
 
 from __future__ import annotations
 
+import copy
 import functools
 
 import numpy as np
@@ -15,6 +18,19 @@ import numpy as np
 from spotcli.centroid.registry import Param, register
 from spotcli.flags import Flag
 from spotcli.model import pixel_variance
+
+
+def isolated(batch):
+    """``batch`` with the pixels of other detected spots (``batch.others``: neighbours,
+    deblended siblings) masked, so a moment sees only its own spot (issue 8 item 4).
+    The NEIGHBOR flag stays; a batch without ``others`` is returned as is."""
+    others = getattr(batch, "others", None)
+    if others is None or not others.any():
+        return batch
+    b = copy.copy(batch)
+    b.mask = batch.mask & ~others
+    b.data = np.where(b.mask, batch.data, 0.0)
+    return b
 
 
 def weighted_centroid(weights: np.ndarray, batch) -> dict[str, np.ndarray]:
@@ -75,6 +91,7 @@ def cg(batch):
 
     Negative pixels are kept, as in ``photutils.centroids.centroid_com``.
     """
+    batch = isolated(batch)
     s = batch.subtracted()
     return add_moment_errors(weighted_centroid(s, batch), np.ones_like(s), s, batch)
 
@@ -91,6 +108,7 @@ def cg(batch):
 )
 def cgt(batch, threshold=None, k=3.0):
     """CG of ``I - T`` over pixels with ``I > T``; T is subtracted (paper 001 eq. 2)."""
+    batch = isolated(batch)
     t = threshold_level(batch, threshold, k)[:, None, None]
     w = np.clip(batch.data - t, 0.0, None)
     return add_moment_errors(weighted_centroid(w, batch), (w > 0).astype(float), w, batch)
@@ -105,6 +123,7 @@ def cgt(batch, threshold=None, k=3.0):
 def wcg(batch):
     """Square-weighted CG: weights are the squared background-subtracted values,
     negatives clipped to 0 first (paper 003 §1)."""
+    batch = isolated(batch)
     s = np.clip(batch.subtracted(), 0.0, None)
     out = weighted_centroid(s * s, batch)
     out["flux"] = s.sum(axis=(1, 2))
@@ -131,6 +150,7 @@ def fcg(batch, size=3, k=3.0, threshold=None):
     is one input pixel, :func:`_fcg_errors`); valid at high S/N, it overstates
     the error ~25 % at 1e3 e⁻ (σ 1.2 px), where the median's pixel order is noise.
     """
+    batch = isolated(batch)
     from scipy.ndimage import median_filter
 
     if size < 1 or size % 2 == 0:
@@ -225,8 +245,11 @@ def _fcg_kernel():
     equation="x_{k+1} = Σ I·W_k·x / Σ I·W_k, W_k = exp(-r_k²/2s²)",
     params=(
         Param(
-            "sigma", None, "weight sigma in px (default: RMS width from second moments, >= 1 px)",
-            low=0, low_open=True,
+            "sigma",
+            None,
+            "weight sigma in px (default: RMS width from second moments, >= 1 px)",
+            low=0,
+            low_open=True,
         ),
         Param("tol", 1e-4, "stop when the shift is below this (px)", low=0, low_open=True),
         Param("max_iter", 50, "iteration cap", int, low=1),
@@ -242,6 +265,7 @@ def iwcog(batch, sigma=None, tol=1e-4, max_iter=50):
     propagation through the fixed point incl. the weight re-centring Jacobian
     (:func:`_iwcog_errors`).
     """
+    batch = isolated(batch)
     s = np.clip(batch.subtracted(), 0.0, None)
     start = weighted_centroid(s, batch)
     xx, yy = batch.grid()

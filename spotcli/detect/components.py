@@ -12,7 +12,7 @@
   between the threshold and each component's peak; at every level a current
   object whose pixels above the level fall into ≥ 2 *significant* branches
   splits into those branches. A branch is significant if its detection-image
-  flux is ≥ ``cont`` × the whole component's and it has ≥ ``min_area`` pixels;
+  flux is ≥ ``cont`` × the whole component's (any area, see ``BRANCH_AREA``);
   beyond SExtractor, its peak must also rise ≥ 3 σ (filtered noise incl.
   shot noise) above the level where it separates, so noise on the flat top
   of a large beam does not split it. Pixels of a split component below the
@@ -41,6 +41,9 @@ SEXTRACTOR_KERNEL = np.array([[1, 2, 1], [2, 4, 2], [1, 2, 1]], dtype=np.float64
 KERNEL_NOISE = float(np.sqrt((SEXTRACTOR_KERNEL**2).sum()))
 #: a branch must rise this many filtered-noise σ above the level where it separates
 PROMINENCE = 3.0
+#: minimum pixels of a branch (SExtractor uses DETECT_MINAREA; 5 px keeps the
+#: branches of two σ = 1.2 px stars 4 px apart below the split level: measured recall 0)
+BRANCH_AREA = 1
 #: more than ``FLOOD_COMPONENTS`` small components (< 4·min_area px) covering more than
 #: ``FLOOD_COVER`` of the frame is a noise flood (Detection.warning)
 FLOOD_COVER = 0.005
@@ -217,7 +220,7 @@ def deblend(
             comp = lab_c[pk_r, pk_c]
             parent_leaf = leaf_c[pk_r, pk_c]
             signif = (
-                (area[1:] >= min_area)
+                (area[1:] >= BRANCH_AREA)
                 & (flux[1:] >= cont * total[comp])
                 & (speak[1:] - lvl_pk >= PROMINENCE * sig_pk)
                 & (parent_leaf > 0)
