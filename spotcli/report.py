@@ -262,7 +262,9 @@ def print_repeatability(stats: dict, wide, summary, max_rows: int, stream=None) 
         tau = adev[-1].rsplit("_", 1)[1] if adev else None
         head = ["track", "n", "x", "y", "std x", "std y", "rms r"]
         if tau:
-            head += [f"adev x tau={tau}", f"adev y tau={tau}"]
+            secs = s.attrs.get("tau_s", {}).get(int(tau))  # real time (mjd / time_s columns)
+            lab = f"{secs:.3g}s" if secs is not None else tau
+            head += [f"adev x tau={lab}", f"adev y tau={lab}"]
         rows = []
         for _, r in s.head(max_rows).iterrows():
             cells = [
