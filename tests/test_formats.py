@@ -384,3 +384,21 @@ def test_laserbeamsize_npy_equals_its_tiff(real_data_dir):
     assert f.data.shape == (512, 640) and f.meta["dtype"] == "float64"
     assert np.array_equal(f.data, tifffile.imread(tif).astype(np.float64))
     assert str(npy) in [str(p) for p in io.expand_inputs([str(folder)])]
+
+
+def test_truncated_fz_and_gz_are_named(tmp_path):
+    cube = np.random.default_rng(6).integers(0, 3000, (4, 64, 64)).astype(np.int16)
+    fits.HDUList([fits.PrimaryHDU(), fits.CompImageHDU(cube)]).writeto(tmp_path / "c.fz")
+    data = (tmp_path / "c.fz").read_bytes()
+    (tmp_path / "c.fz").write_bytes(data[: len(data) // 2])
+    with gzip.open(tmp_path / "g.fits.gz", "wb") as fh:
+        fits.PrimaryHDU(cube).writeto(fh)
+    data = (tmp_path / "g.fits.gz").read_bytes()
+    (tmp_path / "g.fits.gz").write_bytes(data[: len(data) // 2])
+    out = items_of([tmp_path / "c.fz", tmp_path / "g.fits.gz"])
+    assert [type(i).__name__ for i in out] == ["Frame", "Skipped", "Skipped"]
+    assert np.array_equal(out[0].data, cube[0].astype(np.float64))
+    assert out[1].frame_in_file == 1 and (out[1].index, out[1].frames) == (1, 3)
+    assert out[1].problem.startswith("truncated or corrupt FITS data in plane 1 (")
+    assert out[2].problem.startswith("truncated or corrupt gzip'ed FITS file (")
+    assert out[2].index == 4

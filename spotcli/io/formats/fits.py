@@ -56,6 +56,8 @@ def _open_hdul(path: str):
             )
     except OSError as exc:
         msg = one_line(exc)
+        if path.lower().endswith(".gz") and _gzipped(path):
+            raise ReadError(f"truncated or corrupt gzip'ed FITS file ({msg})") from None
         if "END" in msg or "Empty or corrupt" in msg or "truncat" in msg.lower():
             raise ReadError(f"truncated or corrupt FITS header ({msg})") from None
         raise ReadError(f"not a valid FITS file ({msg})") from None
@@ -213,8 +215,14 @@ def load(path: str, hdu=None) -> Opened:
                 slice(None) if k >= len(shape) - 2 else (i if k == frame_axis else 0)
                 for k in range(len(shape))
             )
-            with quiet_warnings():
-                raw = np.asarray(h.section[key])
+            try:
+                with quiet_warnings():
+                    raw = np.asarray(h.section[key])
+            except Exception as exc:  # damaged tiles or a short file
+                raise ReadError(
+                    f"truncated or corrupt FITS data in plane {i} "
+                    f"({type(exc).__name__}: {one_line(exc, 160)})"
+                ) from None
             check_dtype(raw.dtype)
             if raw.dtype.kind in "ui" and (scaled or blank is not None):
                 data = raw.astype(np.float64)
