@@ -293,9 +293,13 @@ def test_calibration_for_another_method_is_refused_before_the_run(runner, tmp_pa
 @pytest.mark.parametrize(
     "method, param, message",
     [
-        ("gf", "sigma=0", "parameter 'sigma' must be > 0, got 0.0"),
-        ("eiwa", "beta=-1", "parameter 'beta' must be >= 0, got -1.0"),
-        ("tc", "sigma=-1", "parameter 'sigma' must be > 0, got -1.0"),
+        ("gf", "sigma=0", "--param sigma: must be > 0, got 0"),
+        ("eiwa", "beta=-1", "--param beta: must be >= 0, got -1"),
+        ("tc", "sigma=-1", "--param sigma: must be > 0, got -1"),
+        ("iwcog", "sigma=0", "--param sigma: must be > 0, got 0"),
+        ("iwcog", "sigma=nan", "--param sigma: must be a finite number, got nan"),
+        ("fcg", "size=4", "--param size: must be odd, got 4"),
+        ("wlc", "passes=5", "--param passes: must be one of 2, 3, got '5'"),
     ],
 )
 def test_nonsense_parameter_values_are_usage_errors_before_the_run(
@@ -305,5 +309,5 @@ def test_nonsense_parameter_values_are_usage_errors_before_the_run(
         cli, ["centroid", EXAMPLE, "-m", method, "-p", param, "-o", str(tmp_path / "o.csv")]
     )
     assert r.exit_code == 2
-    assert r.stderr.strip() == f"Error: --param: {message}"
+    assert r.stderr.strip() == f"Error: {message}"
     assert not (tmp_path / "o.csv").exists()

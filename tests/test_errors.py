@@ -18,10 +18,12 @@ import pytest
 
 from spotcli.batch import Camera
 from spotcli.centroid import methods, run
+from spotcli.centroid.registry import methods_with_errors
 from spotcli.simulate import simulate_batch
 
 MODEL_TOL = {"eiwa": 0.20}
-ERR_METHODS = ["cg", "cgt", "wcg", "iwcog", "ga", "eiwa", "wlc", "gf", "mle", "tc", "fgf", "fcg"]
+#: every method that reports err_x/err_y, from the registry (a method gaining them is checked)
+ERR_METHODS = methods_with_errors()
 #: tc at a fixed position: its 1/N grid rounding is there mostly a bias, so the
 #: noise part is checked with the parabola refinement (no grid term in err);
 #: the default (grid term included) is checked over random positions below.
@@ -31,7 +33,7 @@ CASES = {"sigma1.2": 1.2, "sigma0.5": 0.5}
 
 def _run(name, batch, **kw):
     spec = methods()[name]
-    p = spec.calibrate(batch, **spec.defaults()) if spec.calibrate else {}
+    p = spec.tune(batch, **spec.defaults()) if spec.tune else {}
     return run(name, batch, **{**p, **kw})
 
 

@@ -5,7 +5,10 @@
 * shifting a spot by an integer number of pixels inside its window shifts the
   estimate by exactly that amount.
 
-Methods registered later by other families are picked up automatically.
+The properties are asserted on the method's own output (``REGISTRY[name].func``),
+not through :func:`spotcli.centroid.run`, which would enforce the NaN/flag
+contract itself and so hide a method that breaks it. Methods registered later
+by other families are picked up automatically.
 """
 
 from __future__ import annotations
@@ -17,14 +20,23 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from spotcli.batch import from_cutouts
-from spotcli.centroid import methods, run
+from spotcli.centroid import methods
 from spotcli.flags import Flag
 from spotcli.simulate import spot_fraction
 
 METHODS = sorted(methods())
 
 #: methods that legitimately violate a property: {property: {method: reason}}
-XFAIL: dict[str, dict[str, str]] = {"finite": {}, "inside": {}, "shift": {}}
+XFAIL: dict[str, dict[str, str]] = {
+    "finite": {
+        # found when this test moved from registry.run to the raw function: with its
+        # sigma unset and not estimable (near-empty cutouts) tc returns NaN for a spot
+        # without Flag.FAILED; registry.run repairs it. Remove when tc flags it.
+        "tc": "tc: NaN without FAILED when the batch sigma cannot be estimated",
+    },
+    "inside": {},
+    "shift": {},
+}
 
 SETTINGS = settings(
     max_examples=15,
@@ -34,14 +46,26 @@ SETTINGS = settings(
 )
 
 
+def run(name, batch, **params):
+    """The raw method: its function with defaults filled in, nothing enforced."""
+    m = methods()[name]
+    with np.errstate(all="ignore"):
+        out = m.func(batch, **{**m.defaults(), **params})
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
 def _maybe_xfail(prop, name):
     if name in XFAIL[prop]:
         pytest.xfail(XFAIL[prop][name])
 
 
 def _check_contract(name, b, o):
-    x, y, f = o["x"], o["y"], o["flag"]
+    x, y = o["x"].astype(float), o["y"].astype(float)
+    f = np.broadcast_to(o.get("flag", np.zeros(b.n, np.int64)), (b.n,))
+    for k, v in o.items():
+        assert v.shape == (b.n,), f"{name} returned {k} of shape {v.shape}"
     nan = np.isnan(x) | np.isnan(y)
+    assert np.array_equal(np.isnan(x), np.isnan(y)), f"{name}: x and y not NaN together"
     assert not np.any(np.isinf(x)) and not np.any(np.isinf(y)), name
     assert np.array_equal(nan, (f & Flag.FAILED) > 0), name
     return ~nan

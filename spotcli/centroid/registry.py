@@ -9,6 +9,7 @@ method-specific extras (``flux``, ``sigma_x``, ``iterations`` ...).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -162,18 +163,43 @@ def check(name: str, **params) -> None:
     """Check ``params`` against their declarations, then run ``name`` once on a
     synthetic spot so that a value only the method itself can refuse raises
     before a run, not once per frame (as :class:`ParameterError`)."""
-    from spotcli.batch import from_cutouts
-
     method = get(name)
     parse_params(method, params)
-    yy, xx = np.mgrid[0:9, 0:9]
-    spot = 10.0 + 1e3 * np.exp(-((xx - 4.2) ** 2 + (yy - 3.9) ** 2) / 2.0)
     try:
-        run(name, from_cutouts(spot, background=10.0, noise=1.0), **params)
+        run(name, _check_spot(), **params)
     except ParameterError:
         raise
     except ValueError as exc:
         raise ParameterError("params", str(exc)) from None
+
+
+def _check_spot():
+    from spotcli.batch import from_cutouts
+
+    yy, xx = np.mgrid[0:9, 0:9]
+    spot = 10.0 + 1e3 * np.exp(-((xx - 4.2) ** 2 + (yy - 3.9) ** 2) / 2.0)
+    return from_cutouts(spot, background=10.0, noise=1.0)
+
+
+def methods_with_errors() -> list[str]:
+    """Methods that report ``err_x``/``err_y``, found by running each on the check
+    spot (with a boolean ``err`` parameter switched on): the one list tests and
+    docs use, so a method that gains uncertainties is picked up."""
+    return list(_methods_with_errors())
+
+
+@functools.cache
+def _methods_with_errors() -> tuple[str, ...]:
+    out = []
+    for name, m in sorted(methods().items()):
+        batch = _check_spot()
+        params = dict(m.tune(batch, **m.defaults())) if m.tune else {}
+        if any(p.name == "err" and p.type is bool for p in m.params):
+            params["err"] = True
+        res = run(name, batch, **params)
+        if "err_x" in res and "err_y" in res:
+            out.append(name)
+    return tuple(out)
 
 
 def resolve(name: str, items) -> dict:
