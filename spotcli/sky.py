@@ -18,7 +18,9 @@ in this order of preference for the mid-exposure time:
 Interpretations: a date string without a time of day (``'2020-01-02'``, or
 the pre-2000 form ``'DD/MM/YY'`` = 19YY) is combined with ``TIME-OBS`` when
 present, otherwise it is not a timestamp and the MJD keywords are used instead;
-without any exposure keyword the start time is used (an instantaneous frame).
+without any exposure keyword the start time is used (an instantaneous frame);
+``DATE_OBS``/``MJD_OBS`` (Spitzer's spelling) stand in for a missing
+``DATE-OBS``/``MJD-OBS``.
 ``TIMESYS`` (default ``UTC``, as the standard says) is honoured through
 astropy.time: ``TAI, TT`` (``TDT, ET``), ``TDB, TCG, TCB, UT1``, ``GPS``
 (TAI − 19 s); ``UT`` and ``IAT`` are read as UTC and TAI. An unknown TIMESYS
@@ -214,7 +216,19 @@ _TIME_KEYS = (
 )
 
 
+#: non-standard spellings read when the standard keyword is absent (Spitzer writes
+#: DATE_OBS / MJD_OBS)
+_ALIASES = {"DATE-OBS": "DATE_OBS", "MJD-OBS": "MJD_OBS"}
+
+
 def _lookup(meta: dict, key: str):
+    v = _lookup1(meta, key)
+    if v is None and key in _ALIASES:
+        v = _lookup1(meta, _ALIASES[key])
+    return v
+
+
+def _lookup1(meta: dict, key: str):
     hdr = _header(meta)
     if hdr is not None:
         try:

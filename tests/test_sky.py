@@ -254,3 +254,11 @@ def test_repeatability_uses_real_time(col, scale):
     _, plain = repeatability(table.drop(columns=[col]))
     assert "tau_s" not in plain.attrs and "duration_s" not in plain
     assert plain["adev_x_1"][0] == pytest.approx(_plain_adev(x, 1), rel=1e-9)
+
+
+def test_spitzer_style_underscore_keywords():
+    h = fits.Header({"DATE_OBS": "2004-03-10T11:55:44.478", "EXPTIME": 10.4, "MJD_OBS": 53074.497})
+    t = frame_time({"header": h}, None, 0)
+    assert t["date_obs"] == "2004-03-10T11:55:44.478"
+    assert t["mjd"] == pytest.approx(_mjd("2004-03-10T11:55:44.478", plus_s=5.2), abs=1e-11)
+    assert frame_time({"header": fits.Header({"MJD_OBS": 53074.5})}, None, 0) == {"mjd": 53074.5}
