@@ -38,13 +38,15 @@ def fisher(
     *,
     mask=None,
     shot_noise: bool = True,
-    fit_sigma: bool = True,
+    fit_sigma: bool | str = True,
     sampling: str = "integrated",
 ) -> np.ndarray:
     """Fisher matrices (k, p, p) in electrons; ``x``, ``y`` local pixel coordinates.
 
     ``mask`` (k, h, w) selects the pixels that carry information (valid and
     unsaturated); ``read_noise_e`` may be an array (k,) for per-spot noise.
+    ``fit_sigma``: True = both widths free, ``"round"`` = one free width
+    (``shape=round`` fits), False = widths known.
     """
     h, w = shape
     arr = [np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in (x, y, sigma_x, sigma_y)]
@@ -59,9 +61,68 @@ def fisher(
     mu = F * E + b
     var = variance_e(mu, np.sqrt(rn2), shot_noise) * np.ones_like(mu)
     J = [E, F * Ey[:, :, None] * dEx[:, None, :], F * dEy[:, :, None] * Ex[:, None, :]]
-    if fit_sigma:
+    if fit_sigma == "round":
+        J.append(F * (Ey[:, :, None] * dSx[:, None, :] + dSy[:, :, None] * Ex[:, None, :]))
+    elif fit_sigma:
         J += [F * Ey[:, :, None] * dSx[:, None, :], F * dSy[:, :, None] * Ex[:, None, :]]
     J.append(np.ones_like(E))
+    J = np.stack(J, axis=-1).reshape(k, h * w, -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.where(var > 0, 1.0 / var, 0.0).reshape(k, h * w)
+    if mask is not None:
+        q = q * np.broadcast_to(mask, (k, h, w)).reshape(k, h * w)
+    return np.einsum("kn,kni,knj->kij", q, J, J)
+
+
+def fisher_rotated(
+    shape,
+    x,
+    y,
+    cxx,
+    cyy,
+    cxy,
+    flux_e,
+    background_e,
+    read_noise_e=0.0,
+    *,
+    mask=None,
+    shot_noise: bool = True,
+    sampling: str = "integrated",
+) -> np.ndarray:
+    """Fisher matrices (k, 7, 7) of the rotated elliptical model, θ = (F, x, y,
+    cxx, cyy, cxy, b) with the covariance (px²) as shape parameters (regular
+    also for round spots, where an angle would not be). The model is
+    :func:`spotcli.model.gauss_pixels`; its derivatives are central differences
+    (steps 1e-4 px and 1e-4 × the mean variance: relative error ~1e-8).
+    """
+    from spotcli.model import gauss_pixels
+
+    h, w = shape
+    vals = np.broadcast_arrays(
+        *(
+            np.atleast_1d(np.asarray(v, dtype=np.float64))
+            for v in (x, y, cxx, cyy, cxy, flux_e, background_e)
+        )
+    )
+    x, y, cxx, cyy, cxy, F, b = vals
+    k = x.shape[0]
+    rn = np.broadcast_to(np.asarray(read_noise_e, dtype=np.float64), (k,))
+
+    def model(dx=0.0, dy=0.0, da=0.0, db=0.0, dc=0.0):
+        return gauss_pixels(x + dx, y + dy, cxx + da, cyy + db, cxy + dc, shape, sampling)
+
+    E = model()
+    hs = 1e-4
+    hc = 1e-4 * 0.5 * (cxx + cyy)
+    J = [E]
+    for kw, st in (("dx", hs), ("dy", hs), ("da", hc), ("db", hc), ("dc", hc)):
+        stb = np.broadcast_to(st, (k,))
+        plus = model(**{kw: stb})
+        minus = model(**{kw: -stb})
+        J.append(F[:, None, None] * (plus - minus) / (2 * stb[:, None, None]))
+    J.append(np.ones_like(E))
+    mu = F[:, None, None] * E + b[:, None, None]
+    var = variance_e(mu, rn[:, None, None], shot_noise)
     J = np.stack(J, axis=-1).reshape(k, h * w, -1)
     with np.errstate(divide="ignore", invalid="ignore"):
         q = np.where(var > 0, 1.0 / var, 0.0).reshape(k, h * w)
@@ -83,6 +144,8 @@ def crlb_xy(
     shot_noise: bool = True,
     read_noise=None,
     sampling: str = "integrated",
+    sigma_xy=None,
+    shape: str = "axes",
 ) -> tuple[np.ndarray, np.ndarray]:
     """CRLB (px) of ``x`` and ``y`` for each spot of ``batch``.
 
@@ -93,7 +156,10 @@ def crlb_xy(
     unsaturated pixels contribute. ``read_noise`` (e⁻, scalar or (n,))
     overrides the camera's, e.g. ``batch.noise * gain`` with
     ``shot_noise=False`` for purely Gaussian noise. Spots with non-finite
-    inputs get NaN.
+    inputs get NaN. The model follows the fit's ``shape``: ``axes`` (σx, σy
+    free), ``round`` (one σ), or rotated elliptical when ``sigma_xy`` (the
+    covariance term, px², as ``gf``/``mle`` with ``shape=elliptical`` report
+    it) is given; ``sigma_x``, ``sigma_y`` are then the RMS widths along x, y.
     """
     cam = batch.camera
     n = batch.n
@@ -113,6 +179,30 @@ def crlb_xy(
     idx = np.flatnonzero(ok)
     rn_a = np.broadcast_to(np.asarray(rn, dtype=np.float64), (n,))[idx]
     mask = (batch.mask & ~batch.saturated())[idx]
+    if sigma_xy is not None:
+        cxy = np.broadcast_to(np.asarray(sigma_xy, dtype=np.float64), (n,))
+        good = np.isfinite(cxy[idx])
+        idx, rn_a, mask = idx[good], rn_a[good], mask[good]
+        fi = fisher_rotated(
+            batch.shape,
+            lx[idx],
+            ly[idx],
+            sx[idx] ** 2,
+            sy[idx] ** 2,
+            cxy[idx],
+            F[idx],
+            np.clip(b[idx], 0.0, None),
+            rn_a,
+            mask=mask,
+            shot_noise=shot_noise,
+            sampling=sampling,
+        )
+        inv = _inverse(fi)
+        cx[idx] = np.sqrt(inv[:, 1, 1])
+        cy[idx] = np.sqrt(inv[:, 2, 2])
+        return cx, cy
+    if shape == "round" and fit_sigma:
+        fit_sigma = "round"
     fi = fisher(
         batch.shape,
         lx[idx],
@@ -154,10 +244,12 @@ def add_crlb(batch, out: dict, **kwargs) -> dict:
     """Fill ``out["crlb_x"]``, ``out["crlb_y"]`` for any method's output.
 
     Uses the output's ``x``, ``y`` and, when present, ``sigma_x``, ``sigma_y``,
-    ``flux``, ``background`` (ADU); missing ones come from a ``gf`` fit of the
+    ``sigma_xy`` (rotated model), ``flux``, ``background`` (ADU); missing ones come from a ``gf`` fit of the
     same batch (fixed-position information is not needed: the CRLB depends
     only weakly on the exact centre). Returns ``out`` (modified in place).
     """
+    if "sigma_xy" in out and "sigma_xy" not in kwargs:  # an elliptical gf/mle fit
+        kwargs["sigma_xy"] = out["sigma_xy"]
     need = [k for k in ("sigma_x", "sigma_y", "flux", "background") if k not in out]
     if need:
         from spotcli.centroid.registry import run

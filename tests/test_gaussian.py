@@ -314,3 +314,179 @@ def test_gf_gaussian_noise_on_crlb_full(sigma):
     cx, cy = crlb_xy(b, t.x, t.y, sigma, sigma, t.flux, 0.0, shot_noise=False)
     r, s = rms_ratio([o["x"] - t.x, o["y"] - t.y], [cx, cy])
     assert r < 1.10 + 2 * s
+
+
+# ----------------------------------------------------------------------------- rotated elliptical fits
+ELL_CAM = Camera(1.0, 3.0, 100.0)
+
+
+def rotated_batch(n, flux, seed, shape=(15, 15), theta=30.0):
+    return simulate_batch(
+        n,
+        shape,
+        sigma=2.0,
+        sigma_y=1.2,
+        theta=theta,
+        flux=flux,
+        background=20.0,
+        camera=ELL_CAM,
+        seed=seed,
+    )
+
+
+@pytest.mark.parametrize("method", ["gf", "mle"])
+@pytest.mark.parametrize("theta", [30.0, -75.0, 90.0])
+def test_elliptical_noise_free_exact(method, theta):
+    """The kernel's 2-D Gauss–Legendre pixel integral (4x4 nodes) against the
+    simulator's erf x Gauss–Legendre(8) one (spotcli.model): one model."""
+    b, t = simulate_batch(
+        6, (15, 15), sigma=2.0, sigma_y=1.2, theta=theta, flux=2e4, background=20.0,
+        camera=Camera(1.0, 0.0, 100.0), shot_noise=False, seed=1,
+    )  # fmt: skip
+    o = run(method, b, shape="elliptical")
+    assert np.abs(o["x"] - t.x).max() < 1e-5 and np.abs(o["y"] - t.y).max() < 1e-5
+    assert np.abs(o["a"] - 2.0).max() < 1e-5 and np.abs(o["b"] - 1.2).max() < 1e-5
+    dth = (o["theta"] - theta + 90.0) % 180.0 - 90.0
+    assert np.abs(dth).max() < 1e-4
+    assert -90.0 < o["theta"].min() and o["theta"].max() <= 90.0
+    assert np.all(o["flag"] == 0) and np.all(o["ncomp"] == 1)
+    assert o["flux"] == pytest.approx(np.full(6, 2e4), rel=1e-5)
+
+
+@pytest.mark.parametrize("flux", [2e4, 1e3])
+def test_elliptical_shape_and_position_on_crlb_ci(flux):
+    """Goal (issue 11): σ 2.0/1.2, θ 30°, bright and faint: a, b within 2 %,
+    θ within 1°, position RMS ≤ 1.1x the CRLB of the same (rotated) model for
+    the likelihood fits (mle, gf with camera weights). Unweighted gf loses the
+    known LS factor under shot noise (≈1.19x bright, as for round spots)."""
+    from spotcli.crlb import add_crlb
+
+    b, t = rotated_batch(300, flux, seed=int(flux))
+    for method, kw, bound in (
+        ("mle", {}, 1.1),
+        ("gf", {"weights": "camera"}, 1.1),
+        ("gf", {}, 1.3),
+    ):
+        o = add_crlb(b, run(method, b, shape="elliptical", **kw))
+        assert np.isfinite(o["x"]).all()
+        assert np.mean(o["a"]) == pytest.approx(2.0, rel=0.02)
+        assert np.mean(o["b"]) == pytest.approx(1.2, rel=0.02)
+        assert abs(np.mean(o["theta"]) - 30.0) < 1.0
+        r, u = rms_ratio([o["x"] - t.x, o["y"] - t.y], [o["crlb_x"], o["crlb_y"]])
+        assert r < bound + 2 * u, (method, kw, r)
+
+
+def test_round_shape_recovers_one_sigma_and_rotated_crlb_reduces_to_axes():
+    b, t = simulate_batch(
+        8, (11, 11), sigma=1.3, flux=1e4, background=10.0, shot_noise=False, seed=2
+    )
+    o = run("gf", b, shape="round")
+    assert np.abs(o["sigma_x"] - 1.3).max() < 1e-6 and np.all(o["sigma_x"] == o["sigma_y"])
+    assert np.abs(o["x"] - t.x).max() < 1e-6
+    # the rotated Fisher at theta = 0, restricted to (F, x, y, cxx, cyy, b) and
+    # mapped to (sx, sy) by dc/ds = 2s, is the analytic axis-aligned Fisher
+    from spotcli.crlb import fisher, fisher_rotated
+
+    fa = fisher((11, 11), 5.2, 4.7, 1.3, 1.1, 1e4, 10.0, 3.0)[0]
+    fr = fisher_rotated((11, 11), 5.2, 4.7, 1.3**2, 1.1**2, 0.0, 1e4, 10.0, 3.0)[0]
+    keep = [0, 1, 2, 3, 4, 6]
+    T = np.diag([1.0, 1.0, 1.0, 2 * 1.3, 2 * 1.1, 1.0])
+    assert T @ fr[np.ix_(keep, keep)] @ T == pytest.approx(fa, rel=1e-6)
+
+
+def test_elliptical_needs_free_widths():
+    b, _ = rotated_batch(2, 1e4, seed=0)
+    with pytest.raises(ValueError, match="sigma"):
+        run("gf", b, shape="elliptical", sigma=1.0)
+
+
+# ----------------------------------------------------------------------------- joint fits of blends
+PAIR_CAM = Camera(1.0, 3.0, 100.0)
+
+
+def pair_batch(n, sep, seed, size=11, sigma=1.2, flux=5000.0, bg=10.0):
+    """Cutouts centred on spot 1 with an equal spot 2 ``sep`` px away in a random
+    direction; ``neighbors`` = spot 2's peak pixel, as detection reports it."""
+    rng = np.random.default_rng(seed)
+    c = (size - 1) / 2
+    x1, y1 = c + rng.uniform(-0.5, 0.5, n), c + rng.uniform(-0.5, 0.5, n)
+    ang = rng.uniform(0, 2 * np.pi, n)
+    x2, y2 = x1 + sep * np.cos(ang), y1 + sep * np.sin(ang)
+    f = spot_fraction(np.r_[x1, x2], np.r_[y1, y2], sigma, sigma, (size, size))
+    from spotcli.simulate import expose
+
+    adu = expose(flux * (f[:n] + f[n:]) + bg, PAIR_CAM, rng)
+    b = from_cutouts(adu, background=bg + 100.0, noise=np.sqrt(bg + 9.0), camera=PAIR_CAM)
+    b.neighbors = np.stack([np.round(x2), np.round(y2)], axis=1)[:, None, :]
+    iso = from_cutouts(flux * f[:n] + bg, background=bg + 100.0, noise=1.0, camera=PAIR_CAM)
+    cx, cy = crlb_xy(iso, x1, y1, sigma, sigma, flux, bg + 100.0)
+    return b, x1, y1, x2, y2, cx, cy
+
+
+def test_joint_gf_equals_a_scipy_joint_least_squares_oracle():
+    """The batched joint fit against scipy.optimize.least_squares on the same
+    model (two pixel-integrated Gaussians, shared σx, σy and background), started
+    at the truth: the same minimum on every spot."""
+    from scipy.optimize import least_squares
+
+    b, x1, y1, x2, y2, _, _ = pair_batch(25, 4.0, seed=11)
+    o = run("gf", b)
+    assert np.all(o["ncomp"] == 2)
+    h, w = b.shape
+    for i in range(b.n):
+
+        def res(p, d=b.data[i]):
+            A1, xa, ya, A2, xb, yb, sx, sy, bb = p
+            f = spot_fraction([xa, xb], [ya, yb], [sx, sx], [sy, sy], (h, w))
+            return (A1 * f[0] + A2 * f[1] + bb - d).ravel()
+
+        p0 = [5000, x1[i], y1[i], 5000, x2[i], y2[i], 1.2, 1.2, 110.0]
+        r = least_squares(res, p0, method="lm", xtol=1e-12, ftol=1e-12)
+        assert (o["x"][i], o["y"][i]) == pytest.approx((r.x[1], r.x[2]), abs=2e-5)
+        assert o["sigma_x"][i] == pytest.approx(r.x[6], abs=1e-4)
+
+
+@pytest.mark.parametrize("sep", [4.0, 5.0])
+def test_pair_on_isolated_crlb_ci(sep):
+    """Goal (issue 8): a pair 4-5 px apart (σ 1.2, 5000 e⁻) at ≤ 1.3x the
+    isolated-spot CRLB. Measured (n = 1000): mle 1.16 / 1.05, gf 1.33 / 1.23
+    (the oracle's own figures; unweighted LS loses ~1.17x on isolated spots),
+    gf weights=camera 1.17 / 1.06. The single fit is ~70x off."""
+    b, x1, y1, _, _, cx, cy = pair_batch(300, sep, seed=int(sep))
+    for method, kw, bound in (
+        ("mle", {}, 1.3),
+        ("gf", {"weights": "camera"}, 1.3),
+        ("gf", {}, 1.4),
+    ):
+        o = run(method, b, **kw)
+        r, u = rms_ratio([o["x"] - x1, o["y"] - y1], [cx, cy])
+        assert r < bound + 2 * u, (method, kw, r)
+    single = run("gf", b, joint=False)
+    assert np.sqrt(np.nanmean((single["x"] - x1) ** 2)) > 5 * np.sqrt(np.mean(cx**2))
+
+
+def test_joint_fit_needs_neighbours_and_falls_back():
+    b, x1, y1, *_ = pair_batch(20, 5.0, seed=3)
+    nb = b.neighbors.copy()
+    nb[:10] = np.nan  # no neighbour known: today's single fit
+    b.neighbors = nb
+    o = run("mle", b)
+    assert np.all(o["ncomp"][:10] == 1) and np.all(o["ncomp"][10:] == 2)
+    ref = run("mle", b.take(np.arange(10)), joint=False)
+    assert np.array_equal(o["x"][:10], ref["x"], equal_nan=True)
+
+
+@pytest.mark.parametrize("method", ["gf", "mle"])
+def test_bad_pixels_masked_stay_on_the_corrected_crlb(method):
+    """3 % hot/dead pixels, masked: within 1.25x the CRLB with the same mask
+    (issue 8 item 5). Measured (n = 2000): gf 1.19, mle 1.00 (clean: 1.19, 1.00)."""
+    cam = Camera(1.0, 3.0, 100.0)
+    b, t = simulate_batch(400, (9, 9), sigma=1.2, flux=5000, background=10.0, camera=cam, seed=3)
+    rng = np.random.default_rng(5)
+    bad = rng.random(b.data.shape) < 0.03
+    b.data = np.where(bad, np.where(rng.random(bad.shape) < 0.5, 0.0, 65535.0), b.data)
+    b.mask = b.mask & ~bad
+    o = run(method, b)
+    cx, cy = crlb_xy(b, t.x, t.y, 1.2, 1.2, 5000.0, 110.0)
+    r, u = rms_ratio([o["x"] - t.x, o["y"] - t.y], [cx, cy])
+    assert r < 1.25 + 2 * u

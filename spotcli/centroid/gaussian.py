@@ -368,6 +368,8 @@ def fit_batch(
 
         a, b, th = axes(cov[:, 0], cov[:, 1], cov[:, 2])
         out["a"], out["b"], out["theta"] = a * nan, b * nan, th * nan
+        out["sigma_xy"] = cov[:, 2] * nan
+        out["amplitude"] = flux / (2 * np.pi * a * b) * nan
     return out
 
 
