@@ -51,27 +51,24 @@ FWHM_PER_SIGMA = 2.0 * np.sqrt(2.0 * np.log(2.0))
 COLUMNS = ("a", "b", "theta", "fwhm", "ellipticity", "snr", "flux_err")
 
 
-def _pixel_variance(batch) -> np.ndarray:
-    from spotcli.model import pixel_variance
-
-    return pixel_variance(batch)
-
-
-def moment_pixels(batch) -> np.ndarray:
+def moment_pixels(batch, sub=None) -> np.ndarray:
     """(n, h, w) bool: the pixels whose second moments give ``a, b, theta``."""
     if batch.footprint is not None:
         return batch.footprint & batch.mask
-    sel = batch.mask & (batch.subtracted() > FALLBACK_K * batch.noise[:, None, None])
+    sub = batch.subtracted() if sub is None else sub
+    sel = batch.mask & (sub > FALLBACK_K * batch.noise[:, None, None])
     if batch.others is not None:
         sel &= ~batch.others
     return sel
 
 
-def shape_moments(batch) -> dict[str, np.ndarray]:
+def shape_moments(batch, sub=None) -> dict[str, np.ndarray]:
     """``a, b, theta`` (px, px, deg) from the second central moments of the
     background-subtracted footprint (SExtractor's A, B, THETA; module doc).
-    NaN where the footprint has no positive flux."""
-    w = np.where(moment_pixels(batch), batch.subtracted(), 0.0)
+    NaN where the footprint has no positive flux. ``sub``: ``batch.subtracted()``
+    if the caller has it."""
+    sub = batch.subtracted() if sub is None else sub
+    w = sub * moment_pixels(batch, sub)
     n = batch.n
     h, wd = batch.shape
     c = np.arange(wd, dtype=np.float64)
@@ -105,12 +102,16 @@ def shape_moments(batch) -> dict[str, np.ndarray]:
     return {"a": a, "b": b, "theta": theta}
 
 
-def window_flux(batch) -> tuple[np.ndarray, np.ndarray]:
+def window_flux(batch, sub=None) -> tuple[np.ndarray, np.ndarray]:
     """``(flux, flux_err)`` of the background-subtracted window sum (ADU) under
-    the camera model (module doc)."""
-    flux = batch.subtracted().sum(axis=(1, 2))
-    var = np.where(batch.mask, _pixel_variance(batch), 0.0).sum(axis=(1, 2))
-    return flux, np.sqrt(var)
+    the camera model (module doc; :func:`spotcli.model.pixel_variance`)."""
+    from spotcli.model import pixel_variance
+
+    sub = batch.subtracted() if sub is None else sub
+    flux = sub.sum(axis=(1, 2))
+    var = pixel_variance(batch, np.clip(sub, 0.0, None))
+    var *= batch.mask
+    return flux, np.sqrt(var.sum(axis=(1, 2)))
 
 
 def spot_columns(batch, out: dict) -> dict[str, np.ndarray]:
@@ -125,8 +126,9 @@ def spot_columns(batch, out: dict) -> dict[str, np.ndarray]:
     if not want:
         return {}
     cols: dict[str, np.ndarray] = {}
+    sub = batch.subtracted()
     if any(k in want for k in ("a", "b", "theta", "fwhm", "ellipticity")):
-        shape = shape_moments(batch)
+        shape = shape_moments(batch, sub)
         for k in ("a", "b", "theta"):
             if k in want:
                 cols[k] = shape[k]
@@ -138,7 +140,7 @@ def spot_columns(batch, out: dict) -> dict[str, np.ndarray]:
             if "ellipticity" in want:
                 cols["ellipticity"] = 1.0 - b / a
     if "snr" in want or "flux_err" in want:
-        wsum, werr = window_flux(batch)
+        wsum, werr = window_flux(batch, sub)
         err = np.asarray(out["flux_err"], dtype=np.float64) if "flux_err" in out else werr
         flux = np.asarray(out["flux"], dtype=np.float64) if "flux" in out else wsum
         if "flux_err" in want:
