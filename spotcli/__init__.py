@@ -54,6 +54,10 @@ class _Package(_types.ModuleType):
         cls = _CALLABLE.get(name)
         if cls is not None and type(value) is _types.ModuleType:
             value.__class__ = cls
+            value.__doc__ = (value.__doc__ or "") + (
+                f"\n\nCalled as a function, ``spotcli.{name}(...)`` is"
+                f" :func:`spotcli.api.{name}` (the Python API)."
+            )
         super().__setattr__(name, value)
 
 
