@@ -62,6 +62,7 @@ def _init_worker(job, sources, names, offsets) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the parent's handler (fork copies it)
     _STATE.update(job=job, sources=sources, names=names, offsets=offsets)
 
 

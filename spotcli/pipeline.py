@@ -19,6 +19,7 @@ run goes on.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from collections.abc import Callable
@@ -789,8 +790,10 @@ def execute(
     det_warned = False
     done = 0
     old = _install_signals()
+    stack = contextlib.ExitStack()
     try:
         it = parallel.ordered_map(job, units, sources, names, offsets, njobs, scheduler)
+        stack.enter_context(contextlib.closing(it))  # stops the workers however the loop ends
         for unit_out in it:
             for msg in unit_out.notices:
                 if notify is not None:
@@ -843,6 +846,7 @@ def execute(
                 progress(done, total)
     except KeyboardInterrupt:
         result.interrupted = True
+        stack.close()
         _restore_signals(old)
         old = None
         where = _finish_partial(writer, output, result, extra_meta)
@@ -861,6 +865,7 @@ def execute(
             writer.abort()
         raise
     finally:
+        stack.close()
         _restore_signals(old)
     if regw is not None:
         regw.close()
