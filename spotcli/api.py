@@ -47,7 +47,8 @@ def centroid(source, method: str = "cg", params=None, **settings):
     parameters, a dict (``{"k": 4}``) or ``["k=4"]`` strings as ``-p``.
     ``settings``: the CLI options as keywords: detection and camera settings
     (``threshold``, ``window``, ``gain``, ``read_noise``, ``background``, ...,
-    see :mod:`spotcli.settings`), ``crlb=True``, and the run options ``jobs``,
+    see :mod:`spotcli.settings`), ``crlb=True``, and the run options ``jobs``
+    (default 1: this process; ``"auto"``: one worker per core; same rows),
     ``scheduler``, ``frame_rate`` (Hz; adds ``time_s``), ``wcs`` (``False``:
     no ``ra, dec``), ``regions`` (a ds9 file to write), ``tune_frames``,
     ``calibration`` (an S-curve calibration JSON path or a loaded dict; adds
