@@ -620,6 +620,8 @@ def test_bad_page_after_good_pages(tmp_path):
     assert np.array_equal(items[0].data, stack[0].astype(np.float64))
     assert items[1].frame_in_file == 1
     assert items[1].problem.startswith("truncated TIFF file (next page expected at byte ")
+    # tifffile lists one page: the frame numbers follow that header count, as frame_counts
+    assert (items[1].index, items[1].frames) == (1, 0) and io.frame_counts([items[1].file]) == [1]
 
 
 def test_all_nan_frame_survives(tmp_path):
@@ -922,3 +924,30 @@ def test_repeatability_warns_about_gaps(capfd):
     assert len(stats) == 1 and stats["last_frame"].item() == 19 and stats["frames"].item() == 18
     repeatability(t.assign(frame=np.arange(18)))
     assert capfd.readouterr().err == ""
+
+
+def test_indices_follow_frame_counts_on_bad_files(tmp_path, data_dir):
+    """Frame.index = offset of its source (cumulated frame_counts) + frame_in_file, and a
+    Skipped covers exactly up to the next source's offset, for every kind of bad file."""
+    names = list(_bad_files(tmp_path, data_dir))
+    stack = ramp((3, 64, 64), "uint16", seed=15)
+    tifffile.imwrite(tmp_path / "cut.tif", stack, photometric="minisblack")
+    with tifffile.TiffFile(tmp_path / "cut.tif") as tif:
+        page2 = tif.pages[2].dataoffsets[0]
+    (tmp_path / "cut.tif").write_bytes((tmp_path / "cut.tif").read_bytes()[: page2 + 100])
+    good = [data_dir / "trackpy" / "stuck_crop.tif", data_dir / "sep" / "image.fits"]
+    paths = []
+    for k, n in enumerate(names):
+        src = good[k % 2]
+        shutil.copy(src, tmp_path / f"good{k}{src.suffix}")
+        paths += [str(tmp_path / n), str(tmp_path / f"good{k}{src.suffix}")]
+    paths.append(str(tmp_path / "cut.tif"))
+    counts = io.frame_counts(paths)
+    offsets = dict(zip(paths, np.r_[0, np.cumsum(counts)[:-1]].tolist(), strict=True))
+    ends = dict(zip(paths, np.cumsum(counts).tolist(), strict=True))
+    for item in io.iter_frames(paths):
+        if isinstance(item, Frame):
+            assert item.index == offsets[item.file] + item.frame_in_file
+        else:
+            assert item.index == offsets[item.file] + (item.frame_in_file or 0), str(item)
+            assert item.index + item.frames == ends[item.file], str(item)

@@ -33,7 +33,9 @@ class Skipped:
     problem: str  #: one line, e.g. "truncated FITS file (expected 161280 bytes, found 80000)"
     frame_in_file: int | None = None
     index: int | None = None  #: input-sequence index of the first frame not read
-    frames: int | None = None  #: how many frame indices the skip leaves out (>= 1)
+    #: frame indices the skip leaves out: the rest of the header's count, or 1 for a
+    #: file whose header is unreadable (0 when only a damaged end follows every frame)
+    frames: int | None = None
 
     def __str__(self) -> str:
         where = self.file if self.frame_in_file is None else f"{self.file}[{self.frame_in_file}]"

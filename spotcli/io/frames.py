@@ -131,7 +131,9 @@ def iter_frames(
                 count = count if count is not None else exc.count
             else:
                 problem = _unexpected(exc)
-            total = max(count or 1, done + 1)
+            # the file keeps the indices its header announced (1 if none), so later
+            # frames follow frame_counts(); a damaged end after all of them: 0 more
+            total = max(count, done) if count is not None else max(done, 1)
             yield Skipped(name, problem, done if done else None, first + done, total - done)
             first += total
             continue
