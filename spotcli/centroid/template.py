@@ -290,6 +290,19 @@ def calibrate(batch, sampling="point", max_spots=64, **_) -> dict:
     return {"sigma": float(np.median(fit["sigma"][good]))}
 
 
+def calibrate_spots(batch, sampling="point", **_) -> dict:
+    """Per-spot Gaussian-fit sigma (NaN where the fit fails) of the same model as
+    the template: the ``per_spot`` variant of :func:`calibrate` used by
+    :func:`spotcli.centroid.tuning.tune`, which pools and medians them."""
+    if batch.n == 0:
+        return {"sigma": np.empty(0)}
+    fit = fit_gaussian(batch.data, batch.mask, sampling=sampling)
+    return {"sigma": np.where(fit["ok"], fit["sigma"], np.nan)}
+
+
+calibrate.per_spot = calibrate_spots
+
+
 # ----------------------------------------------------------------------------- method
 def _extract(batch, sigma: float, size: int):
     """Spot images for the PCC: ``size``² windows centred on each spot's peak pixel.
@@ -386,9 +399,17 @@ def _noise_var(batch, data) -> np.ndarray:
     paper="paper 000 (Meng et al. 2023) §II-B",
     equation="eq. 10 (PCC), eq. 11 (Δ = (ind - mN/2)/N)",
     params=(
-        Param("sigma", None, "template sigma in px (default: calibrated Gaussian-fit sigma)", low=0, low_open=True),
+        Param(
+            "sigma",
+            None,
+            "template sigma in px (default: calibrated Gaussian-fit sigma)",
+            low=0,
+            low_open=True,
+        ),
         Param("N", 20, "subdivision: shifts on a 1/N px grid", int, low=1),
-        Param("search", 1.0, "search half-width in px around the peak pixel (0: eq. 11 range)", low=0),
+        Param(
+            "search", 1.0, "search half-width in px around the peak pixel (0: eq. 11 range)", low=0
+        ),
         Param("size", 0, "spot image side in px (0: 2·ceil(3σ)+1, at most the cutout)", int, low=0),
         Param("refine", False, "parabola through the PCC peak (beyond the paper)", bool),
         Param(
@@ -399,7 +420,13 @@ def _noise_var(batch, data) -> np.ndarray:
             ("point", "integrated"),
         ),
         Param("check", True, "flag no-spot / template-sigma mismatch as FAILED", bool),
-        Param("sigma_tol", 0.25, "tolerated relative template-sigma error for the check", low=0, low_open=True),
+        Param(
+            "sigma_tol",
+            0.25,
+            "tolerated relative template-sigma error for the check",
+            low=0,
+            low_open=True,
+        ),
         Param("min_snr", 5.0, "minimum matched-template S/N for the check", low=0),
     ),
     tune=calibrate,

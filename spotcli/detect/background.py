@@ -21,7 +21,10 @@ The estimator (one code path for the global value and for every mesh box):
    P84.13 - P50 when half the pixels are clipped).
 4. **Clipping of sources.** Two more rounds with pixels outside
    ``level ± 3σ`` removed (bright sources, hot and dead pixels).
-5. **Fallbacks.** A sample that is clipped on both sides or has < 16 pixels
+5. **Sub-step noise.** Unclipped quantised data with σ < 2q: the clipped
+   standard deviation of the quantised values (σ² + q²/12, Sheppard), as the
+   in-bin interpolation is off by up to ±13 % there.
+6. **Fallbacks.** A sample that is clipped on both sides or has < 16 pixels
    gives the clipped standard deviation; σ is floored at ``q/√12`` for
    quantised data. Only a frame whose finite pixels are all equal has σ = 0
    (the caller skips it by name).
@@ -181,6 +184,19 @@ def robust_stats(
                 keep = cnt >= 2
                 lv[fb] = np.where(keep, mean, np.nan)
                 sg[fb] = np.where(keep, np.hypot(std, q / np.sqrt(12.0)), np.nan)
+            # Sub-step noise (σ < 2q, unclipped): the bin interpolation is off by
+            # ±13 % there; the clipped standard deviation of the quantised values
+            # is σ² + q²/12 (Sheppard) and is used instead.
+            small = (q > 0) & (sg < 2 * q) & (f_lo < 0.02) & (f_hi < 0.02) & (n >= _MIN_PIX)
+            if small.any():
+                half = np.maximum(3 * sg[small], 1.5 * q)[:, None]
+                c = cells[small]
+                with np.errstate(invalid="ignore"):
+                    win = np.isfinite(c) & (np.abs(c - lv[small][:, None]) <= half)
+                k = np.maximum(win.sum(axis=1), 2)
+                mu = np.where(win, c, 0.0).sum(axis=1) / k
+                var = np.where(win, (c - mu[:, None]) ** 2, 0.0).sum(axis=1) / (k - 1)
+                sg[small] = np.sqrt(var)
         level, sig = lv, sg
     if q > 0:
         sig = np.where(np.isfinite(sig), np.maximum(sig, q / np.sqrt(12.0)), sig)
