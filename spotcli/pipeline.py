@@ -514,10 +514,10 @@ def _tune(m, params: dict, s: Settings, frames, warn, result: RunResult) -> None
             result.calibrated_on = f"{frame.file} frame {frame.frame_in_file} ({det.n} spots)"
             return
         for _, b in bl:
-            ok = np.asarray(tuning.eligible(b), dtype=bool)
-            if ok.any():
-                batches.append(b.take(np.flatnonzero(ok)))
-                count += int(ok.sum())
+            ok = int(np.count_nonzero(tuning.eligible(b)))
+            if ok:
+                batches.append(b)  # tune() selects the eligible spots itself
+                count += ok
         where.append(frame)
         if count >= need:
             break
@@ -525,11 +525,12 @@ def _tune(m, params: dict, s: Settings, frames, warn, result: RunResult) -> None
         raise ValueError(f"no spots found to calibrate method '{m.name}'")
     if not count:
         raise ValueError(f"no isolated high-SNR spots found to tune method '{m.name}'")
-    res = tuning.tune(m.name, params, batches)
+    res = tuning.tune(m, params, batches)
     result.tuning = res
     for k, v in res.items():
-        if params.get(k) is None:
-            params[k] = result.calibrated[k] = v["value"]
+        if params.get(k) is None and np.isfinite(v["value"]):
+            params[k] = result.calibrated[k] = float(v["value"])
+    count = max([int(v["count"]) for v in res.values()] or [count])
     first, last = where[0], where[-1]
     span = f"{first.file} frame {first.frame_in_file}"
     if last is not first:
@@ -540,6 +541,12 @@ def _tune(m, params: dict, s: Settings, frames, warn, result: RunResult) -> None
             f"tuned {', '.join(res)} of method '{m.name}' on only {count} isolated spots "
             f"(tune_min_spots = {need}); give more frames with --tune-frames"
         )
+
+
+def _tunable_params(m) -> list[str]:
+    """The parameters a method's hook can fix (all of them when it does not say)."""
+    names = getattr(m, "tuned", None)
+    return list(names) if names else [p.name for p in m.params] or ["_"]
 
 
 def _calibrate(method, params: dict, batches: list) -> dict:
@@ -733,7 +740,8 @@ def execute(
     first = _first_frame(sources, names, counts, s)
     if first is not None:
         check_frame(s, first.data.shape)
-    if m is not None and m.calibrate is not None:
+    tunable = m is not None and (m.calibrate is not None or getattr(m, "tune", None) is not None)
+    if tunable and any(params.get(k) is None for k in _tunable_params(m)):
         if tune_inputs:
             tsrc, tnames = _sources(tune_inputs)
             tcounts = frame_counts(tsrc, s.hdu)
@@ -847,6 +855,7 @@ def execute(
     except KeyboardInterrupt:
         result.interrupted = True
         stack.close()
+        _drop(regw)
         _restore_signals(old)
         old = None
         where = _finish_partial(writer, output, result, extra_meta)
@@ -863,6 +872,7 @@ def execute(
     except BaseException:
         if writer is not None:
             writer.abort()
+        _drop(regw)
         raise
     finally:
         stack.close()
@@ -881,6 +891,13 @@ def execute(
     else:
         result.table = _table(chunks, job.schema, calibration is not None)
     return result
+
+
+def _drop(regw) -> None:
+    """An unfinished region file is dropped (the previous one stays)."""
+    if regw is not None:
+        with contextlib.suppress(Exception):
+            (getattr(regw, "abort", None) or regw.close)()
 
 
 def _apply_calibration(chunk: dict, calibration: dict) -> dict:

@@ -10,7 +10,7 @@ from spotcli.batch import Camera
 from spotcli.detect import detect, estimate_background
 from spotcli.flags import Flag
 from spotcli.io import write_frames
-from spotcli.pipeline import COLUMNS, run_centroid
+from spotcli.pipeline import COLUMNS, execute, run_centroid
 from spotcli.simulate import expose, render_frame, simulate_sequence, spot_fraction
 
 
@@ -143,7 +143,9 @@ def test_bad_frames_are_skipped_and_the_rest_kept(tmp_path):
 
 
 def test_tc_style_calibration_hook_fills_unset_params(tmp_path, monkeypatch):
-    """A method's calibrate hook runs once on the first frame and its value is used and recorded."""
+    """A method's tuning hook sees the eligible spots of frames in order until
+    tune_min_spots (here: all 9 spots of 3 frames, fewer than 32, so one warning);
+    its value is used and recorded, and the loop then runs with it fixed."""
     from spotcli.centroid import registry
     from spotcli.centroid.moments import iwcog
 
@@ -160,7 +162,12 @@ def test_tc_style_calibration_hook_fills_unset_params(tmp_path, monkeypatch):
         registry.Method(m.name, iwcog, m.summary, m.paper, m.equation, m.params, m.family, cal),
     )
     simulate_sequence(tmp_path, frames=3, shape=(64, 64), spots=3, sigma_x=1.25, seed=1)
-    res = run_centroid([str(tmp_path)], "iwcog")
-    assert sum(seen) == 3  # the spots of the first frame only, whatever their window sizes
+    warned = []
+    res = execute([str(tmp_path)], "iwcog", output=None, jobs=1, warn=warned.append)
+    assert sum(seen) == 9  # every eligible spot of the three frames, once
     assert res.method_params["sigma"] == 1.25 and res.calibrated == {"sigma": 1.25}
-    assert res.calibrated_on.endswith("frame 0 (3 spots)")
+    assert res.tuning["sigma"]["value"] == 1.25 and res.tuning["sigma"]["count"] == 9
+    assert res.calibrated_on.endswith("(9 spots)")
+    assert len(warned) == 1 and "only 9" in warned[0]
+    res = execute([str(tmp_path)], "iwcog", output=None, jobs=1, tune_min_spots=3)
+    assert res.calibrated_on.endswith("frame 0 (3 spots)") and not res.warnings
