@@ -229,8 +229,9 @@ def camera_is_default(settings) -> bool:
 def check_frame(settings, shape: tuple[int, ...]) -> None:
     """Refuse sizes that cannot fit a frame of ``shape`` (rows, cols) before
     anything is allocated: a fixed ``window`` or ``2 * margin + 1`` larger than
-    the frame's shorter side, a mesh ``back_size`` larger than its longer
-    side, ``min_area`` larger than the frame."""
+    the frame's shorter side, a mesh ``back_size`` larger than its longer side
+    (its boxes are padded to ``back_size``², 80 GB for 100000), ``min_area``
+    larger than the frame."""
     h, w = int(shape[0]), int(shape[1])
     size = f"the {w}x{h} frame"
     if isinstance(settings.window, int) and settings.window > min(h, w):

@@ -72,14 +72,21 @@ def coerce(name: str, value, type_: type, bounds: Bounds = Bounds()):
         return v
     if type_ in (int, float):
         if bounds.finite and not math.isfinite(v):
-            raise ParameterError(name, f"must be a finite number, got {value}")
+            raise ParameterError(name, f"must be a finite number, got {_show(value)}")
         if bounds.low is not None and (v <= bounds.low if bounds.low_open else v < bounds.low):
-            raise ParameterError(name, f"must be {_side(bounds, 'low')}, got {value}")
+            raise ParameterError(name, f"must be {_side(bounds, 'low')}, got {_show(value)}")
         if bounds.high is not None and (v >= bounds.high if bounds.high_open else v > bounds.high):
-            raise ParameterError(name, f"must be {_side(bounds, 'high')}, got {value}")
+            raise ParameterError(name, f"must be {_side(bounds, 'high')}, got {_show(value)}")
         if bounds.odd and v % 2 == 0:
-            raise ParameterError(name, f"must be odd, got {value}")
+            raise ParameterError(name, f"must be odd, got {_show(value)}")
     return v
+
+
+def _show(value) -> str:
+    """A value as the user would type it: ``2`` not ``2.0``, ``nan``, ``1e+308``."""
+    if isinstance(value, float):
+        return f"{value:g}" if value == value and abs(value) != float("inf") else str(value)
+    return str(value)
 
 
 def _side(b: Bounds, which: str) -> str:
@@ -105,7 +112,7 @@ def _convert(name: str, value, type_: type):
             raise ParameterError(name, f"expects an integer, got '{value}'")
         if isinstance(value, float):
             if not value.is_integer():
-                raise ParameterError(name, f"expects an integer, got {value}")
+                raise ParameterError(name, f"expects an integer, got {_show(value)}")
             return int(value)
         try:
             return int(str(value).strip()) if isinstance(value, str) else int(value)
