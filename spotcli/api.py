@@ -56,7 +56,7 @@ def centroid(source, method: str = "cg", params=None, **settings):
 
     Returns a :class:`pandas.DataFrame` with the CLI's columns; ``df.attrs``
     holds the run record (``frames``, ``skipped``, ``warnings``,
-    ``method_params``, ``settings``).
+    ``method_params``, ``tuning``, ``wcs`` (the WCS used), ``settings``).
     """
     from spotcli.centroid.registry import resolve
 
@@ -233,6 +233,8 @@ def _run(source, method, params: dict, settings: dict):
         method=method or "detect",
         method_params=dict(result.method_params),
         calibrated=dict(result.calibrated),
+        tuning=dict(getattr(result, "tuning", {}) or {}),
+        wcs=dict(getattr(result, "wcs", {}) or {}),
         settings=dict(result.settings),
     )
     return table
