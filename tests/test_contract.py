@@ -137,3 +137,39 @@ def test_methods_with_errors_come_from_the_registry():
         m = methods()[name]
         p = {"err": True} if any(q.name == "err" and q.type is bool for q in m.params) else {}
         assert "err_x" in registry_run(name, b, **{**_params(name, b), **p}), name
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_param_defaults_match_the_function_signature(name):
+    """A default written twice (Param and the function's keyword) must agree: the
+    Param is the declaration, the signature a copy this test ties to it."""
+    import inspect
+
+    m = methods()[name]
+    sig = inspect.signature(m.func).parameters
+    for p in m.params:
+        assert p.name in sig, f"{name}: Param '{p.name}' is not a keyword of {m.func.__name__}"
+        d = sig[p.name].default
+        if d is not inspect.Parameter.empty:
+            assert d == p.default or (d is None and p.default is None), (
+                f"{name}.{p.name}: Param default {p.default!r}, signature default {d!r}"
+            )
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_param_declarations_are_checked(name):
+    """Every numeric Param refuses NaN; every declared bound refuses a value past it."""
+    from spotcli.errors import ParameterError
+
+    m = methods()[name]
+    for p in m.params:
+        if p.type in (int, float) and p.choices is None:
+            with pytest.raises(ParameterError, match=f"^param:{p.name}: "):
+                parse_params(m, [f"{p.name}=nan"])
+        if p.low is not None and p.choices is None:
+            with pytest.raises(ParameterError, match="must be"):
+                parse_params(m, {p.name: p.low - (0 if p.low_open else 1)})
+        if p.choices is not None:
+            with pytest.raises(ParameterError, match="must be one of"):
+                bad = max(p.choices) + 1 if p.type is int else "__nope__"
+                parse_params(m, [f"{p.name}={bad}"])
