@@ -286,3 +286,18 @@ def test_import_is_cheap_and_names_are_lazy():
     from spotcli import centroid
 
     assert centroid is spotcli.centroid
+
+
+def test_every_method_row_has_the_shape_and_photometry_columns():
+    yy, xx = np.mgrid[0:64, 0:64]
+    img = 100.0 + sum(
+        4000.0 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 1.4**2))
+        for x, y in [(18.3, 20.6), (44.2, 41.9)]
+    )
+    img = img + np.random.default_rng(2).normal(0.0, 2.0, img.shape)
+    cols = ("a", "b", "theta", "fwhm", "ellipticity", "flux_err", "snr")
+    for name in spotcli.methods()["name"]:
+        df = spotcli.centroid(img, name, gain=1.0, read_noise=2.0)
+        assert len(df) == 2, name
+        assert np.isfinite(df[list(cols)].to_numpy(float)).all(), name
+        assert ((df["snr"] > 100) & (df["a"] > 1.0) & (df["a"] < 2.0)).all(), name
