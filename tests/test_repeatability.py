@@ -22,7 +22,8 @@ from spotcli.calibrate.sim import cg_scatter_eq9, simulate_static, simulate_tabl
 from spotcli.calibrate.tracks import TrackMergeError, add_tracks, link_tracks
 from spotcli.flags import Flag
 
-TRACKPY = Path("/work/shared/data/real/trackpy/expected_link_crop.csv")
+#: a copy of ../shared/data/real/trackpy/expected_link_crop.csv (tests/data/SOURCE.md)
+TRACKPY = Path(__file__).resolve().parent / "data" / "trackpy" / "expected_link_crop.csv"
 
 
 def _same_partition(a, b) -> bool:

@@ -34,6 +34,7 @@ COPIES = [
     "sep/image.cat",
     "trackpy/T76S3F00001.png",
     "trackpy/expected_locate_frame1.csv",
+    "trackpy/expected_link_crop.csv",
     "trackpy-examples/bulk_water_000.png",
     "laserbeamsize/reference_results.csv",
 ]
