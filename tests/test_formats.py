@@ -402,3 +402,40 @@ def test_truncated_fz_and_gz_are_named(tmp_path):
     assert out[1].problem.startswith("truncated or corrupt FITS data in plane 1 (")
     assert out[2].problem.startswith("truncated or corrupt gzip'ed FITS file (")
     assert out[2].index == 4
+
+
+def test_fits_quick_count_agrees_with_astropy(tmp_path, data_dir):
+    """The raw-card FITS count (frame_counts' fast path) equals the astropy count or defers."""
+    from spotcli.io.formats import ReadError
+    from spotcli.io.formats import fits as fitsfmt
+
+    files = {
+        "img": fits.PrimaryHDU(np.zeros((5, 6), np.int16)),
+        "cube": fits.PrimaryHDU(np.zeros((7, 5, 6), np.float32)),
+        "lead1": fits.PrimaryHDU(np.zeros((1, 1, 4, 5), np.uint16)),
+        "mid1": fits.PrimaryHDU(np.zeros((3, 1, 4, 5), np.uint8)),
+        "line": fits.PrimaryHDU(np.zeros(10)),
+        "4d": fits.PrimaryHDU(np.zeros((2, 3, 4, 5))),
+        "ext": fits.HDUList([fits.PrimaryHDU(), fits.ImageHDU(np.zeros((4, 4, 4)))]),
+        "fz": fits.HDUList([fits.PrimaryHDU(), fits.CompImageHDU(np.zeros((3, 8, 8), np.int16))]),
+    }
+    paths = []
+    for name, h in files.items():
+        h.writeto(tmp_path / f"{name}.fits")
+        paths.append(tmp_path / f"{name}.fits")
+    data = (tmp_path / "cube.fits").read_bytes()
+    (tmp_path / "cut.fits").write_bytes(data[: 2880 + 100])
+    paths += [tmp_path / "cut.fits", data_dir / "sep" / "image.fits"]
+    quick = {}
+    for p in paths:
+        try:
+            opened = fitsfmt.load(str(p))
+            slow = opened.count
+            opened.close()
+        except ReadError as exc:
+            slow = exc.count
+        quick[p.stem] = fitsfmt.quick_count(str(p))
+        assert quick[p.stem] in (None, slow), p.stem
+    assert quick == {"img": 1, "cube": 7, "lead1": 1, "mid1": 3, "line": None, "4d": None,
+                     "ext": None, "fz": None, "cut": 7, "image": 1}  # fmt: skip
+    assert fitsfmt.quick_count(str(tmp_path / "cube.fits"), hdu=1) is None

@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterator, Sequence
 import numpy as np
 
 from spotcli.io.errors import Frame, InputError, Skipped, one_line
-from spotcli.io.formats import ArraySource, Plane, ReadError, open_source
+from spotcli.io.formats import ArraySource, Plane, ReadError, open_source, quick_count
 from spotcli.io.formats.base import shape_text
 
 #: Frames smaller than this along either axis are skipped: a spot needs a peak
@@ -146,6 +146,10 @@ def frame_counts(sources: Sequence, hdu: int | str | None = None) -> list[int]:
     npy / array shape. A source whose header cannot be read counts 1."""
     out = []
     for src in _sources(sources):
+        quick = quick_count(src, hdu)
+        if quick is not None:
+            out.append(quick)
+            continue
         try:
             opened = open_source(src, hdu)
         except ReadError as exc:

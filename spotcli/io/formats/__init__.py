@@ -2,7 +2,8 @@
 
 A format module owns its ``EXTENSIONS`` (what a folder scan picks up), its
 ``sniff(head, name)`` (magic bytes), and ``load(path, hdu) -> Opened`` (the
-header-only frame count and a lazy plane reader). To add a format, write the
+header-only frame count and a lazy plane reader); optionally a faster
+``quick_count(path, hdu) -> int | None`` for :func:`spotcli.io.frame_counts`. To add a format, write the
 module and list it in :data:`FORMATS` (sniffing order; the OpenCV image
 reader is last and also the fallback for unknown names).
 
@@ -44,6 +45,7 @@ __all__ = [
     "detect",
     "is_image_name",
     "open_source",
+    "quick_count",
 ]
 
 
@@ -94,6 +96,20 @@ def detect(path: str):
                 raise ReadError(fmt.BAD_MAGIC)
             return fmt
     return opencv
+
+
+def quick_count(source, hdu=None) -> int | None:
+    """A format's fast header-only count (``quick_count`` in its module), or ``None``
+    when it has none or cannot tell (then :func:`open_source` counts)."""
+    if isinstance(source, ArraySource):
+        return None
+    path = os.fspath(source)
+    try:
+        fmt = detect(path)
+    except ReadError:
+        return None
+    fast = getattr(fmt, "quick_count", None)
+    return fast(path, hdu) if fast is not None else None
 
 
 def open_source(source, hdu=None) -> Opened:

@@ -181,6 +181,52 @@ def _plain(v) -> bool:
     return isinstance(v, str | int | float | bool)
 
 
+def quick_count(path: str, hdu=None) -> int | None:
+    """Frames of a plain FITS file whose primary HDU holds the image, from its raw
+    header cards (~20x faster than astropy on small files); ``None`` when the
+    file needs astropy (extensions, gzip, ``--hdu`` other than 0, odd headers).
+    Agrees with :func:`load` (a truncated file counts its header's frames)."""
+    if hdu not in (None, 0, "0"):
+        return None
+    want = {b"SIMPLE", b"BITPIX", b"NAXIS", b"GROUPS"}
+    cards: dict[str, int] = {}
+    try:
+        with open(path, "rb") as fh:
+            for _ in range(36):  # up to 36 header blocks (1296 cards)
+                block = fh.read(2880)
+                if len(block) < 2880:
+                    return None
+                for i in range(0, 2880, 80):
+                    key = block[i : i + 8].rstrip()
+                    if key == b"END":
+                        return _quick_layout(cards)
+                    if block[i + 8 : i + 10] == b"= " and (key in want or key[:5] == b"NAXIS"):
+                        value = block[i + 10 : i + 80].split(b"/")[0].strip()
+                        if key in (b"SIMPLE", b"GROUPS"):
+                            cards[key.decode()] = value == b"T"
+                        else:
+                            cards[key.decode()] = int(value)
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def _quick_layout(cards: dict) -> int | None:
+    if not cards.get("SIMPLE") or cards.get("GROUPS") or cards.get("BITPIX") not in _BITPIX:
+        return None
+    naxis = cards.get("NAXIS", 0)
+    if not naxis or any(f"NAXIS{k}" not in cards for k in range(1, naxis + 1)):
+        return None  # the image is in an extension (or the header is odd): ask astropy
+    try:
+        _, sq = _layout(cards)
+    except ReadError:
+        return None
+    return 1 if len(sq) == 2 else sq[0]
+
+
+_BITPIX = (8, 16, 32, 64, -32, -64)
+
+
 def load(path: str, hdu=None) -> Opened:
     hdul = _open_hdul(path)
     count = None
