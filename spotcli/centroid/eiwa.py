@@ -49,6 +49,9 @@ from spotcli.flags import Flag
 @functools.cache
 def _kernel():
     """The numba kernel (compiled lazily, cached on disk)."""
+    from spotcli import jit
+
+    jit.configure()
     from numba import njit
 
     @njit(cache=True, nogil=True)
@@ -201,6 +204,9 @@ def eiwa(batch, threshold=None, k=3.0, beta=0.0005, alpha0=0.0, eps=0.005, max_i
 
     sub = np.ascontiguousarray(batch.subtracted())
     pvar = pixel_variance(batch, np.clip(sub, 0.0, None))
+    from spotcli import jit
+
+    jit.announce("eiwa", _kernel())
     xo, yo, it, status, npix, flux, edge, ex, ey = _kernel()(
         sub,
         np.ascontiguousarray(batch.mask),

@@ -107,7 +107,9 @@ from spotcli.flags import Flag
             str,
             ("residual", "noise"),
         ),
-        Param("grow_k", 3.0, "pixels added to make eq. 15 solvable must exceed grow_k x noise", low=0),
+        Param(
+            "grow_k", 3.0, "pixels added to make eq. 15 solvable must exceed grow_k x noise", low=0
+        ),
         Param(
             "fallback",
             True,
@@ -115,7 +117,13 @@ from spotcli.flags import Flag
             " false = paper behaviour)",
             bool,
         ),
-        Param("rse_max", 0.2, "fallback: an axis is ill-determined when SE(m)/m > rse_max", low=0, low_open=True),
+        Param(
+            "rse_max",
+            0.2,
+            "fallback: an axis is ill-determined when SE(m)/m > rse_max",
+            low=0,
+            low_open=True,
+        ),
         Param(
             "err",
             False,
@@ -135,8 +143,9 @@ def fgf(
     fallback widths held fixed (``_fgf_kernel._fgf_err``). The random pixel set U
     is held fixed too: err/scatter 0.93 at 1e4 e⁻, 0.73 at 3e3 e⁻ (σ 1.2 px).
     """
-    from spotcli.centroid import _fgf_kernel as k
+    from spotcli import jit
 
+    k = jit.kernels("spotcli.centroid._fgf_kernel")
     if int(min_pixels) < 5:
         raise ValueError(f"parameter 'min_pixels' must be >= 5, got {min_pixels}")
     if snr not in ("residual", "noise"):
@@ -146,6 +155,7 @@ def fgf(
     n = batch.n
     sig_noise = np.ascontiguousarray(batch.noise, dtype=np.float64)
     out = np.empty((n, 13))
+    jit.announce("fgf", k.fgf_batch)
     k.fgf_batch(
         batch.data,
         batch.mask,

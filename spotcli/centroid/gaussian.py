@@ -46,12 +46,34 @@ from spotcli.flags import Flag
 
 _FIT_PARAMS = (
     Param("model", "integrated", "pixel model", str, ("integrated", "point")),
-    Param("sigma", None, "fix both widths to this value in px (default: free)", low=0, low_open=True),
+    Param(
+        "sigma", None, "fix both widths to this value in px (default: free)", low=0, low_open=True
+    ),
     Param("max_iter", 50, "LM iteration cap (Flag.NOT_CONVERGED when hit)", int, low=1),
-    Param("tol", 1e-6, "stop when centre and width steps are below this (px)", low=0, low_open=True),
-    Param("sigma_min", 0.15, "lower bound of the widths (px); collapse detection", low=0, low_open=True),
-    Param("sigma_max", None, "upper bound of the widths (px, default: min(h, w) / 4)", low=0, low_open=True),
-    Param("collapse_sigma", 0.3, "refit width when a collapse happens and no batch median exists", low=0, low_open=True),
+    Param(
+        "tol", 1e-6, "stop when centre and width steps are below this (px)", low=0, low_open=True
+    ),
+    Param(
+        "sigma_min",
+        0.15,
+        "lower bound of the widths (px); collapse detection",
+        low=0,
+        low_open=True,
+    ),
+    Param(
+        "sigma_max",
+        None,
+        "upper bound of the widths (px, default: min(h, w) / 4)",
+        low=0,
+        low_open=True,
+    ),
+    Param(
+        "collapse_sigma",
+        0.3,
+        "refit width when a collapse happens and no batch median exists",
+        low=0,
+        low_open=True,
+    ),
     Param(
         "shape",
         "axes",
@@ -62,17 +84,23 @@ _FIT_PARAMS = (
     ),
     Param("joint", True, "fit detected neighbours in the window jointly (shared background)", bool),
     Param(
-        "max_group", 4, "most spots in one joint fit (the spot plus max_group-1 neighbours)", int,
-        low=1, high=4,
+        "max_group",
+        4,
+        "most spots in one joint fit (the spot plus max_group-1 neighbours)",
+        int,
+        low=1,
+        high=4,
     ),
-    Param("quad", 4, "Gauss-Legendre nodes per pixel axis of the rotated integrated model", int, low=1),
+    Param(
+        "quad", 4, "Gauss-Legendre nodes per pixel axis of the rotated integrated model", int, low=1
+    ),
 )
 
 
 def _kernel():
-    from spotcli.centroid import _lm_kernel
+    from spotcli import jit
 
-    return _lm_kernel
+    return jit.kernels("spotcli.centroid._lm_kernel")
 
 
 def fit_batch(
@@ -112,7 +140,10 @@ def fit_batch(
     Fisher information. ``chi2``: LS → ``Σ r² / noise²`` (``batch.noise``),
     weighted → ``Σ w r²``, Poisson → Pearson ``Σ (z-λ)²/λ``.
     """
+    from spotcli import jit
+
     k = _kernel()
+    method_name = "mle" if mode == "poisson" else "gf"
     if model not in ("integrated", "point"):
         raise ValueError(f"parameter 'model' must be 'integrated' or 'point', got '{model}'")
     if weights not in ("none", "camera"):
@@ -193,6 +224,7 @@ def fit_batch(
         it = np.empty(m, dtype=np.int64)
         stt = np.empty(m, dtype=np.int64)
         npx = np.empty(m, dtype=np.int64)
+        jit.announce(method_name, k.lm_batch)
         k.lm_batch(
             pick(data),
             pick(fitmask),
@@ -236,6 +268,7 @@ def fit_batch(
         it = np.empty(m, dtype=np.int64)
         stt = np.empty(m, dtype=np.int64)
         npx = np.empty(m, dtype=np.int64)
+        jit.announce(method_name, k.lm_general)
         k.lm_general(
             data[sel],
             fitmask[sel],
