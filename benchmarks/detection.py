@@ -177,7 +177,7 @@ def bad_pixel_accuracy(rng, frames=100, fractions=(0.0, 0.01, 0.03, 0.05)) -> pd
     """One σ = 1.2 px, 5000 e⁻ spot per 41² frame; a fraction of pixels set to 0 or
     saturation. Found = a detection within 1 px; RMS of cg/iwcog/gf over found spots."""
     from spotcli.centroid import run
-    from spotcli.crlb import crlb_gaussian
+    from spotcli.crlb import mortensen_var
 
     rows = []
     cam = Camera(1.0, 5.0, 100.0)
@@ -213,7 +213,7 @@ def bad_pixel_accuracy(rng, frames=100, fractions=(0.0, 0.01, 0.03, 0.05)) -> pd
                             except Exception:
                                 continue
                             err[m].append(np.hypot(out["x"][0] - x0, out["y"][0] - y0))
-            crlb = crlb_gaussian(5000.0, 1.2, 50.0 + 25.0)
+            crlb = float(np.sqrt(mortensen_var(5000.0, 1.2, 50.0 + 25.0)))
             row = {"bad_fraction": frac, "hot_pixels": hot, "found": found / frames}
             for m, e in err.items():
                 e = np.asarray(e)

@@ -1,6 +1,7 @@
 """Real third-party frames against other tools' published results (tests/data/SOURCE.md)."""
 
 import os
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -120,3 +121,91 @@ def test_stuck_probes_read_as_a_five_frame_sequence():
         other = t[t.frame == f]
         d, _ = cKDTree(np.c_[other.x, other.y]).query(np.c_[first.x, first.y])
         assert np.median(d) < 0.5
+
+
+# ----------------------------------------------------------------------------- issue 8
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+
+
+def _sep_count(img, thresh, minarea=5):
+    import sep
+
+    d = np.ascontiguousarray(img, dtype=np.float64)
+    b = sep.Background(d)
+    return len(sep.extract(d - b.back(), thresh, err=b.globalrms, minarea=minarea))
+
+
+def test_hene_beam_is_one_spot_at_default_settings():
+    """Issue 8: t-hene.pgm gave 227 rows; at default settings it is one spot whose CG is
+    within 1 px of laserbeamsize's ISO 11146 centre (651, 492)."""
+    t = run_centroid([data("laserbeamsize", "t-hene.png")], "cg").table
+    assert len(t) == 1
+    assert abs(t.x.iloc[0] - 651) <= 1 and abs(t.y.iloc[0] - 492) <= 1
+
+
+def test_shack_hartmann_grid_no_more_detections_than_sep_and_every_lenslet_found():
+    """A simulated 127-lenslet hexagonal Shack-Hartmann frame (8-bit, black level 0, one
+    hot pixel in 1000): detections within SEP's count +15 % at the same threshold, every
+    lenslet found within 1 px."""
+    from spotcli.batch import Camera
+    from spotcli.detect import detect_frame
+    from spotcli.settings import Settings
+    from spotcli.simulate import expose, render_frame
+
+    rng = np.random.default_rng(11)
+    pts = [(i + 0.5 * (j % 2), j * np.sqrt(3) / 2) for j in range(-7, 8) for i in range(-7, 8)]
+    pts = np.array([p for p in pts if np.hypot(*p) <= 6.2]) * 28 + 200
+    x = pts[:, 0] + rng.normal(0, 1.5, len(pts))
+    y = pts[:, 1] + rng.normal(0, 1.5, len(pts))
+    img = expose(
+        render_frame((400, 400), x, y, 1.6, 1.6, 2e4, 2.0), Camera(8, 16, 0), rng, bit_depth=8
+    )
+    hot = rng.random(img.shape) < 0.001
+    img[hot] = 255
+    from spotcli.centroid import run
+
+    _, det, batches = detect_frame(img, None, Settings(), 255.0)
+    assert det.n <= 1.15 * _sep_count(img, Settings().threshold)
+    cx = np.concatenate([run("cg", b)["x"] for _, b in batches])
+    cy = np.concatenate([run("cg", b)["y"] for _, b in batches])
+    d, _ = cKDTree(np.c_[cx, cy]).query(np.c_[x, y])
+    assert (d <= 1.0).all()
+
+
+def test_star_tracker_crop_gives_few_spots_and_keeps_stars_sep_and_daofinder_agree_on():
+    """The cedar-detect 8-bit crop at --threshold 3: a handful of spots (not thousands);
+    every star SEP (σ = P84.13 - P50) and DAOStarFinder both find is kept."""
+    import sep
+    from photutils.detection import DAOStarFinder
+
+    from spotcli.io import read_image
+
+    img = read_image(data("cedar-detect", "test_5mp_g100_e100ms_crop.bmp")).astype(np.float64)
+    t = run_centroid([data("cedar-detect", "test_5mp_g100_e100ms_crop.bmp")], "cg", threshold=3)
+    assert 1 <= len(t.table) <= 30
+    d = np.ascontiguousarray(img)
+    b = sep.Background(d)
+    p50, p84 = np.percentile(d, [50, 84.13])
+    o = sep.extract(d - b.back(), 3.0, err=p84 - p50, minarea=5)
+    dao = DAOStarFinder(fwhm=3.0, threshold=3 * (p84 - p50))(d - b.back())
+    a = np.c_[o["x"], o["y"]]
+    dd, _ = cKDTree(np.c_[dao["x_centroid"], dao["y_centroid"]]).query(a)
+    agreed = a[dd < 2]
+    assert len(agreed) >= 1
+    dd, _ = cKDTree(np.c_[t.table.x, t.table.y]).query(agreed)
+    assert (dd < 2).all()
+
+
+@pytest.mark.skipif(not (SHARED / "cedar-detect").is_dir(), reason="shared data not present")
+def test_cedar_jpegs_with_mesh_background_are_processed_within_half_to_twice_sep():
+    """Issue 8: 7 of 8 cedar JPEGs were skipped as constant frames with --background mesh.
+    Now all are processed and the detections are within 0.5-2x SEP's (same threshold)."""
+    from spotcli.io import read_image
+
+    files = sorted((SHARED / "cedar-detect").glob("*.jpg"))
+    res = run_centroid([str(f) for f in files], None, background="mesh")
+    assert res.frames == len(files) and not res.skipped
+    counts = res.table.groupby("file").size()
+    for f in files:
+        ref = _sep_count(read_image(str(f)).astype(np.float64), 3.0)
+        assert 0.5 * ref <= counts[str(f)] <= 2 * ref
