@@ -11,6 +11,7 @@ from click.testing import CliRunner
 
 from spotcli.cli import cli
 from spotcli.io import write_frames
+from spotcli.settings import BY_NAME
 
 EXAMPLE = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "examples", "stars"))
 
@@ -32,7 +33,8 @@ def test_centroid_example_writes_csv_and_sidecar(runner, tmp_path):
     truth = pd.read_csv(os.path.join(EXAMPLE, "truth.csv"))
     assert len(t) == len(truth) == 75
     meta = json.loads((tmp_path / "r.meta.json").read_text())
-    assert meta["method"] == "cg" and meta["frames"] == 5 and meta["settings"]["threshold"] == 5.0
+    assert meta["method"] == "cg" and meta["frames"] == 5
+    assert meta["settings"]["threshold"] == BY_NAME["threshold"].default
     assert not list(tmp_path.glob("*.tmp*"))  # atomic write left no temp file
 
 
@@ -73,6 +75,14 @@ def test_stdout_output_is_the_csv(runner):
             "Error: --window: expects an odd integer >= 3 or 'auto', got '4'",
         ),
         (["centroid", EXAMPLE, "--threshold", "-1"], 2, "Error: --threshold: must be > 0, got -1"),
+        (["centroid"], 2, "Error: INPUTS: missing argument"),
+        (["calibrate", "s.csv", "--step", "1"], 2, "Error: --output: missing option"),
+        (
+            ["centroid", EXAMPLE, "--thresh", "3"],
+            2,
+            "Error: --thresh: no such option (did you mean --deblend-nthresh, --threshold,"
+            " --threshold-adu?)",
+        ),
         (
             ["simulate", "x", "--size", "12by4"],
             2,

@@ -48,7 +48,23 @@ def flag_for(name: str, options: dict | None = None) -> str:
     return "--" + name.replace("_", "-") if name.isidentifier() else name
 
 
+def _hint(p) -> str:
+    if isinstance(p, click.Option):
+        longs = [o for o in p.opts if o.startswith("--")]
+        return longs[0] if longs else p.opts[0]
+    return p.human_readable_name
+
+
 def _click_message(exc: click.ClickException) -> str:
+    """click's usage errors in the ``<flag>: <problem>`` form."""
+    if isinstance(exc, click.NoSuchOption):
+        near = (
+            f" (did you mean {', '.join(sorted(exc.possibilities))}?)" if exc.possibilities else ""
+        )
+        return f"{exc.option_name}: no such option{near}"
+    if isinstance(exc, click.MissingParameter) and exc.param is not None:
+        kind = "argument" if isinstance(exc.param, click.Argument) else "option"
+        return f"{_hint(exc.param)}: missing {kind}"
     if isinstance(exc, click.BadParameter) and not isinstance(exc, click.MissingParameter):
         p = exc.param
         if isinstance(p, click.Option):

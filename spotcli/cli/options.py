@@ -131,6 +131,9 @@ def verbose_option(f):
 
 
 def output_option(help: str = "Output table ('-' = stdout, CSV).", **kw):
+    if kw.get("required"):
+        kw.pop("default", None)  # click >= 8.2: an explicit default=None counts as given
+        return click.option("-o", "--output", help=help, **kw)
     kw.setdefault("default", "-")
     return click.option("-o", "--output", help=help, show_default=kw["default"] is not None, **kw)
 
