@@ -161,7 +161,7 @@ def place_spots(n, shape, min_sep, margin, rng, max_tries=10000) -> tuple[np.nda
         side = int(2 * margin + 1)
         raise ParameterError(
             "size",
-            f"cannot place spots in a {w}x{h} frame: spots stay {margin:g} px from the border,"
+            f"cannot place spots in a {w:g}x{h:g} frame: spots stay {margin:g} px from the border,"
             f" so the frame must be at least {side}x{side}",
         )
     xs: list[float] = []
@@ -179,7 +179,7 @@ def place_spots(n, shape, min_sep, margin, rng, max_tries=10000) -> tuple[np.nda
 
         raise ParameterError(
             "spots",
-            f"could not place {n} spots {min_sep:g} px apart in a {w}x{h} frame"
+            f"could not place {n} spots {min_sep:g} px apart in a {w:g}x{h:g} frame"
             f" ({len(xs)} fit); lower --spots or --min-sep, or use a larger --size",
         )
     return np.array(xs), np.array(ys)
