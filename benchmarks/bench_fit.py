@@ -7,8 +7,13 @@ read noise 2 e⁻), each method timed on the whole batch after a warm-up call
 jobs on a shared machine distort them less than wall time. ``photutils.centroids.centroid_2dg``
 runs on a subset of the same cutouts in the same run; the ratios are printed.
 
+A second table times the shapes and joint fits where they matter: rotated
+spots (σ 2.0/1.2 px, θ 30°, 2e4 e⁻, 15x15) fitted with shape=axes (the default)
+and shape=elliptical, and pairs 4 px apart (σ 1.2, 5000 e⁻, 11x11) fitted
+jointly (``batch.neighbors`` set) and singly (``joint=false``).
+
 ``python benchmarks/bench_fit.py [--quick] [--all] [--photutils N]``; writes
-``benchmarks/results/bench_fit.csv`` and ``bench_fit.md``.
+``benchmarks/results/bench_fit.csv``, ``bench_fit.md`` and ``bench_fit_shapes.md``.
 """
 
 from __future__ import annotations
@@ -44,6 +49,9 @@ CASES = {
     "gf sigma=1": ("gf", {"sigma": 1.0}),
     "gf weights=camera": ("gf", {"weights": "camera"}),
     "mle": ("mle", {}),
+    "gf shape=round": ("gf", {"shape": "round"}),
+    "gf shape=elliptical": ("gf", {"shape": "elliptical"}),
+    "mle shape=elliptical": ("mle", {"shape": "elliptical"}),
 }
 
 
@@ -137,6 +145,63 @@ def main(argv=None):
         + "\n"
     )
     (RESULTS / "bench_fit.md").write_text(text)
+    print(text)
+    shapes_table(10_000 if args.quick else 30_000)
+
+
+def pair_cutouts(n, sep=4.0, size=11, seed=0):
+    """Cutouts centred on spot 1 of an equal pair ``sep`` px apart, random direction."""
+    from spotcli.batch import from_cutouts
+    from spotcli.simulate import expose, spot_fraction
+
+    rng = np.random.default_rng(seed)
+    c = (size - 1) / 2
+    x1, y1 = c + rng.uniform(-0.5, 0.5, n), c + rng.uniform(-0.5, 0.5, n)
+    a = rng.uniform(0, 2 * np.pi, n)
+    x2, y2 = x1 + sep * np.cos(a), y1 + sep * np.sin(a)
+    f = spot_fraction(np.r_[x1, x2], np.r_[y1, y2], 1.2, 1.2, (size, size))
+    cam = Camera(1.0, 3.0, 100.0)
+    b = from_cutouts(expose(5000 * (f[:n] + f[n:]) + 10, cam, rng), background=110, camera=cam)
+    b.neighbors = np.stack([np.round(x2), np.round(y2)], 1)[:, None, :]
+    return b
+
+
+def shapes_table(n):
+    cam = Camera(1.0, 3.0, 100.0)
+    rot = simulate_batch(
+        n, (15, 15), sigma=2.0, sigma_y=1.2, theta=30.0, flux=2e4, background=20, camera=cam, seed=2
+    )[0]
+    pair = pair_cutouts(n)
+    cases = [
+        ("rotated 15x15", "gf", {}, rot),
+        ("rotated 15x15", "gf", {"shape": "round"}, rot),
+        ("rotated 15x15", "gf", {"shape": "elliptical"}, rot),
+        ("rotated 15x15", "gf", {"shape": "elliptical", "model": "point"}, rot),
+        ("rotated 15x15", "mle", {}, rot),
+        ("rotated 15x15", "mle", {"shape": "elliptical"}, rot),
+        ("pair 4 px 11x11", "gf", {"joint": False}, pair),
+        ("pair 4 px 11x11", "gf", {}, pair),
+        ("pair 4 px 11x11", "mle", {"joint": False}, pair),
+        ("pair 4 px 11x11", "mle", {}, pair),
+    ]
+    md = [
+        "| spots | method | params | spots/s | × first row of the group |",
+        "|---|---|---|---|---|",
+    ]
+    ref = {}
+    for group, name, kw, b in cases:
+        run(name, b.take(np.arange(20)), **kw)  # compile / load the cache
+        dt, _ = timed(name, kw, b, 2)
+        key = (group, name)
+        ref.setdefault(key, n / dt)
+        label = " ".join(f"{k}={v}" for k, v in kw.items()) or "(default)"
+        md.append(f"| {group} | {name} | {label} | {n / dt:,.0f} | {n / dt / ref[key]:.2f} |")
+    text = (
+        f"## Shapes and joint fits, one core ({n:,} spots, process CPU time)\n\n"
+        + "\n".join(md)
+        + "\n"
+    )
+    (RESULTS / "bench_fit_shapes.md").write_text(text)
     print(text)
 
 

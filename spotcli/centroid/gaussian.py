@@ -323,7 +323,8 @@ def fit_batch(
         fast = (nc_sel == 1) & ((shp == k.AXES) | (fs_sel > 0))
         if fast.any():
             f = np.flatnonzero(fast)
-            r = run(sel[f], fs_sel[f])
+            everyone = len(f) == n and np.array_equal(sel, np.arange(n))
+            r = run(None if everyone else sel[f], fs_sel[f])  # no copies on the common path
             P[f], V[f], C[f], it[f], stt[f], npx[f] = r
             cov[f] = np.stack([r[0][:, 3] ** 2, r[0][:, 4] ** 2, np.zeros(len(f))], 1)
         for nc_v in np.unique(nc_sel[~fast]):  # one kernel call per group size keeps P fixed
