@@ -3,6 +3,7 @@
 import io
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -188,7 +189,7 @@ def test_methods_lists_every_registered_method(runner):
 
 
 def test_every_command_has_help_and_is_in_the_readme(runner):
-    readme = open(os.path.join(os.path.dirname(__file__), "..", "README.md")).read()
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
     for name, cmd in cli.commands.items():
         assert cmd.help, name
         assert f"spotcli {name}" in readme, f"README does not document 'spotcli {name}'"

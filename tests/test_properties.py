@@ -27,16 +27,8 @@ from spotcli.simulate import spot_fraction
 METHODS = sorted(methods())
 
 #: methods that legitimately violate a property: {property: {method: reason}}
-XFAIL: dict[str, dict[str, str]] = {
-    "finite": {
-        # found when this test moved from registry.run to the raw function: with its
-        # sigma unset and not estimable (near-empty cutouts) tc returns NaN for a spot
-        # without Flag.FAILED; registry.run repairs it. Remove when tc flags it.
-        "tc": "tc: NaN without FAILED when the batch sigma cannot be estimated",
-    },
-    "inside": {},
-    "shift": {},
-}
+XFAIL: dict[str, dict[str, str]] = {"finite": {}, "inside": {}, "shift": {}}
+
 
 SETTINGS = settings(
     max_examples=15,

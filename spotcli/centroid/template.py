@@ -525,7 +525,6 @@ def tc(
         expect = mean_var * dof + 5.0 * mean_var * np.sqrt(2.0 * dof)
         mismatch = rss > expect + shape * np.maximum(vs, 0.0)
         fail |= mismatch | (snr < min_snr)
-    flag = np.where(fail, int(Flag.FAILED), 0) | np.where(clipped, int(Flag.CLIPPED), 0)
     a = S // 2
     ex, ey = _fit_errors(
         data, mask, var.reshape(n, S, S), lx - px + a, ly - py + a, sigma, sampling
@@ -533,6 +532,8 @@ def tc(
     if not refine:  # the answer is rounded to the 1/N grid: + uniform quantisation
         ex, ey = np.hypot(ex, 1.0 / (np.sqrt(12.0) * N)), np.hypot(ey, 1.0 / (np.sqrt(12.0) * N))
     fail |= ~(np.isfinite(ex) & np.isfinite(ey))
+    # after the last `fail |=`: a NaN position is always FAILED (the raw contract)
+    flag = np.where(fail, int(Flag.FAILED), 0) | np.where(clipped, int(Flag.CLIPPED), 0)
     return {
         "x": np.where(fail, np.nan, x),
         "y": np.where(fail, np.nan, y),
