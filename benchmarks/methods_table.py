@@ -46,7 +46,7 @@ REGIMES = {
 
 def params_for(name, batch):
     m = methods()[name]
-    return m.calibrate(batch, **m.defaults()) if m.calibrate else {}
+    return m.tune(batch, **m.defaults()) if m.tune else {}
 
 
 def accuracy(name, n, regime, seed):
