@@ -108,32 +108,25 @@ def detection_image(img, level, bad=None, smooth=True) -> np.ndarray:
 
 
 def _objects(labels: np.ndarray, nlab: int, values: np.ndarray, valid: np.ndarray):
-    """Per-label (1..nlab-1) area, bbox, brightest valid pixel (row, col) and flux."""
+    """Per-label (0..nlab-1) area, bbox, brightest valid pixel (row, col) and flux."""
+    from scipy.ndimage import find_objects
+
     rows, cols = np.nonzero(labels)
     lab = labels[rows, cols]
     v = values[rows, cols]
     ok = valid[rows, cols]
     area = np.bincount(lab, minlength=nlab)
-    big = np.iinfo(np.int64).max
-    x0 = np.full(nlab, big)
-    y0 = np.full(nlab, big)
-    x1 = np.full(nlab, -1)
-    y1 = np.full(nlab, -1)
-    np.minimum.at(x0, lab, cols)
-    np.minimum.at(y0, lab, rows)
-    np.maximum.at(x1, lab, cols)
-    np.maximum.at(y1, lab, rows)
+    bbox = np.zeros((nlab, 4), np.int64)
+    for k, sl in enumerate(find_objects(labels, max_label=nlab - 1), start=1):
+        if sl is not None:
+            bbox[k] = (sl[1].start, sl[0].start, sl[1].stop - sl[1].start, sl[0].stop - sl[0].start)
     key = np.where(ok, v, -np.inf)
-    order = np.lexsort((-key, lab))
-    first = np.searchsorted(lab[order], np.arange(nlab))
-    first = np.minimum(first, max(lab.size - 1, 0))
-    pr = np.zeros(nlab, np.int64)
-    pc = np.zeros(nlab, np.int64)
-    if lab.size:
-        pr[:] = rows[order][first]
-        pc[:] = cols[order][first]
+    order = np.argsort(-key, kind="stable")
+    first = np.zeros(nlab, np.int64)
+    first[lab[order][::-1]] = order[::-1]  # last write wins: the brightest pixel
+    pr = rows[first] if lab.size else np.zeros(nlab, np.int64)
+    pc = cols[first] if lab.size else np.zeros(nlab, np.int64)
     flux = np.bincount(lab, weights=np.where(ok, v, 0.0), minlength=nlab)
-    bbox = np.stack([x0, y0, x1 - x0 + 1, y1 - y0 + 1], axis=1)
     return area, bbox, pr, pc, flux
 
 
@@ -191,38 +184,43 @@ def deblend(
         np.minimum.at(tt, ll, tpix)
         tt = np.where(np.isfinite(tt), np.maximum(tt, 1e-12), 1.0)
         logr = np.log(np.maximum(peak, tt) / tt)
-        # Every candidate component starts as one leaf.
+        # Every candidate component starts as one leaf. The level loop works on the
+        # region's pixels as 1-D arrays sorted by detection value (brightest first),
+        # so the first pixel of each branch in that order is its peak.
         cid = np.flatnonzero(cand)
         lut = np.zeros(nlab, np.int64)
         lut[cid] = np.arange(1, cid.size + 1)
-        leaf_c = np.where(reg_c, lut[lab_c], 0)
         root_of = [0, *cid.tolist()]
-        tpix_img = np.where(reg_c, tt[lab_c], np.inf)
-        lr_img = np.where(reg_c, logr[lab_c], 0.0)
+        o = np.argsort(-dv, kind="stable")
+        lr, lc, ll, dv = lr[o], lc[o], ll[o], dv[o]
+        levtab = tt[:, None] * np.exp(logr[:, None] * (np.arange(int(nthresh)) / nthresh))
+        sig1 = sig_c[lr, lc]
+        leaf_all = lut[ll]
+        act = np.arange(lr.size)  # pixels above the previous level (levels only rise)
+        above = np.zeros(reg_c.shape, np.uint8)
         for i in range(1, int(nthresh)):
-            level = tpix_img * np.exp(lr_img * (i / nthresh))
-            above = (reg_c & (det_c > level)).astype(np.uint8)
+            lev_a = levtab[ll[act], i]
+            keep_a = dv[act] > lev_a
+            above[lr[act], lc[act]] = keep_a
+            act, lev_a = act[keep_a], lev_a[keep_a]
+            if act.size < 2:
+                break
             ns, sub = cv2.connectedComponents(above, connectivity=8, ltype=cv2.CV_32S)
             if ns <= 2:
                 continue
-            sr, sc = np.nonzero(sub)
-            sl = sub[sr, sc]
-            area = np.bincount(sl, minlength=ns)
-            flux = np.bincount(sl, weights=det_c[sr, sc], minlength=ns)
-            speak = np.full(ns, -np.inf)
-            np.maximum.at(speak, sl, det_c[sr, sc])
-            # noise and level at each branch's peak
-            order = np.lexsort((-det_c[sr, sc], sl))
-            first = order[np.searchsorted(sl[order], np.arange(1, ns))]
-            pk_r, pk_c = sr[first], sc[first]
-            lvl_pk = level[pk_r, pk_c]
-            sig_pk = sig_c[pk_r, pk_c]
-            comp = lab_c[pk_r, pk_c]
-            parent_leaf = leaf_c[pk_r, pk_c]
+            s1 = sub[lr[act], lc[act]]
+            area = np.bincount(s1, minlength=ns)
+            flux = np.bincount(s1, weights=dv[act], minlength=ns)
+            first = np.zeros(ns, np.int64)
+            pos = np.arange(act.size)
+            first[s1[::-1]] = pos[::-1]  # last write wins: the brightest pixel of each branch
+            pk = first[1:]
+            comp = ll[act[pk]]
+            parent_leaf = leaf_all[act[pk]]
             signif = (
                 (area[1:] >= BRANCH_AREA)
                 & (flux[1:] >= cont * total[comp])
-                & (speak[1:] - lvl_pk >= PROMINENCE * sig_pk)
+                & (dv[act[pk]] - lev_a[pk] >= PROMINENCE * sig1[act[pk]])
                 & (parent_leaf > 0)
             )
             cnt = np.bincount(parent_leaf[signif], minlength=len(root_of))
@@ -234,9 +232,13 @@ def deblend(
             root_of.extend(np.asarray(root_of)[parent_leaf[go]].tolist())
             sub_new = np.zeros(ns, np.int64)
             sub_new[1:][go] = new_ids
-            # Pixels of split leaves: those in a significant branch take its new id, the rest 0.
-            in_split = split[leaf_c]
-            leaf_c = np.where(in_split, sub_new[sub], leaf_c)
+            # Pixels of split leaves: those in a significant branch take its new id, the
+            # rest (below this level, or in a dropped branch) become unassigned.
+            in_split = split[leaf_all]
+            leaf_all[in_split] = 0
+            leaf_all[act] = np.where(in_split[act], sub_new[s1], leaf_all[act])
+        leaf_c = np.zeros(reg_c.shape, np.int64)
+        leaf_c[lr, lc] = leaf_all
         # Grow the final leaves over the unassigned pixels of their own component.
         todo = reg_c & (leaf_c == 0)
         k8 = np.ones((3, 3), np.uint8)
