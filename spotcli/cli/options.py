@@ -9,10 +9,8 @@ from __future__ import annotations
 
 import click
 
-from spotcli.settings import BY_NAME, HDU, PATH, SETTINGS, WINDOW, Setting
-
-#: table formats of ``--format`` (spotcli.io.tables.FORMATS)
-TABLE_FORMATS = ("csv", "parquet", "fits", "ecsv")
+from spotcli.io.tables import FORMATS as TABLE_FORMATS
+from spotcli.settings import HDU, PATH, SETTINGS, WINDOW, Setting
 
 
 class NOrAuto(click.ParamType):
@@ -258,4 +256,4 @@ def size_type(ctx, param, value):
     return h, w
 
 
-__all__ = ["BY_NAME", "TABLE_FORMATS", "detection_options", "settings_from", "setting_option"]
+__all__ = ["TABLE_FORMATS", "detection_options", "settings_from", "setting_option"]
