@@ -490,3 +490,30 @@ def test_bad_pixels_masked_stay_on_the_corrected_crlb(method):
     cx, cy = crlb_xy(b, t.x, t.y, 1.2, 1.2, 5000.0, 110.0)
     r, u = rms_ratio([o["x"] - t.x, o["y"] - t.y], [cx, cy])
     assert r < 1.25 + 2 * u
+
+
+@pytest.mark.parametrize("method", ["gf", "mle"])
+def test_joint_fit_hostile_neighbours_never_crash(method):
+    """Neighbours on the spot itself, outside the window, more than max_group,
+    on a masked pixel, or on empty/NaN cutouts: NaN + FAILED or a fit, no crash."""
+    b, t = simulate_batch(8, (9, 9), sigma=1.2, flux=5000, background=10.0, camera=PAIR_CAM, seed=4)
+    nb = np.full((8, 6, 2), np.nan)
+    nb[0, 0] = (t.x[0], t.y[0])  # duplicate of the spot
+    nb[1, :2] = [(-3.0, 4.0), (12.0, 4.0)]  # outside the window
+    nb[2] = np.stack([np.arange(6) % 9, np.arange(6)[::-1] % 9], 1)  # more than max_group
+    nb[3, 0] = (0.0, 0.0)
+    b.mask[3, 0, 0] = False  # on a masked pixel
+    b.data[4] = 0.0
+    nb[4, 0] = (2.0, 2.0)  # empty cutout
+    b.mask[5] = False
+    nb[5, 0] = (2.0, 2.0)  # nothing valid
+    b.neighbors = nb
+    o = run(method, b, shape="elliptical")
+    assert o["x"].shape == (8,) and np.all(o["ncomp"] <= 4)
+    bad = ~np.isfinite(o["x"])
+    assert np.all(o["flag"][bad] & Flag.FAILED)
+    assert bad[4] and bad[5]
+    assert o["ncomp"][0] == 1  # a neighbour on the spot's own peak is ignored
+    good = ~bad
+    good[2] = False  # six spurious neighbours around the spot: only "no crash"
+    assert np.all(np.abs(o["x"][good] - t.x[good]) < 0.1)

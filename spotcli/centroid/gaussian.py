@@ -411,7 +411,10 @@ def _groups(batch, joint: bool, max_group: int, kmax: int):
     """Neighbours to fit jointly: ``(nbr (n, kmax-1, 2), ncomp (n,))``.
 
     The ``max_group - 1`` neighbours of ``batch.neighbors`` nearest the window
-    centre (the spot detection centred the cutout on), finite ones only.
+    centre (the spot's peak pixel: detection centres the cutout on it), finite
+    ones only. A neighbour peak within 1.5 px of it is ignored: two components
+    on one peak are degenerate (they split one spot into two offset halves),
+    and no deblender separates peaks that close.
     """
     n = batch.n
     h, w = batch.shape
@@ -421,7 +424,10 @@ def _groups(batch, joint: bool, max_group: int, kmax: int):
     if not joint or nb is None or nb.shape[1] == 0 or max_group < 2:
         return nbr, ncomp
     ok = np.all(np.isfinite(nb), axis=2)
-    d2 = np.where(ok, (nb[..., 0] - 0.5 * (w - 1)) ** 2 + (nb[..., 1] - 0.5 * (h - 1)) ** 2, np.inf)
+    with np.errstate(invalid="ignore"):
+        d2 = (nb[..., 0] - 0.5 * (w - 1)) ** 2 + (nb[..., 1] - 0.5 * (h - 1)) ** 2
+    ok &= d2 >= 1.5**2
+    d2 = np.where(ok, d2, np.inf)
     order = np.argsort(d2, axis=1, kind="stable")[:, : min(max_group, kmax) - 1]
     take = np.take_along_axis(nb, order[:, :, None], axis=1)
     good = np.take_along_axis(ok, order, axis=1)
