@@ -318,7 +318,7 @@ def detect(
     img: np.ndarray,
     background: Background,
     bad: np.ndarray | None = None,
-    threshold: float = 5.0,
+    threshold: float = 3.0,  # = spotcli.settings (tests/test_settings.py ties them)
     threshold_adu: float | None = None,
     smooth: bool = True,
     min_area: int = 5,
