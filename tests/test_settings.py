@@ -42,7 +42,11 @@ def test_every_setting_is_an_option_of_centroid_with_its_default():
         ({"read_noise": -1.0}, "read_noise", "must be >= 0, got -1"),
         ({"min_area": 2.5}, "min_area", "expects an integer, got 2.5"),
         ({"min_area": 9, "max_area": 4}, "min_area", "9 is larger than the maximum area 4"),
-        ({"background": "local"}, "background", "must be one of global, mesh, got 'local'"),
+        (
+            {"background": "local"},
+            "background",
+            f"must be one of {', '.join(BY_NAME['background'].bounds.choices)}, got 'local'",
+        ),
         ({"window": 8}, "window", "expects an odd integer >= 3 or 'auto', got '8'"),
         ({"deblend_nthresh": 0}, "deblend_nthresh", "must be in [1, 1024], got 0"),
         ({"smooth": "maybe"}, "smooth", "expects true/false, got 'maybe'"),
@@ -82,7 +86,7 @@ def test_check_frame_refuses_sizes_that_cannot_fit(kw, shape, where):
 def test_check_frame_accepts_what_fits():
     check_frame(Settings(window=99, margin=49), (100, 200))
     check_frame(Settings(background="mesh", back_size=200), (100, 200))
-    check_frame(Settings(back_size=100000), (100, 200))  # global background: box unused
+    check_frame(Settings(background="global", back_size=100000), (100, 200))  # box unused
 
 
 # Functions that repeat a setting's default in their signature: {function: {keyword: setting}}.
