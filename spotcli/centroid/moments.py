@@ -186,7 +186,7 @@ def _fcg_errors(out, batch, filled, filt, w, size):
     pixel ``k(i)`` (the window's median), so ``∂x/∂I_k = Σ_{i: k(i)=k, w_i>0}
     (c_i - x_c) / Σ w`` and ``var x = Σ_k var_k (Σ_{i→k} (c_i - x_c))² / (Σ w)²``.
     The threshold set and the median's choice of ``k(i)`` are held fixed;
-    ``var_k`` as :func:`pixel_variance` (computed in the kernel), 0 on masked pixels.
+    ``var_k`` from :func:`pixel_variance`, 0 on masked pixels.
     """
     with np.errstate(invalid="ignore"):
         xc = np.nan_to_num(out["x"] - batch.x0)
@@ -199,9 +199,7 @@ def _fcg_errors(out, batch, filled, filt, w, size):
         np.ascontiguousarray(filt, dtype=np.float64),
         np.ascontiguousarray(w, dtype=np.float64),
         np.ascontiguousarray(batch.mask),
-        np.ascontiguousarray(batch.background, dtype=np.float64),
-        np.ascontiguousarray(batch.noise, dtype=np.float64),
-        float(batch.camera.gain),
+        np.ascontiguousarray(pixel_variance(batch), dtype=np.float64),
         xc,
         yc,
         int(size) // 2,
@@ -222,7 +220,7 @@ def _fcg_kernel():
     from numba import njit
 
     @njit(cache=True, nogil=True)
-    def fcg_err(filled, filt, w, mask, bg, noise, gain, xc, yc, a):
+    def fcg_err(filled, filt, w, mask, pvar, xc, yc, a):
         n, h, wd = filled.shape
         vx = np.zeros(n)
         vy = np.zeros(n)
@@ -248,11 +246,10 @@ def _fcg_kernel():
                                 break
                         if found:
                             break
-            n2 = noise[s] ** 2
             for r in range(h):
                 for c in range(wd):
                     if mask[s, r, c] and (gx[r, c] != 0.0 or gy[r, c] != 0.0):
-                        var = n2 + max(filled[s, r, c] - bg[s], 0.0) / gain
+                        var = pvar[s, r, c]
                         vx[s] += gx[r, c] ** 2 * var
                         vy[s] += gy[r, c] ** 2 * var
         return vx, vy
