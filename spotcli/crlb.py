@@ -1,8 +1,8 @@
 """Cramér–Rao lower bound of a spot's position under the camera model.
 
 Numeric Fisher information of the pixel-integrated Gaussian model
-``mu = F·Ex·Ey + b`` (the same model as ``gf``/``mle``) with per-pixel noise
-variance from the camera::
+``mu = F·Ex·Ey + b`` (the same model as ``gf``/``mle``, from
+:mod:`spotcli.model`) with per-pixel noise variance from the camera::
 
     var_i [e⁻²] = mu_i [e⁻] (shot noise, if ``shot_noise``) + read_noise²
     I(θ)       = Σ_i ∂mu_i/∂θ ∂mu_i/∂θᵀ / var_i
@@ -12,7 +12,10 @@ Poisson ⊗ read-noise likelihood without the variance-derivative term, which
 equals the information of the shifted-Poisson model used by ``mle`` (Huang
 et al. 2013) and differs from the exact one by a few % only at very low
 counts. ``crlb = sqrt(diag(I⁻¹))`` for θ = (F, x, y, sx, sy, b) (widths
-free) or (F, x, y, b) (``fit_sigma=False``: widths known, the σ = 0.3 case).
+free) or (F, x, y, b) (``fit_sigma=False``: widths known, the σ = 0.3 case),
+(F, x, y, σ, b) for round fits, and (F, x, y, cxx, cyy, cxy, b) for the rotated
+elliptical model (:func:`fisher_rotated`). :func:`crlb_options` maps a fit's
+parameters to the matching options.
 
 :func:`mortensen_var` gives the Mortensen et al. 2010 closed form as an
 independent check. Package pixel convention: 0-based, pixel centres on
@@ -273,6 +276,24 @@ def add_crlb(batch, out: dict, **kwargs) -> dict:
     out["crlb_x"] = cx
     out["crlb_y"] = cy
     return out
+
+
+def crlb_options(method: str, params: dict | None) -> dict:
+    """Keyword arguments of :func:`add_crlb` that make the bound follow a fit's
+    own model: ``sampling`` from ``-p model=point`` and ``shape`` from
+    ``-p shape=round`` of ``gf``/``mle`` (the rotated model follows
+    ``sigma_xy`` in the output by itself). Other methods: the default model."""
+    params = params or {}
+    if method not in ("gf", "mle"):
+        return {}
+    opts = {}
+    if params.get("model") == "point":
+        opts["sampling"] = "point"
+    if params.get("shape") == "round":
+        opts["shape"] = "round"
+    if params.get("sigma") is not None:
+        opts["fit_sigma"] = False
+    return opts
 
 
 def mortensen_var(photons, sigma, background=0.0, pixel=1.0, em: bool = False) -> np.ndarray:

@@ -59,3 +59,25 @@ def test_add_crlb_any_method():
     g = add_crlb(b, run("gf", b))
     c = add_crlb(b, run("cg", b))
     np.testing.assert_allclose(c["crlb_x"], g["crlb_x"], rtol=0.05)
+
+
+def test_crlb_follows_the_fit_model_options():
+    """crlb_options maps gf/mle parameters to the bound's model; one free width
+    (round) bounds x no worse than two (axes), known widths no worse than one."""
+    from spotcli.crlb import add_crlb, crlb_options
+    from spotcli.simulate import simulate_batch
+
+    assert crlb_options("gf", {"model": "point", "shape": "round"}) == {
+        "sampling": "point",
+        "shape": "round",
+    }
+    assert crlb_options("mle", {"sigma": 1.0}) == {"fit_sigma": False}
+    assert crlb_options("cg", {"model": "point"}) == {}
+    b, t = simulate_batch(5, (9, 9), sigma=1.2, flux=5000, background=10.0, seed=1)
+    base = {"x": t.x, "y": t.y, "sigma_x": t.sigma_x, "sigma_y": t.sigma_y, "flux": t.flux}
+    base["background"] = np.full(5, 10.0)
+    axes = add_crlb(b, dict(base))["crlb_x"]
+    rnd = add_crlb(b, dict(base), shape="round")["crlb_x"]
+    known = add_crlb(b, dict(base), fit_sigma=False)["crlb_x"]
+    assert np.all(known <= rnd * (1 + 1e-12)) and np.all(rnd <= axes * (1 + 1e-12))
+    assert np.all(rnd < axes)
