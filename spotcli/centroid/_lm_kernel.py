@@ -16,6 +16,16 @@ One call fits every spot: a loop over spots inside the kernel, each with its
 own Levenberg–Marquardt damping and convergence test; the 6x6 normal equations
 are accumulated analytically (Gauss–Newton / Fisher scoring) and solved by
 Cholesky.
+
+:func:`lm_batch` is the hand-unrolled 6-parameter kernel of the default single
+axis-aligned fit (the speed-critical path). :func:`lm_general` fits the general
+model of the section below: joint groups of up to ``KMAX`` spots with a shared
+background and shape, and round or rotated elliptical shapes; its model and
+Jacobian are filled for all pixels in one call (:func:`_gmodel`), since
+per-pixel calls with array arguments cost more than the model. The profiles
+are the compiled twins of :func:`spotcli.model.axis_profile` and of the rotated
+density of :func:`spotcli.model.gauss_pixels` (checked against them by the
+noise-free tests in ``tests/test_gaussian.py``).
 """
 
 from __future__ import annotations

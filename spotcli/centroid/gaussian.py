@@ -25,6 +25,26 @@ cover ±2 sigma, i.e. it is smaller than the spot); a singular
 normal matrix at the solution. Hitting ``max_iter`` keeps the position and
 sets ``Flag.NOT_CONVERGED``.
 
+Shapes (``-p shape``): ``axes`` (default, σx and σy along the pixel axes),
+``round`` (one σ) and ``elliptical`` (a rotated Gaussian: the covariance
+``(σx², σy², σxy)`` is fitted, so a round spot is no singular case; the pixel
+integral is a ``quad`` x ``quad`` Gauss–Legendre rule inside each pixel; rows gain
+``a``, ``b`` (σ along the major/minor axis), ``theta`` (deg from +x toward +y,
+in (-90, 90]) and ``sigma_xy``; ``sigma_x``, ``sigma_y`` are the RMS widths along
+x and y).
+
+Joint fits of blends (issue 8): when ``batch.neighbors`` lists neighbour peaks
+in the window (detection's cutouts fill it), the spot and up to
+``max_group - 1`` neighbours (the nearest to the window centre; a peak within
+1.5 px of the spot's own is ignored) are fitted as one model, k Gaussians with
+one shared background and one shared shape, started at the neighbours' peaks
+(the spot's own start is the moment start over its Voronoi cell). The row
+reports the spot's parameters and ``ncomp``. Spots are grouped by k so each
+kernel call has one parameter count; a joint fit that fails outright is
+redone as a single fit. Interpretation: the shared PSF (one σ pair for the
+group) is the model a blended pair of stars obeys and gives the neighbour's
+pixels to the width estimate.
+
 Sigma collapse (undersampled spots, paper 001 regime, sigma ≈ 0.3): a
 free-width fit can drive a width to its lower bound ``sigma_min`` or make the
 normal matrix singular (a spot inside one pixel carries no width or position
