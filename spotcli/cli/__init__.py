@@ -128,10 +128,10 @@ def cli(ctx, config):
 for _cmd in (centroid, detect, methods_cmd, simulate, repeatability, calibrate, apply_cmd):
     cli.add_command(_cmd)
 from spotcli.cli.show import show  # noqa: E402
+from spotcli.cli.watch import watch  # noqa: E402
 
 cli.add_command(show)
-# Lab engineer: `watch` registers here:
-#   from spotcli.cli.watch import watch; cli.add_command(watch)
+cli.add_command(watch)
 
 
 def main() -> None:
