@@ -190,7 +190,7 @@ def test_angles_conversion():
     cmd = S.commanded_from_table(sw, "angles", focal_length_mm=25.0, pixel_um=5.3, angle_unit="rad")
     assert cmd["cmd_0"].to_numpy() == pytest.approx(25e3 * np.tan(theta) / 5.3)
     assert list(cmd["position"]) == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
-    with pytest.raises(S.CalibrationError, match="--focal-length-mm and --pixel-um"):
+    with pytest.raises(S.CalibrationError, match="--focal-length-mm and --pixel-size"):
         S.commanded_from_table(sw, "angles")
 
 

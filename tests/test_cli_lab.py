@@ -184,7 +184,7 @@ def test_repeatability_frames_through_pipeline(tmp_path):
     [
         STEP_ARGS,
         ["--positions", "{d}/positions.csv"],
-        ["--angles", "{d}/angles.csv", "--focal-length-mm", "25", "--pixel-um", "5.3"],
+        ["--angles", "{d}/angles.csv", "--focal-length-mm", "25", "--pixel-size", "5.3"],
     ],
 )
 def test_calibrate_then_apply(sweep_files, tmp_path, form):

@@ -240,7 +240,7 @@ def commanded_from_table(
                 f"needs turntable angle columns angle_x/angle_y (found: {', '.join(sweep.columns)})"
             )
         if not focal_length_mm or not pixel_um:
-            raise CalibrationError("angles need --focal-length-mm and --pixel-um")
+            raise CalibrationError("angles need --focal-length-mm and --pixel-size")
         scale = {"deg": np.pi / 180, "arcsec": np.pi / 180 / 3600, "rad": 1.0}[angle_unit]
         theta = sweep[cols].to_numpy(np.float64) * scale
         cmd = focal_length_mm * 1e3 * np.tan(theta) / pixel_um
