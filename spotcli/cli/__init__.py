@@ -26,7 +26,9 @@ from spotcli.cli.centroid import centroid, detect
 from spotcli.cli.errors import PipeClosed, describe
 from spotcli.cli.lab import apply_cmd, calibrate, repeatability
 from spotcli.cli.methods import methods_cmd
+from spotcli.cli.show import show
 from spotcli.cli.simulate import simulate
+from spotcli.cli.watch import watch
 from spotcli.errors import EXIT_OK, EXIT_USAGE, Interrupted, SpotcliError
 
 
@@ -125,13 +127,18 @@ def cli(ctx, config):
 
 
 # The commands, added explicitly (no import fallbacks: a missing module is an error).
-for _cmd in (centroid, detect, methods_cmd, simulate, repeatability, calibrate, apply_cmd):
+for _cmd in (
+    centroid,
+    detect,
+    methods_cmd,
+    simulate,
+    repeatability,
+    calibrate,
+    apply_cmd,
+    show,
+    watch,
+):
     cli.add_command(_cmd)
-from spotcli.cli.show import show  # noqa: E402
-from spotcli.cli.watch import watch  # noqa: E402
-
-cli.add_command(show)
-cli.add_command(watch)
 
 
 def main() -> None:
