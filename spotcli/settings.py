@@ -93,9 +93,9 @@ SETTINGS: tuple[Setting, ...] = (
     Setting(
         "background",
         str,
-        "global",
-        "Global clipped median, or a local mesh map like SExtractor.",
-        Bounds(choices=("global", "mesh")),
+        "auto",
+        "Global level, a local mesh map like SExtractor, or auto (mesh on a smooth gradient).",
+        Bounds(choices=("auto", "global", "mesh")),
     ),
     Setting("back_size", int, 64, "Mesh box size (px); at most the frame size.", Bounds(low=4)),
     Setting("back_filter", int, 3, "Median filter over the mesh (boxes).", Bounds(low=1)),

@@ -39,6 +39,12 @@ valid neighbours, a ``filter``×``filter`` median filter over the mesh, then
 bicubic interpolation to full resolution; the rms map is floored at the
 smallest mesh value (bicubic overshoot never makes it ≤ 0).
 
+``auto``: the mesh when it shows a smooth gradient (more than 10 % of the boxes
+off the global level by > 0.25 median box σ, none by > 10: sky gradients, vignetting of
+star-tracker lenses, where the global level lost 5-11 of 37 stars that SEP and
+DAOStarFinder agree on), else the global value (flat frames, and frames with an
+object larger than a box, e.g. a laser beam, that a mesh would subtract).
+
 Measured (benchmarks/detection.py, 1024² frames): σ within 2 % of the truth
 for 16-bit with offset, 8-bit with black level 0 (where the MAD σ was 0.4×
 and sep.Background's 0.6×), 12-bit with 0.4 ADU read noise (σ² + 1/12
@@ -277,8 +283,8 @@ def estimate_background(
 ) -> Background:
     """Background level and noise (see module docstring). Raises ValueError on
     a frame with no usable pixels. ``global_rms == 0`` only for a constant frame."""
-    if mode not in ("global", "mesh"):
-        raise ValueError(f"background mode must be 'global' or 'mesh', got '{mode}'")
+    if mode not in ("global", "mesh", "auto"):
+        raise ValueError(f"background mode must be 'global', 'mesh' or 'auto', got '{mode}'")
     vals = _subsample(img, bad)
     if vals.size == 0:
         raise ValueError("frame has no finite pixels")
@@ -294,6 +300,8 @@ def estimate_background(
         gmed = float(np.mean(vals)) if not np.isfinite(gmed) else gmed
     if mode == "global":
         return Background(gmed, grms, "global", gmed, grms, q)
+    if mode == "auto" and box > max(img.shape):
+        return Background(gmed, grms, "global", gmed, grms, q)
     from scipy.ndimage import median_filter
 
     if box < 4:
@@ -307,11 +315,34 @@ def estimate_background(
     if filter_size > 1:
         med = median_filter(med, size=filter_size, mode="nearest")
         sig = median_filter(sig, size=filter_size, mode="nearest")
+    if mode == "auto" and not _smooth_gradient(med, sig, gmed):
+        return Background(gmed, grms, "global", gmed, grms, q)
     h, w = img.shape
     level = _upsample(med, (h, w), box)
     floor = max(float(sig.min()), q / np.sqrt(12.0))
     rms = np.maximum(_upsample(sig, (h, w), box), floor)
     return Background(level, rms, "mesh", float(np.median(med)), float(np.median(sig)), q)
+
+
+#: ``auto``: the mesh is used when more than ``AUTO_FRACTION`` of the boxes deviate
+#: from the global level by > ``AUTO_MIN_DEV`` typical (median) box σ (5× the
+#: statistical error of a 64-px box level) ...
+AUTO_FRACTION = 0.1
+AUTO_MIN_DEV = 0.25
+#: ... and none by more than this many (larger: an object bigger than a box, e.g.
+#: a laser beam, which a mesh would subtract)
+AUTO_MAX_DEV = 10.0
+
+
+def _smooth_gradient(med: np.ndarray, sig: np.ndarray, gmed: float) -> bool:
+    """``auto`` mode's choice: a smooth sky gradient / vignetting (mesh) rather than
+    a flat background (global) or objects larger than a box (global)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dev = np.abs(med - gmed) / np.nanmedian(sig)
+    dev = dev[np.isfinite(dev)]
+    if dev.size < 4:
+        return False
+    return bool(np.mean(dev > AUTO_MIN_DEV) > AUTO_FRACTION and dev.max() < AUTO_MAX_DEV)
 
 
 def _upsample(mesh: np.ndarray, shape, box: int) -> np.ndarray:
