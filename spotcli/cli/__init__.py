@@ -104,6 +104,8 @@ def _silence_stdout() -> None:
 @click.group(
     cls=SpotGroup,
     context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100},
+    epilog="Exit codes: 0 every input processed (failed spots are data), 1 inputs skipped, "
+    "2 usage error (nothing written), 3 internal error, 130 interrupted.",
 )
 @click.version_option(__version__, prog_name="spotcli")
 @click.option(
