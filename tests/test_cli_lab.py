@@ -406,3 +406,22 @@ def test_csv_without_method_column_named_after_file(static_files, tmp_path):
     code, text = run(["repeatability", str(p), "-o", str(out), "-q"])
     assert code == 0, text
     assert set(pd.read_csv(out)["method"]) == {"other_tool"}
+
+
+def test_repeatability_reads_parquet_and_fits_tables(static_files, tmp_path):
+    """A centroid table in any --format is a table, not frames (a FITS binary table too)."""
+    from spotcli.io.tables import write_table
+
+    t = pd.read_csv(static_files / "cg.csv")
+    ref = None
+    for ext in ("parquet", "fits", "ecsv"):
+        p = tmp_path / f"cg.{ext}"
+        write_table(t, p)
+        out = tmp_path / f"tracks_{ext}.csv"
+        code, text = run(["repeatability", str(p), "-o", str(out), "-q"])
+        assert code == 0, text
+        s = pd.read_csv(out)
+        assert len(s) == 3
+        if ref is None:
+            ref = s
+        assert np.allclose(s["std_x"], ref["std_x"]) and np.allclose(s["x_mean"], ref["x_mean"])

@@ -30,6 +30,30 @@ def check_methods(names, param: str) -> None:
         )
 
 
+#: extensions that are always tables; FITS files are tables when they hold a binary table
+TABLE_EXTENSIONS = (".csv", ".parquet", ".pq", ".ecsv")
+FITS_EXTENSIONS = (".fits", ".fit", ".fts")
+
+
+def is_table(path) -> bool:
+    """``path`` names a centroid table (CSV, Parquet, ECSV, or a FITS file whose
+    data is a binary table, as ``spotcli centroid --format fits`` writes), not frames."""
+    p = os.fspath(path).lower()
+    if p.endswith(TABLE_EXTENSIONS):
+        return True
+    if not p.endswith(FITS_EXTENSIONS) or not os.path.isfile(path):
+        return False
+    try:
+        from astropy.io import fits
+
+        with fits.open(path, memmap=True, lazy_load_hdus=True) as hdul:
+            kinds = [type(h).__name__ for h in hdul]
+            primary_empty = not hdul[0].header.get("NAXIS", 0)
+    except Exception:  # unreadable: the frame reader reports it
+        return False
+    return primary_empty and "BinTableHDU" in kinds and "ImageHDU" not in kinds
+
+
 def read_centroids(path, fmt: str | None = None):
     """A centroid table (from ``spotcli centroid``) with numeric frame, x, y."""
     import pandas as pd

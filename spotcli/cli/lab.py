@@ -29,12 +29,11 @@ from spotcli.cli.options import (
 from spotcli.errors import EXIT_OK, EXIT_SKIPPED, CalibrationError, InputError, ParameterError
 from spotcli.settings import BY_NAME
 
-#: extensions read as centroid tables (FITS files are frames here)
-TABLE_EXTENSIONS = (".csv", ".parquet", ".pq", ".ecsv")
-
 
 def _are_tables(paths) -> bool:
-    kinds = {os.fspath(p).lower().endswith(TABLE_EXTENSIONS) for p in paths}
+    from spotcli.calibrate.inputs import is_table
+
+    kinds = {is_table(p) for p in paths}
     if len(kinds) > 1:
         raise ParameterError("inputs", "give either centroid tables or frames, not both")
     return kinds == {True}
