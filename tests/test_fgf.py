@@ -40,7 +40,8 @@ def fgf_reference(I, use, T=3.0):
             break
     xc, yc, m, n, lnA = res
     S = np.exp(lnA - m * (cc - xc) ** 2 - n * (rr - yc) ** 2)
-    snr = S / np.abs(v - S)
+    with np.errstate(divide="ignore"):  # an exact model pixel: SNR = inf, as the kernel
+        snr = S / np.abs(v - S)
     sel = list(np.flatnonzero(snr > T))
     rest = [j for j in np.argsort(-snr, kind="stable") if j not in sel]
     while True:

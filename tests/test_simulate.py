@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -81,7 +82,7 @@ def test_sequence_is_deterministic_and_static(tmp_path):
     assert ta.groupby("spot").x_true.nunique().eq(1).all()  # a static scene
     for f in a["files"]:
         other = f.replace("/a/", "/b/")
-        assert open(f, "rb").read() == open(other, "rb").read()
+        assert Path(f).read_bytes() == Path(other).read_bytes()
 
 
 def test_minimum_separation(tmp_path):
