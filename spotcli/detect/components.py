@@ -96,6 +96,8 @@ def detection_image(img, level, bad=None, smooth=True) -> np.ndarray:
     if smooth or not valid.all():
         kern = SEXTRACTOR_KERNEL
         num = cv2.filter2D(sub, cv2.CV_64F, kern, borderType=cv2.BORDER_REFLECT)
+        if valid.all():
+            return num
         den = cv2.filter2D(
             valid.astype(np.float64), cv2.CV_64F, kern, borderType=cv2.BORDER_REFLECT
         )
