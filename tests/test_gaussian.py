@@ -517,3 +517,18 @@ def test_joint_fit_hostile_neighbours_never_crash(method):
     good = ~bad
     good[2] = False  # six spurious neighbours around the spot: only "no crash"
     assert np.all(np.abs(o["x"][good] - t.x[good]) < 0.1)
+
+
+def test_err_of_joint_and_elliptical_fits_matches_their_scatter():
+    """err_x/err_y of the general kernel (camera-model sandwich for gf, inverse
+    Fisher for mle) against the Monte Carlo scatter. Measured (n = 2000):
+    0.97-1.04 for pairs at 4-5 px, 1.00-1.03 for rotated spots."""
+    b, x1, y1, *_ = pair_batch(500, 4.0, seed=9)
+    r, t = rotated_batch(500, 2e4, seed=5)
+    for method in ("gf", "mle"):
+        o = run(method, b)
+        for e, d in ((o["err_x"], o["x"] - x1), (o["err_y"], o["y"] - y1)):
+            assert np.median(e) / np.std(d) == pytest.approx(1.0, abs=0.15)
+        o = run(method, r, shape="elliptical")
+        for e, d in ((o["err_x"], o["x"] - t.x), (o["err_y"], o["y"] - t.y)):
+            assert np.median(e) / np.std(d) == pytest.approx(1.0, abs=0.15)
