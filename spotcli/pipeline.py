@@ -392,8 +392,8 @@ def _sources(inputs) -> tuple[list, list[str]]:
 
 def frame_counts(sources: list, hdu) -> list[int]:
     """Frames in each source from headers only (:func:`spotcli.io.frame_counts`:
-    FITS NAXIS3, TIFF page count, video frame count); the frame indices follow
-    these counts, so a skipped file leaves a gap."""
+    FITS NAXIS3, TIFF page count, video frame count; no frame is decoded). The
+    frame indices follow these counts, so a skipped file leaves a gap."""
     from spotcli import io
 
     return [max(int(c), 1) for c in io.frame_counts(sources, hdu)]
