@@ -137,72 +137,81 @@ def _dequantise(s: np.ndarray, q: float) -> np.ndarray:
     return s + q * frac
 
 
-def _quantiles(s: np.ndarray, n: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Linear-interpolated quantile ``p`` (m,) of each sorted row with ``n`` valid values."""
+def _quantiles(s: np.ndarray, n: np.ndarray, p: np.ndarray, start=0) -> np.ndarray:
+    """Linear-interpolated quantile ``p`` (m,) of the ``n`` values of each sorted row
+    that begin at index ``start``."""
     pos = np.clip(p * (n - 1), 0, np.maximum(n - 1, 0))
     i0 = np.floor(pos).astype(np.int64)
     i1 = np.minimum(i0 + 1, np.maximum(n - 1, 0))
     t = pos - i0
     r = np.arange(s.shape[0])
-    return s[r, i0] * (1 - t) + s[r, i1] * t
+    k = s.shape[1] - 1
+    return s[r, np.minimum(start + i0, k)] * (1 - t) + s[r, np.minimum(start + i1, k)] * t
 
 
 def robust_stats(
     cells: np.ndarray, q: float = 0.0, clip_lo: float = -np.inf, clip_hi: float = np.inf
 ) -> tuple[np.ndarray, np.ndarray]:
     """Level and σ of each row of ``cells`` (m, k) (NaN = not a sample); see the
-    module docstring. Rows that cannot be estimated get NaN."""
-    cells = np.array(cells, dtype=np.float64, copy=True)
-    m = cells.shape[0]
+    module docstring. Rows that cannot be estimated get NaN. Each row is sorted
+    once; the clipping rounds narrow an index window into the sorted row."""
+    s = np.sort(np.asarray(cells, dtype=np.float64), axis=1)  # NaN last
+    m, k = s.shape
+    sd = _dequantise(s, q)
+    idx = np.arange(k)
+    n_fin = np.isfinite(s).sum(axis=1)
+    below_clip = (s <= clip_lo).sum(axis=1)
+    below_sat = (s < clip_hi).sum(axis=1)
+    start = np.zeros(m, np.int64)
+    stop = n_fin.copy()
     level = np.full(m, np.nan)
     sig = np.full(m, np.nan)
     for it in range(3):
         if it:
             ok = np.isfinite(level) & (sig > 0)
-            lo = np.where(ok, level - 3 * sig, -np.inf)[:, None]
-            hi = np.where(ok, level + 3 * sig, np.inf)[:, None]
+            lo = np.where(ok, level - 3 * sig, -np.inf)
+            hi = np.where(ok, level + 3 * sig, np.inf)
             with np.errstate(invalid="ignore"):
-                cells[(cells < lo) | (cells > hi)] = np.nan
-        s = np.sort(cells, axis=1)
-        n = np.isfinite(s).sum(axis=1)
+                start = (s < lo[:, None]).sum(axis=1)
+                stop = (s <= hi[:, None]).sum(axis=1)
+        n = np.maximum(stop - start, 0)
         nn = np.maximum(n, 1)
-        f_lo = (s <= clip_lo).sum(axis=1) / nn
-        f_hi = (s >= clip_hi).sum(axis=1) / nn
-        sd = _dequantise(s, q)
+        f_lo = np.clip(below_clip - start, 0, None) / nn
+        f_hi = np.clip(stop - below_sat, 0, None) / nn
         p1 = np.maximum(_ndtr(_Z1), f_lo + 0.02)
         z1 = _ndtri(np.minimum(p1, 0.999))
         p2 = np.minimum(_ndtr(np.maximum(z1 + 1.0, 1.0)), 1.0 - f_hi - 0.02)
         usable = (n >= _MIN_PIX) & (p2 - p1 >= 0.1)
         p2 = np.where(usable, p2, np.minimum(p1 + 0.1, 0.999))
         z2 = _ndtri(p2)
-        q1 = _quantiles(sd, n, p1)
-        q2 = _quantiles(sd, n, p2)
+        q1 = _quantiles(sd, n, p1, start)
+        q2 = _quantiles(sd, n, p2, start)
         with np.errstate(invalid="ignore", divide="ignore"):
             sg = (q2 - q1) / (z2 - z1)
             lv = q1 - sg * z1
             # Fallback: clipped on both sides, or a degenerate quantile pair.
-            bad = usable & ~(sg > 0)
-            fb = ~usable | bad
-            if fb.any():
-                cnt = np.isfinite(cells[fb]).sum(axis=1)
-                mean = np.nanmean(cells[fb], axis=1) if cnt.any() else np.full(fb.sum(), np.nan)
-                std = np.nanstd(cells[fb], axis=1) if cnt.any() else np.full(fb.sum(), np.nan)
-                keep = cnt >= 2
-                lv[fb] = np.where(keep, mean, np.nan)
-                sg[fb] = np.where(keep, np.hypot(std, q / np.sqrt(12.0)), np.nan)
+            fb = ~usable | (usable & ~(sg > 0))
             # Sub-step noise (σ < 2q, unclipped): the bin interpolation is off by
             # ±13 % there; the clipped standard deviation of the quantised values
             # is σ² + q²/12 (Sheppard) and is used instead.
-            small = (q > 0) & (sg < 2 * q) & (f_lo < 0.02) & (f_hi < 0.02) & (n >= _MIN_PIX)
-            if small.any():
-                half = np.maximum(3 * sg[small], 1.5 * q)[:, None]
-                c = cells[small]
-                with np.errstate(invalid="ignore"):
-                    win = np.isfinite(c) & (np.abs(c - lv[small][:, None]) <= half)
-                k = np.maximum(win.sum(axis=1), 2)
-                mu = np.where(win, c, 0.0).sum(axis=1) / k
-                var = np.where(win, (c - mu[:, None]) ** 2, 0.0).sum(axis=1) / (k - 1)
-                sg[small] = np.sqrt(var)
+            small = ~fb & (q > 0) & (sg < 2 * q) & (f_lo < 0.02) & (f_hi < 0.02)
+            for rows, tight in ((fb, False), (small, True)):
+                if not rows.any():
+                    continue
+                c = s[rows]
+                win = (idx >= start[rows, None]) & (idx < stop[rows, None])
+                if tight:
+                    half = np.maximum(3 * sg[rows], 1.5 * q)[:, None]
+                    win &= np.abs(c - lv[rows][:, None]) <= half
+                cnt = win.sum(axis=1)
+                kk = np.maximum(cnt, 2)
+                mu = np.where(win, c, 0.0).sum(axis=1) / np.maximum(cnt, 1)
+                var = np.where(win, (c - mu[:, None]) ** 2, 0.0).sum(axis=1) / (kk - 1)
+                if tight:
+                    sg[rows] = np.sqrt(var)
+                else:
+                    lv[rows] = np.where(cnt >= 2, mu, np.nan)
+                    sg[rows] = np.where(cnt >= 2, np.hypot(np.sqrt(var), q / np.sqrt(12.0)), np.nan)
         level, sig = lv, sg
     if q > 0:
         sig = np.where(np.isfinite(sig), np.maximum(sig, q / np.sqrt(12.0)), sig)

@@ -57,24 +57,36 @@ def find_bad_pixels(
     filled = np.where(valid, a, lvl).astype(np.float32)
     g = max(float(gain), 1e-12)
     rms2 = np.asarray(rms, dtype=np.float32) ** 2
-    ex_v = filled - lvl
-    sig_v = np.sqrt(rms2 + np.maximum(ex_v, 0) / g)
-    kh = np.array([[0.5, 0.0, 0.5]], np.float32)
-    ring = np.ones((3, 3), np.uint8)
-    ring[1, 1] = 0
+    floor = k * np.sqrt(rms2)  # k·σ of the background: a lower bound of both tests
+
+    def at(a, r, c):
+        return a[r, c] if np.ndim(a) else np.full(r.shape, float(a), np.float32)
 
     def test(ref):
         # numpy 'reflect' = OpenCV BORDER_REFLECT_101 (an edge pixel is not its own neighbour)
-        med = cv2.medianBlur(np.pad(ref, 1, mode="reflect"), 3)[1:-1, 1:-1]
-        sig_m = np.sqrt(rms2 + np.maximum(med - lvl, 0) / g)
-        mean_h = cv2.filter2D(ref, cv2.CV_32F, kh, borderType=cv2.BORDER_REFLECT_101)
-        mean_v = cv2.filter2D(ref, cv2.CV_32F, kh.T, borderType=cv2.BORDER_REFLECT_101)
-        mean2 = np.minimum(mean_h, mean_v) - lvl
-        nbmax = cv2.dilate(ref, ring, borderType=cv2.BORDER_REFLECT_101)
-        hot = (filled - med > k * sig_v) & (mean2 < RHO_MIN * ex_v - 0.5 * np.sqrt(rms2))
-        hot &= filled >= nbmax  # a spike is the maximum of its 3×3 (not a spot's shoulder)
-        dead = med - filled > k * sig_m
-        return hot | dead, med
+        pad = np.pad(ref, 1, mode="reflect")
+        med = cv2.medianBlur(pad, 3)[1:-1, 1:-1]
+        r, c = np.nonzero(np.abs(filled - med) > floor)  # the few candidates
+        out = np.zeros(filled.shape, bool)
+        if r.size == 0:
+            return out, med
+        v, m = filled[r, c], med[r, c]
+        lv, s2 = at(lvl, r, c), at(rms2, r, c)
+        ex_v = v - lv
+        sig_v = np.sqrt(s2 + np.maximum(ex_v, 0) / g)
+        sig_m = np.sqrt(s2 + np.maximum(m - lv, 0) / g)
+        rp, cp = r + 1, c + 1
+        mean_h = 0.5 * (pad[rp, cp - 1] + pad[rp, cp + 1])
+        mean_v = 0.5 * (pad[rp - 1, cp] + pad[rp + 1, cp])
+        mean2 = np.minimum(mean_h, mean_v) - lv
+        nbmax = np.max(
+            [pad[rp + dr, cp + dc] for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc], axis=0
+        )
+        hot = (v - m > k * sig_v) & (mean2 < RHO_MIN * ex_v - 0.5 * np.sqrt(s2))
+        hot &= v >= nbmax  # a spike is the maximum of its 3×3 (not a spot's shoulder)
+        dead = m - v > k * sig_m
+        out[r, c] = hot | dead
+        return out, med
 
     # Two passes: the second judges every pixel against neighbours cleaned of the
     # first pass's outliers, so a hot pixel next to a spot's core does not make the

@@ -158,6 +158,10 @@ def deblend(
     mx = cv2.dilate(d32, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
     inside = labels > 0
     lm = inside & (d32 >= mx)
+    # A branch must rise PROMINENCE filtered-noise σ above a level >= the threshold:
+    # local maxima below that (noise bumps in a star's wings) cannot start one.
+    knoise = KERNEL_NOISE if smooth else 1.0
+    lm &= det >= thresh + PROMINENCE * knoise * noise
     nmax = np.bincount(labels[lm], minlength=nlab)
     cand = keep & (nmax >= 2)
     cand[0] = False
@@ -172,7 +176,6 @@ def deblend(
         det_c = det[r0:r1, c0:c1]
         t_c = thresh if np.ndim(thresh) == 0 else thresh[r0:r1, c0:c1]
         n_c = noise if np.ndim(noise) == 0 else noise[r0:r1, c0:c1]
-        knoise = KERNEL_NOISE if smooth else 1.0
         sig_c = knoise * np.sqrt(n_c**2 + np.maximum(det_c, 0.0) / max(gain, 1e-12))
         # Per-component peak, threshold at the peak and total flux.
         lr, lc = np.nonzero(reg_c)
@@ -281,7 +284,8 @@ def deblend(
 def _clean(det, labels, nlab, ids, area, t) -> np.ndarray:
     """Drop faint components explained by the wing of a large one (module docstring)."""
     big = ids[area[ids - 1] >= CLEAN_AREA]
-    if big.size == 0:
+    small = ids[area[ids - 1] < CLEAN_AREA]
+    if big.size == 0 or small.size == 0:
         return ids
     rows, cols = np.nonzero(labels)
     lab = labels[rows, cols]
@@ -294,25 +298,34 @@ def _clean(det, labels, nlab, ids, area, t) -> np.ndarray:
     sxx = np.bincount(lab, weights=wv * dx * dx, minlength=nlab) / np.maximum(m0, 1e-300)
     syy = np.bincount(lab, weights=wv * dy * dy, minlength=nlab) / np.maximum(m0, 1e-300)
     sxy = np.bincount(lab, weights=wv * dx * dy, minlength=nlab) / np.maximum(m0, 1e-300)
-    pk = np.full(nlab, -np.inf)
-    np.maximum.at(pk, lab, v)
-    order = np.lexsort((-v, lab))
-    first = order[np.searchsorted(lab[order], np.arange(1, nlab))]
+    order = np.argsort(-v, kind="stable")
+    first = np.zeros(nlab, np.int64)
+    first[lab[order][::-1]] = order[::-1]  # last write wins: each label's brightest pixel
+    first = first[1:]
     pr, pc = rows[first], cols[first]
+    pk = np.concatenate([[-np.inf], v[first]])
     tp = t if np.ndim(t) == 0 else t[pr, pc]
     tp = np.broadcast_to(tp, pr.shape)
     drop = np.zeros(nlab, bool)
-    small = ids[area[ids - 1] < CLEAN_AREA]
-    for c in big:
-        a, b, d = (CLEAN_INFLATE * q for q in (sxx[c], sxy[c], syy[c]))
-        det2 = a * d - b * b
-        if not det2 > 0:
-            continue
-        ex = pc[small - 1] - mx[c]
-        ey = pr[small - 1] - my[c]
+    from scipy.spatial import cKDTree
+
+    # (big, small) pairs within 6 wing σ of the big component's centre
+    reach = 6.0 * np.sqrt(CLEAN_INFLATE * np.maximum(sxx[big], syy[big]))
+    tree = cKDTree(np.c_[pc[small - 1], pr[small - 1]].astype(np.float64))
+    hits = tree.query_ball_point(np.c_[mx[big], my[big]], reach)
+    bi = np.repeat(big, [len(h) for h in hits])
+    if bi.size == 0:
+        return ids
+    si = small[np.concatenate([np.asarray(h, dtype=np.int64) for h in hits])]
+    a, b, d = (CLEAN_INFLATE * q[bi] for q in (sxx, sxy, syy))
+    det2 = a * d - b * b
+    ex = pc[si - 1] - mx[bi]
+    ey = pr[si - 1] - my[bi]
+    with np.errstate(invalid="ignore", divide="ignore"):
         r2 = (d * ex * ex - 2 * b * ex * ey + a * ey * ey) / det2
-        wing = pk[c] * np.exp(-0.5 * r2)
-        drop[small] |= (pk[small] < pk[c]) & (pk[small] - wing < tp[small - 1])
+        wing = pk[bi] * np.exp(-0.5 * r2)
+    hit = (det2 > 0) & (pk[si] < pk[bi]) & (pk[si] - wing < tp[si - 1])
+    drop[si[hit]] = True
     return ids[~drop[ids]]
 
 
