@@ -165,7 +165,7 @@ def deblend(
     nmax = np.bincount(labels[lm], minlength=nlab)
     cand = keep & (nmax >= 2)
     cand[0] = False
-    leaf = np.zeros((h, w), np.int64)
+    leaf_c = None
     root_of = [0]  # leaf id -> component id
     if cand.any() and nthresh > 1:
         region = cand[labels]
@@ -257,10 +257,9 @@ def deblend(
                 break
             leaf_c = np.where(okg, grown, leaf_c)
             todo &= ~okg
-        leaf[r0:r1, c0:c1] = leaf_c
     # Final label image: deblended leaves first (ids 1..), then untouched components.
     root_arr = np.asarray(root_of, dtype=np.int64)
-    used = np.unique(leaf[leaf > 0])
+    used = np.unique(leaf_c[leaf_c > 0]) if leaf_c is not None else np.empty(0, np.int64)
     split_comp = np.zeros(nlab, bool)
     split_comp[root_arr[used]] = True
     plain = np.flatnonzero(keep & ~split_comp)
@@ -271,13 +270,15 @@ def deblend(
     order = np.lexsort((np.abs(kind), roots))
     roots, kind = roots[order], kind[order]
     m = roots.size
-    leaf_lut = np.zeros(len(root_of), np.int64)
-    comp_lut = np.zeros(nlab, np.int64)
-    newid = np.arange(1, m + 1)
+    leaf_lut = np.zeros(len(root_of), np.int32)
+    comp_lut = np.zeros(nlab, np.int32)
+    newid = np.arange(1, m + 1, dtype=np.int32)
     leaf_lut[kind[kind > 0]] = newid[kind > 0]
     comp_lut[-kind[kind < 0]] = newid[kind < 0]
-    out = np.where(leaf > 0, leaf_lut[leaf], comp_lut[labels]).astype(np.int32)
-    out[(leaf == 0) & split_comp[labels]] = 0
+    out = comp_lut[labels]  # split components map to 0 here ...
+    if used.size:  # ... and their pixels take their leaf's id
+        sub = out[r0:r1, c0:c1]
+        sub[leaf_c > 0] = leaf_lut[leaf_c[leaf_c > 0]]
     return out, np.concatenate([[0], roots])
 
 
