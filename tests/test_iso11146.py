@@ -46,16 +46,58 @@ def test_t_hene_published(data_dir):
 
 
 def test_t_hene_pipeline(data_dir):
-    """Through detection and the auto window (bbox × 3): the beam's row within
-    1.5 px and 3 % of laserbeamsize."""
+    """Through detection and the auto window (bbox × 6): the beam's row.
+
+    With ``--no-hot-pixels`` the pixels are laserbeamsize's: its published
+    numbers within 1.5 px and 3 %. By default detection masks the 3 corrupt
+    pixels in the top-left corner (193, 210, 168 ADU among 0-5), which
+    laserbeamsize counts into its corner noise: the oracle is then
+    laserbeamsize on the frame with those pixels replaced (run here)."""
+    import cv2
+
     from spotcli.pipeline import execute
 
-    t = execute([str(data_dir / "laserbeamsize" / "t-hene.png")], "iso11146", output=None).table
-    ok = t[np.isfinite(t["x"])]
-    row = ok.loc[ok["npix"].idxmax()]
+    path = data_dir / "laserbeamsize" / "t-hene.png"
+
+    def beam(**kw):
+        t = execute([str(path)], "iso11146", output=None, jobs=1, **kw).table
+        ok = t[np.isfinite(t["x"])]
+        return ok.loc[ok["npix"].idxmax()]
+
+    row = beam(hot_pixels=False)
     assert np.hypot(row["x"] - 651.26, row["y"] - 491.84) < 1.5
     assert row["d_major"] == pytest.approx(368.74, rel=0.03)
     assert row["d_minor"] == pytest.approx(346.54, rel=0.03)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(float)
+    assert img[0, :3].min() > 150 and img[0, 3:6].max() < 10
+    img[0, :3] = img[0, 3:6].mean()
+    x, y, dmaj, dmin, _ = lbs_beam(img)
+    row = beam()
+    assert np.hypot(row["x"] - x, row["y"] - y) < 0.1
+    assert row["d_major"] == pytest.approx(dmaj, rel=0.002)
+    assert row["d_minor"] == pytest.approx(dmin, rel=0.002)
+    assert dmaj > 1.04 * 368.74  # the 3 pixels moved laserbeamsize's D4σ by > 4 %
+
+
+def test_bad_pixels_interpolated_and_others():
+    """Masked pixels inside the beam are interpolated (not dropped); ``others``
+    pixels are kept by default and dropped with others=exclude."""
+    rng = np.random.default_rng(9)
+    img = 10.0 + gauss((121, 121), 60.2, 59.7, 12.0, 8.0, 35.0) + rng.normal(0, 1.0, (121, 121))
+    ref = one(img)
+    mask = np.ones_like(img, dtype=bool)
+    mask[rng.integers(30, 90, 150), rng.integers(30, 90, 150)] = False  # scattered core pixels
+    mask[55:58, 62:66] = False  # and a hole
+    out = run("iso11146", from_cutouts(img, mask=mask))
+    assert out["d_major"][0] == pytest.approx(ref["d_major"], rel=0.003)
+    assert out["d_minor"][0] == pytest.approx(ref["d_minor"], rel=0.003)
+    assert abs(out["x"][0] - ref["x"]) < 0.02
+    b = from_cutouts(img + 500.0 * (np.hypot(*np.mgrid[-60:61, -60:61] - 20.0) < 3))
+    b.others = np.hypot(*np.mgrid[-60:61, -60:61] - 20.0)[None] < 4
+    inc = run("iso11146", b)
+    exc = run("iso11146", b, others="exclude")
+    assert exc["d_major"][0] == pytest.approx(ref["d_major"], rel=0.01)
+    assert inc["d_major"][0] > exc["d_major"][0] * 1.02
 
 
 def test_astigmatic_published(real_data_dir):

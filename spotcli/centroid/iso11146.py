@@ -15,11 +15,20 @@ axis in degrees from +x toward +y, in (-90, 90].
 
 Interpretations (not fixed by the standard):
 
-* The "image" of the standard is the spot's cutout (``--window auto``:
-  bounding box × 3 + margin, clipped by the frame): its corners are the corners
-  of the cutout's valid region, each ``corner_fraction`` of the side but at
-  least 3 px; pixels outside the frame, masked, or belonging to other detected
-  spots are left out of every sum.
+* The "image" of the standard is the spot's cutout. ``--window auto`` cuts
+  the detected bounding box × 6 + margin (``window_scale = 6``, clipped by the
+  frame): the integration area is 3 diameters and the background needs pixels
+  beyond it. With × 3 the cutout's corners sit in the wings of real beams and
+  the D4σ came out up to 35 % above laserbeamsize on the whole frame (t-348mm);
+  with × 6 the single-beam frames of ../shared/data/real/laserbeamsize agree to
+  < 0.05 px and < 0.3 %. The corners are those of the cutout's valid region,
+  each ``corner_fraction`` of the side but at least 3 px.
+* Pixels of other detections in the window are kept (``others=include``): the
+  standard integrates everything in the area, and on beam frames the "other
+  detections" are fringes, streak pieces and deblended parts of the beam;
+  ``others=exclude`` drops them (several spots per frame). Pixels outside the
+  frame stay out of every sum; masked pixels inside it (``--mask``, hot pixels)
+  are interpolated from their neighbours.
 * The first estimate uses the background-subtracted image with pixels below
   ``nT·σ`` set to 0 (as laserbeamsize does); the iterations keep negative
   values (ISO 11146-3: the noise must average out).
@@ -27,9 +36,11 @@ Interpretations (not fixed by the standard):
   (0.3 %: about laserbeamsize's 1 px on a 350 px beam, and scale-free for small
   spots); after ``max_iter`` rounds, or a round whose moments are invalid
   (negative weights won), the last valid values are kept and ``NOT_CONVERGED`` set.
-  On a beam that fills the frame the iteration need not settle: the area then
-  swings with the azimuth of a nearly round beam; the first round that moves by
-  less than the tolerance ends it.
+  Measured: on t-hene (a nearly round beam whose 3-diameter area is taller than
+  the frame) the iteration never settles but cycles with period 4 through
+  azimuths 12°, 80°, −22°, −80° (D4σ 306-373 px); laserbeamsize's published
+  368.7 / 346.5 px is its 24th round (its ``max_iter = 25``), hence the same
+  default cap here, and the row is flagged ``NOT_CONVERGED``.
 * ``CLIPPED`` is also set when the integration area reaches past the cutout's
   valid pixels (the frame edge, or a window too small for 3 diameters).
 * ``ellipticity`` is ISO's ``d_minor / d_major`` (1 = round), not SExtractor's
@@ -117,9 +128,37 @@ def _corners(valid, fraction):
     return in_r[:, :, None] & in_c[:, None, :] & valid
 
 
-def _background(batch, valid, method, fraction, nt):
+def _fill_bad(data, mask, rounds: int = 8):
+    """Masked pixels inside the frame replaced by the mean of their valid 3×3
+    neighbours, grown inwards for holes. Interpretation: defective pixels are
+    interpolated, not dropped, since a dropped pixel inside the beam biases the
+    moments (dropping the 307 pixels detection masks in the astigmatic beam's core
+    moved D4σ by +1.9 / +3.5 %; filled, the result is within 0.3 % of laserbeamsize).
+
+    A masked pixel is "inside the frame" when its row and its column both hold
+    valid pixels (pixels beyond the frame edge fill whole rows or columns of the
+    cutout); those stay masked. Returns ``(data, valid)`` copies.
+    """
+    from scipy.ndimage import uniform_filter
+
+    valid = mask.copy()
+    hole = ~mask & mask.any(axis=2, keepdims=True) & mask.any(axis=1, keepdims=True)
+    if not hole.any():
+        return data, valid
+    d = np.where(mask, data, 0.0)
+    for _ in range(rounds):
+        s = uniform_filter(d, size=(1, 3, 3), mode="constant")
+        c = uniform_filter(valid.astype(np.float64), size=(1, 3, 3), mode="constant")
+        fill = hole & ~valid & (c > 1e-9)
+        if not fill.any():
+            break
+        d = np.where(fill, s / np.where(c > 1e-9, c, 1.0), d)
+        valid = valid | fill
+    return d, valid
+
+
+def _background(batch, valid, method, fraction, nt, d):
     """Per-spot background level and noise σ (ISO/TR 11146-3 §3.4.2)."""
-    d = batch.data
     if method == "detect":
         return batch.background.copy(), batch.noise.copy()
     cm = _corners(valid, fraction)
@@ -162,17 +201,34 @@ def _background(batch, valid, method, fraction, nt):
         ),
         Param("k", 3.0, "integration area size in beam diameters (ISO: 3)", low=0, low_open=True),
         Param("nT", 3.0, "un-illuminated threshold in corner noise σ (ISO/TR 11146-3: 2-4)", low=0),
-        Param("corner_fraction", 0.035, "corner size as a fraction of the cutout side (2-5 %)", low=0, high=0.5, low_open=True, high_open=True),
-        Param("tol", 0.003, "convergence: centre and diameters change by < tol × d_major", low=0, low_open=True),
-        Param("max_iter", 24, "rounds cap (laserbeamsize: 24 after its first estimate)", int, low=1),
+        Param(
+            "corner_fraction",
+            0.035,
+            "corner size as a fraction of the cutout side (2-5 %)",
+            low=0,
+            high=0.5,
+            low_open=True,
+            high_open=True,
+        ),
+        Param(
+            "tol",
+            0.003,
+            "convergence: centre and diameters change by < tol × d_major",
+            low=0,
+            low_open=True,
+        ),
+        Param(
+            "max_iter", 24, "rounds cap (laserbeamsize: 24 after its first estimate)", int, low=1
+        ),
     ),
-    window_scale=3.0,
+    window_scale=6.0,
 )
 def iso11146(
     batch,
     background="iso",
     area="rect",
     k=3.0,
+    others="include",
     nT=3.0,
     corner_fraction=0.035,
     tol=0.003,
@@ -195,11 +251,11 @@ def iso11146(
     h, w = batch.shape
     xs = np.arange(w, dtype=np.float64)
     ys = np.arange(h, dtype=np.float64)
-    valid = batch.mask.copy()
-    if batch.others is not None:
+    data, valid = _fill_bad(batch.data, batch.mask)
+    if others == "exclude" and batch.others is not None:
         valid &= ~batch.others
-    bg, sig = _background(batch, valid, background, corner_fraction, nT)
-    e = np.where(valid, batch.data - bg[:, None, None], 0.0)
+    bg, sig = _background(batch, valid, background, corner_fraction, nT, data)
+    e = np.where(valid, data - bg[:, None, None], 0.0)
     # first estimate: pixels within nT·σ of the background set to 0
     e0 = np.where(e >= (nT * sig)[:, None, None], e, 0.0)
     p, xc, yc, sxx, syy, sxy = _moments(e0, xs, ys)
