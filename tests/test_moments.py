@@ -150,3 +150,42 @@ def test_iwcog_default_weight_does_not_pixel_lock_undersampled_spots():
     )
     out = run("iwcog", batch)
     assert np.max(np.abs(out["x"] - truth.x)) < 0.1
+
+
+def test_moments_mask_other_spots_and_fill_isolated_bad_pixels():
+    """issue 8: ``batch.others`` pixels are excluded (same as masking them by hand), and a
+    masked pixel with >= 3 valid edge neighbours takes their mean (a plain reference)."""
+    from spotcli.batch import SpotBatch
+    from spotcli.centroid.moments import isolated
+
+    rng = np.random.default_rng(0)
+    data = rng.normal(100.0, 3.0, (2, 11, 11))
+    yy, xx = np.mgrid[0:11, 0:11]
+    data += 500 * np.exp(-((xx - 5.2) ** 2 + (yy - 4.9) ** 2) / 2.88)
+    data[:, 1:4, 8:11] += 300.0  # a neighbour in the corner
+    others = np.zeros((2, 11, 11), bool)
+    others[:, 1:4, 8:11] = True
+
+    def batch(mask, oth=None):
+        return SpotBatch(data, 0, 0, mask, 100.0, 3.0, data.max(), 10, 0, others=oth)
+
+    full = np.ones((2, 11, 11), bool)
+    by_hand = run("cg", batch(full & ~others))
+    via_others = run("cg", batch(full, others))
+    np.testing.assert_allclose(via_others["x"], by_hand["x"])
+    np.testing.assert_allclose(via_others["y"], by_hand["y"])
+    assert not np.allclose(run("cg", batch(full))["x"], by_hand["x"])
+    # one bad pixel in the core: filled from its four neighbours
+    hole = full.copy()
+    hole[:, 5, 5] = False
+    filled = data.copy()
+    filled[:, 5, 5] = (data[:, 4, 5] + data[:, 6, 5] + data[:, 5, 4] + data[:, 5, 6]) / 4
+    b = isolated(batch(hole))
+    np.testing.assert_allclose(b.data[:, 5, 5], filled[:, 5, 5])
+    assert b.mask.all()
+    ref = SpotBatch(filled, 0, 0, True, 100.0, 3.0, data.max(), 10, 0)
+    np.testing.assert_allclose(run("cg", batch(hole))["x"], run("cg", ref)["x"])
+    # a clipped window edge (at most one valid edge neighbour) stays masked
+    edge = full.copy()
+    edge[:, :, :2] = False
+    assert not isolated(batch(edge)).mask[:, :, :2].any()
