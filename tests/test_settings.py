@@ -94,7 +94,8 @@ def _repeats():
     from spotcli.detect import background, components, cutouts
 
     return [
-        (background.estimate_background, {"mode": "background", "box": "back_size"}),
+        # (its mode="global" is the primitive's own choice, not a copy of --background auto)
+        (background.estimate_background, {"box": "back_size"}),
         (background.estimate_background, {"filter_size": "back_filter"}),
         (cutouts.cut_batches, {"window": "window", "margin": "margin"}),
         (cutouts.window_sizes, {"margin": "margin"}),
