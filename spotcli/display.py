@@ -78,10 +78,34 @@ def _norm(data):
     lo, hi = ZScaleInterval().get_limits(finite)
     if not hi > lo:  # flat frames: min/max
         lo, hi = float(finite.min()), float(finite.max()) + 1e-9
-    # zscale clips a bright beam's core; extend the top to the brightest pixel so that
-    # the asinh stretch compresses rather than saturates it
-    hi = max(hi, float(np.percentile(finite, 99.9)))
+    # zscale clips bright spots and beams; the top goes to the brightest pixel and the
+    # asinh stretch (linear below ~a of the range, logarithmic above) keeps both the
+    # faint spots and the structure of bright cores visible
+    top = float(finite.max())
+    if top > hi:
+        return ImageNormalize(
+            vmin=lo, vmax=top, stretch=AsinhStretch(_asinh_a((hi - lo) / (top - lo))), clip=True
+        )
     return ImageNormalize(vmin=lo, vmax=hi, stretch=AsinhStretch(0.1), clip=True)
+
+
+def _asinh_a(v: float, level: float = 0.3) -> float:
+    """The asinh softening ``a`` that shows the zscale top ``v`` (a fraction of the full
+    range) at display level ``level``: ``asinh(v/a) / asinh(1/a) = level``. The left
+    side falls from 1 (a → 0) to ``v`` (a → ∞); bisection in log a."""
+
+    def f(a):
+        return np.arcsinh(v / a) / np.arcsinh(1 / a) - level
+
+    lo, hi = 1e-6, 10.0
+    if f(hi) > 0:  # v is already above the level: nearly linear
+        return hi
+    if f(lo) < 0:
+        return lo
+    for _ in range(60):
+        mid = np.sqrt(lo * hi)
+        lo, hi = (mid, hi) if f(mid) > 0 else (lo, mid)
+    return float(np.sqrt(lo * hi))
 
 
 def show(
@@ -158,9 +182,10 @@ def show(
         extent=(-0.5, w - 0.5, h - 0.5, -0.5),
     )
     x, y = _positions(sel)
-    cls = _classes(
+    flags = (
         sel["flag"].to_numpy(np.int64) if "flag" in sel.columns else np.zeros(len(sel), np.int64)
     )
+    cls = _classes(flags)
     sa, sb, ang = _shape_params(sel)
     lw = 0.9 if len(sel) < 300 else 0.5
     drawn = np.isfinite(x) & np.isfinite(y)
@@ -178,6 +203,19 @@ def show(
         )
     if drawn.sum() <= 2000:
         ax.plot(x[drawn], y[drawn], "+", ms=4, mew=0.6, color="#00bfff", alpha=0.9)
+    big = drawn & (sa > 0.02 * max(h, w))  # beams: draw the principal axes too
+    for i in np.flatnonzero(big)[:50]:
+        t = np.radians(ang[i])
+        for r, tt in ((sa[i], t), (sb[i], t + np.pi / 2)):
+            dx, dy = r * np.cos(tt), r * np.sin(tt)
+            ax.plot(
+                [x[i] - dx, x[i] + dx],
+                [y[i] - dy, y[i] + dy],
+                "-",
+                lw=0.6,
+                color=COLORS[cls[i]],
+                alpha=0.8,
+            )
     ax.set_xlim(-0.5, w - 0.5)
     ax.set_ylim(h - 0.5, -0.5)
     ax.set_xlabel("x (column, px)")
@@ -187,6 +225,11 @@ def show(
         m = cls == c
         if m.any():
             label = f"{LABELS[c]}: {int(m.sum())}"
+            if c == "warning":
+                bits = int(np.bitwise_or.reduce(flags[m])) & ~int(Flag.FAILED)
+                names = describe(bits).lower().split("|")
+                if 0 < len(names) <= 3:
+                    label = f"{LABELS[c]} ({', '.join(names)}): {int(m.sum())}"
             if c == "failed" and (m & ~drawn).any():
                 label += f" ({int((m & ~drawn).sum())} not drawn)"
             handles.append(
