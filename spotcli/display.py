@@ -340,6 +340,9 @@ def _save_fixed(fig, path, dpi) -> None:
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=dpi)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600
         os.replace(tmp, path)
     except (OSError, ValueError) as exc:
         raise OutputError(path, f"cannot write the picture ({exc})") from None

@@ -37,6 +37,9 @@ def _save(fig, path) -> None:
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=120)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600
         os.replace(tmp, path)
     except (OSError, ValueError) as exc:
         raise PlotError(f"{path}: cannot write the plot ({exc})") from None
