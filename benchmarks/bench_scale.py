@@ -146,7 +146,7 @@ def main():
     try:
         folder = os.path.join(tmp, "frames")
         frames = make_frames(folder, a.frames)
-        sep = sep_fps(frames)
+        sep = sep_fps(frames)  # the 8 distinct frames (the files repeat them)
         rows.append({"run": "SEP Background+extract, in-process, 1 core", "frames_per_s": sep})
         variants = [
             ("in-process detect+cg, 1 core, defaults", {}),

@@ -777,7 +777,16 @@ def execute(
         job.schema.update(x_corr="float64", y_corr="float64")
     result.columns = list(job.schema)
 
-    meta = {"method": result.method, **{k: v for k, v in result.settings.items()}}
+    from spotcli import __version__
+
+    meta = {
+        "spotcli": __version__,
+        "method": result.method,
+        "method_params": result.method_params,
+        "settings": result.settings,
+        **({"tuning": result.tuning} if result.tuning else {}),
+        **{k: v for k, v in result.settings.items() if v is not None},  # FITS keywords
+    }
     writer = None
     if output is not None:
         from spotcli.io.tables import open_table
@@ -797,6 +806,7 @@ def execute(
     dead: set[str] = set()
     det_warned = False
     done = 0
+    count_of = dict(zip(names, counts, strict=True))
     old = _install_signals()
     stack = contextlib.ExitStack()
     try:
@@ -812,11 +822,14 @@ def execute(
                     if fo.file not in dead:
                         dead.add(fo.file)
                         result.skipped.append(fo)
+                        # the progress bar still reaches its total
+                        done += max(count_of.get(fo.file, 1) - (fo.frame_in_file or 0), 0)
                     continue
                 if fo.file in dead:
                     continue
                 if fo.skip is not None:
                     result.skipped.append(io.Skipped(fo.file, fo.skip, fo.frame_in_file))
+                    done += 1
                     continue
                 if fo.warning and not det_warned:
                     det_warned = True  # one detection warning per run
