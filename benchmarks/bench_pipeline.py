@@ -1,4 +1,5 @@
-"""Pipeline speed: detect + cg on a 1024x1024 uint16 frame with 400 spots (sigma 1.2),
+"""Pipeline speed: detect + cg (``pipeline.process_frame``, the per-frame function every
+run uses) on a 1024x1024 uint16 frame with 400 spots (sigma 1.2),
 beside SEP (Background + extract) and photutils (detect_sources + SourceCatalog) on the
 same frames in the same process.
 
@@ -20,8 +21,6 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from spotcli.batch import Camera  # noqa: E402
-from spotcli.centroid import run  # noqa: E402
-from spotcli.detect import cut_batches, detect, estimate_background  # noqa: E402
 from spotcli.simulate import expose, place_spots, render_frame  # noqa: E402
 
 SHAPE = (1024, 1024)
@@ -39,14 +38,24 @@ def make_frames(n=5, seed=0):
     return frames
 
 
-def spotcli_frame(img, mode="global"):
-    data = img.astype(np.float64)
-    bg = estimate_background(data, mode=mode)
-    det = detect(data, bg, threshold=5.0, min_area=5)
-    n = 0
-    for _, batch in cut_batches(data, det, bg, window=7, saturation=65535):
-        n += np.isfinite(run("cg", batch)["x"]).sum()
-    return n
+_JOBS: dict = {}
+
+
+def spotcli_frame(img, **settings):
+    """One frame through ``pipeline.process_frame`` (detection with the given
+    settings, default ones otherwise, then cg and the shape/photometry columns)."""
+    from spotcli import io
+    from spotcli.pipeline import Job, _probe_schema, process_frame
+    from spotcli.settings import Settings
+
+    key = tuple(sorted(settings.items()))
+    if key not in _JOBS:
+        job = Job(Settings(**settings), "cg", {}, io.Calibration.load(), None, {}, False)
+        job.schema = _probe_schema(job, None)
+        _JOBS[key] = job
+    frame = io.Frame(img.astype(np.float64), "mem", 0, 0, {}, 65535.0)
+    out = process_frame(frame, _JOBS[key])
+    return int(np.isfinite(out.cols["x"]).sum()) if out.cols else 0
 
 
 def sep_frame(img):
@@ -73,12 +82,17 @@ def photutils_frame(img):
 
 
 def spotcli_mesh_frame(img):
-    return spotcli_frame(img, "mesh")
+    return spotcli_frame(img, background="mesh")
+
+
+def spotcli_plain_frame(img):
+    return spotcli_frame(img, smooth=False, deblend=False, hot_pixels=False, background="global")
 
 
 PEERS = {
-    "spotcli detect+cg": spotcli_frame,
+    "spotcli detect+cg, default settings": spotcli_frame,
     "spotcli detect+cg, mesh background": spotcli_mesh_frame,
+    "spotcli detect+cg, global background, no smooth/deblend/hot pixels": spotcli_plain_frame,
     "SEP Background+extract": sep_frame,
     "photutils detect_sources+SourceCatalog": photutils_frame,
 }

@@ -52,8 +52,9 @@ _RSS = (
     "except SystemExit as e:\n"
     "    code = e.code\n"
     "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1]\n"
-    "kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss\n"
-    "print('PEAK_RSS_KB', hwm, kids, file=sys.stderr)\n"
+    "me, ch = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)\n"
+    "cpu = me.ru_utime + me.ru_stime, ch.ru_utime + ch.ru_stime\n"
+    "print('PEAK_RSS_KB', hwm, ch.ru_maxrss, *cpu, file=sys.stderr)\n"
 )
 
 
@@ -117,7 +118,7 @@ def inprocess_fps(frames, method="cg", repeat=3, **settings):
 
 def cli_run(folder, out, *args, repeat=1):
     """Wall time and peak RSS of ``spotcli centroid folder -o out args``."""
-    best, rss, wrss = np.inf, 0, 0
+    best, rss, wrss, cpu = np.inf, 0, 0, (np.inf, np.inf)
     cmd = [sys.executable, "-c", _RSS, "centroid", folder, "-o", out, "-q", *args]
     for _ in range(repeat):
         t = time.perf_counter()
@@ -128,9 +129,11 @@ def cli_run(folder, out, *args, repeat=1):
         best = min(best, dt)
         for line in p.stderr.splitlines():
             if line.startswith("PEAK_RSS_KB"):
-                rss = max(rss, int(line.split()[1]))
-                wrss = max(wrss, int(line.split()[2]))
-    return best, (rss / 1024, wrss / 1024)
+                f = line.split()
+                rss, wrss = max(rss, int(f[1])), max(wrss, int(f[2]))
+                if float(f[3]) + float(f[4]) < sum(cpu):
+                    cpu = (float(f[3]), float(f[4]))
+    return best, (rss / 1024, wrss / 1024, cpu)
 
 
 def main():
@@ -162,7 +165,7 @@ def main():
             fps, n = inprocess_fps(frames, **kw)
             rows.append({"run": name, "frames_per_s": fps, "spots_per_frame": n})
         out = os.path.join(tmp, "out.csv")
-        ref = None
+        ref, cpu1 = None, np.nan
         runs = [("1", []), ("2", []), ("auto", [])]
         if not a.no_dask:
             runs.append(("2", ["--scheduler", "local"]))
@@ -171,12 +174,21 @@ def main():
             data = open(out, "rb").read()
             ref = data if ref is None else ref
             label = f"CLI --jobs {jobs}" + (" --scheduler local" if extra else "")
+            n = usable_cores() if jobs == "auto" else int(jobs)
             if jobs == "auto":
-                label += f" ({usable_cores()})"
+                label += f" ({n})"
+            main_cpu, work_cpu = rss[2]
+            total = main_cpu + work_cpu
+            cpu1 = cpu1 if jobs != "1" else total
             rows.append(
                 {
                     "run": label,
                     "frames_per_s": a.frames / dt,
+                    "cpu_s": total,
+                    "main_cpu_s": main_cpu,
+                    # what the run would give on an idle machine: the CPU work spread
+                    # over min(jobs, cores) cores, or the main process's share if larger
+                    "idle_speedup_est": cpu1 / max(main_cpu, total / min(n, usable_cores())),
                     "peak_rss_mb": rss[0],
                     "worker_rss_mb": rss[1],
                     "identical_bytes": data == ref,
