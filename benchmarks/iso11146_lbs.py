@@ -1,6 +1,7 @@
 """iso11146 against laserbeamsize's ``beam_size`` on the real laser-beam frames.
 
-python benchmarks/iso11146_lbs.py [REAL_DATA_DIR]   # markdown to stdout, results/iso11146_lbs.{csv,md}
+python benchmarks/iso11146_lbs.py [REAL_DATA_DIR] [--no-hot-pixels]
+    # markdown to stdout, results/iso11146_lbs[_nohot].{csv,md}
 
 Two ways per frame, both against ``lbs.beam_size(frame)`` (the ISO procedure on
 the whole frame, run here in the same process):
@@ -101,7 +102,8 @@ def main(real: Path, **settings) -> None:
     df = pd.DataFrame(rows)
     out = HERE / "results"
     out.mkdir(exist_ok=True)
-    df.to_csv(out / "iso11146_lbs.csv", index=False)
+    tag = "_nohot" if settings.get("hot_pixels") is False else ""
+    df.to_csv(out / f"iso11146_lbs{tag}.csv", index=False)
     lines = [
         "| file | lbs centre | lbs d_major / d_minor | whole frame: Δcentre px, Δd % | "
         "pipeline: spots, Δcentre px, Δd % | hot px | vs lbs on the cleaned frame |"
@@ -120,7 +122,7 @@ def main(real: Path, **settings) -> None:
             f"{r['time_iso_s'] / r['time_lbs_s']:.2f} |"
         )
     text = "\n".join(lines)
-    (out / "iso11146_lbs.md").write_text(text + "\n")
+    (out / f"iso11146_lbs{tag}.md").write_text(text + "\n")
     print(text)
 
 
