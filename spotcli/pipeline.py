@@ -363,11 +363,10 @@ def _probe_schema(job: Job, first) -> dict:
     fr = Frame(img, "probe", 0, 0, {}, np.inf)
     got = process_frame(fr, probe)
     cols = dict(got.cols or {})
-    if not cols:
-        n = 0
-        cols = {k: np.empty(0, dtype=SCHEMA[k].dtype) for k in COLUMNS}
-    else:
-        n = got.n
+    n = got.n
+    if not n:  # settings under which the synthetic spot is not detected: the method alone
+        cols = _probe_method(job)
+        n = len(cols["x"])
     if first is not None:
         extra = _sky_time(first, job, {"x": np.zeros(1), "y": np.zeros(1)}, 1, FrameOut(0, "", 0))
         cols.update(extra)
@@ -376,6 +375,39 @@ def _probe_schema(job: Job, first) -> dict:
             cols[k] = np.asarray(v).astype(SCHEMA[k].dtype) if n else np.empty(0, SCHEMA[k].dtype)
     names = COLUMNS + [k for k in cols if k not in COLUMNS]
     return {k: str(np.asarray(cols[k]).dtype) if k in cols else SCHEMA[k].dtype for k in names}
+
+
+def _probe_method(job: Job) -> dict:
+    """The columns of one synthetic cutout through the method (as ``registry.check``
+    builds it), for when the synthetic frame yields no detection."""
+    from spotcli.batch import from_cutouts
+
+    yy, xx = np.mgrid[0:9, 0:9]
+    spot = 10.0 + 1e3 * np.exp(-((xx - 4.2) ** 2 + (yy - 3.9) ** 2) / 2.0)
+    batch = from_cutouts(spot, background=10.0, noise=1.0)
+    cols = {k: np.zeros(1, dtype=SCHEMA[k].dtype) for k in COLUMNS if SCHEMA[k].dtype != "object"}
+    cols["parent"] = np.zeros(1, dtype=np.int64)
+    out: dict = {}
+    try:
+        if job.method is not None:
+            from spotcli.centroid import run
+
+            out = run(job.method, batch, **job.params)
+            if job.settings.crlb:
+                from spotcli.crlb import add_crlb
+
+                out = add_crlb(batch, out)
+        from spotcli.columns import spot_columns
+
+        out = {**out, **spot_columns(batch, out or {"flux": np.zeros(1)})}
+    except Exception:  # the probe must never stop a run; the rows then carry what is known
+        pass
+    cols.update({k: np.asarray(v)[:1] for k, v in out.items()})
+    if job.method is None:
+        cols.update(
+            {k: np.zeros(1, dtype=np.int64) for k in ("bbox_x", "bbox_y", "bbox_w", "bbox_h")}
+        )
+    return cols
 
 
 # ------------------------------------------------------------------ sources and units

@@ -171,3 +171,19 @@ def test_tc_style_calibration_hook_fills_unset_params(tmp_path, monkeypatch):
     assert len(warned) == 1 and "only 9" in warned[0]
     res = execute([str(tmp_path)], "iwcog", output=None, jobs=1, tune_min_spots=3)
     assert res.calibrated_on.endswith("frame 0 (3 spots)") and not res.warnings
+
+
+def test_columns_are_fixed_before_the_first_row(tmp_path):
+    """The output columns do not depend on which frames happen to have spots: a first
+    frame without spots still gives the method's extras (err_x) for later frames."""
+    rng = np.random.default_rng(5)
+    empty = expose(np.full((64, 64), 100.0), Camera(1.0, 5.0, 100.0), rng)
+    spot = expose(render_frame((64, 64), [30.3], [31.6], 1.2, 1.2, 2e4, 100.0), Camera(), rng)
+    write_frames(tmp_path / "a0.fits", empty.astype(np.float32))
+    write_frames(tmp_path / "a1.fits", spot.astype(np.float32))
+    both = execute([str(tmp_path)], "cg", output=str(tmp_path / "r.csv"), jobs=1)
+    alone = execute([str(tmp_path / "a1.fits")], "cg", output=None, jobs=1).table
+    assert both.columns == list(alone.columns) and "err_x" in both.columns
+    t = pd.read_csv(tmp_path / "r.csv")
+    assert list(t.columns) == both.columns and len(t) == 1
+    assert t.err_x.iloc[0] == pytest.approx(alone.err_x.iloc[0], rel=1e-12)
