@@ -146,6 +146,7 @@ def watch(
     from spotcli.io.tables import open_table
     from spotcli.pipeline import execute
 
+    warn, notify = _once(warn), _once(notify)  # one line per message for the whole watch
     folder = os.fspath(folder)
     if not os.path.isdir(folder):
         raise InputError(folder, "not a folder" if os.path.exists(folder) else "no such folder")
@@ -281,6 +282,20 @@ def _process(
     result.failed += fd.failed
     result.files.append(fd)
     return fd
+
+
+def _once(fn):
+    """``fn`` called at most once per distinct message (None stays None)."""
+    if fn is None:
+        return None
+    seen: set[str] = set()
+
+    def call(msg):
+        if msg not in seen:
+            seen.add(msg)
+            fn(msg)
+
+    return call
 
 
 def _frames_in(run, table) -> int:
