@@ -30,10 +30,8 @@ def _table(results):
 
     if isinstance(results, pd.DataFrame):
         return results
-    try:
-        from spotcli.io.tables import read_table
-    except ImportError:  # tables not available yet
-        return pd.read_csv(os.fspath(results))
+    from spotcli.io.tables import read_table
+
     return read_table(results)
 
 
@@ -132,14 +130,14 @@ def show(
     from spotcli.calibrate.plot import _plt
 
     t = _table(results)
+    where = None if hasattr(results, "columns") else os.fspath(results)
     for c in ("x", "y", "file", "frame_in_file"):
         if c not in t.columns:
             raise InputError(
-                getattr(results, "name", str(results)) if not hasattr(results, "columns") else None,
-                f"the table has no '{c}' column (need a spotcli centroid/detect table)",
+                where, f"the table has no '{c}' column (need a spotcli centroid/detect table)"
             )
     if len(t) == 0:
-        raise InputError(None, "the table has no rows: nothing to show")
+        raise InputError(where, "the table has no rows: nothing to show")
     if cutouts < 0:
         raise ParameterError("cutouts", f"must be >= 0, got {cutouts}")
     frames = t["frame"].to_numpy() if "frame" in t.columns else np.zeros(len(t), dtype=int)
