@@ -61,3 +61,7 @@ def test_cli_show_and_errors(stuck_table, tmp_path):
     assert r.exit_code == 2 and "--frame" in r.output and "frames 0..4" in r.output
     r = CliRunner().invoke(cli, ["show", str(csv), "-o", str(tmp_path / "x.gif")])
     assert r.exit_code == 2 and "unsupported picture format" in r.output
+    bad = tmp_path / "bad.csv"
+    bad.write_text("a,b\n1,2\n")
+    r = CliRunner().invoke(cli, ["show", str(bad), "-o", str(out)])
+    assert r.exit_code == 2 and "bad.csv: the table has no 'x' column" in r.output
