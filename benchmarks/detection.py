@@ -228,12 +228,20 @@ def bad_pixel_accuracy(rng, frames=100, fractions=(0.0, 0.01, 0.03, 0.05)) -> pd
 # ----------------------------------------------------------------------------- pairs
 def pair_recall(rng, frames=100, seps=(3.0, 4.0, 4.8, 6.0, 7.2)) -> pd.DataFrame:
     """Two equal σ = 1.2 px, 2e4 e⁻ stars at ``sep`` px (random angle); both found =
-    a detection within 1 px of each. SEP with its default deblending on the same frames."""
+    a detection within 1.5 px of each. SEP with its default deblending on the same
+    frames. Position RMS per axis of gf (joint fit of the blend) and iwcog (neighbour
+    pixels masked) over the pairs found, against the isolated-spot bound
+    (Mortensen et al. 2010, ``spotcli.crlb.mortensen_var``)."""
     import sep
 
+    from spotcli.centroid import run
+    from spotcli.crlb import mortensen_var
+
+    crlb = float(np.sqrt(mortensen_var(2e4, 1.2, 125.0)))
     rows = []
     for s in seps:
         both = {"spotcli": 0, "spotcli_nodeblend": 0, "sep": 0}
+        err = {"gf": [], "iwcog": []}
         for _ in range(frames):
             a = rng.uniform(0, np.pi)
             cx, cy = 32 + rng.uniform(-0.5, 0.5, 2)
@@ -243,13 +251,26 @@ def pair_recall(rng, frames=100, seps=(3.0, 4.0, 4.8, 6.0, 7.2)) -> pd.DataFrame
                 render_frame((64, 64), x, y, 1.2, 1.2, 2e4, 100.0), Camera(1.0, 5.0, 100.0), rng
             )
             for key, kw in (("spotcli", {}), ("spotcli_nodeblend", {"deblend": False})):
-                det = ours(img, 65535.0, **kw)[1]
-                both[key] += _both(det.peak_x, det.peak_y, x, y)
+                _, det, batches = ours(img, 65535.0, **kw)
+                ok = _both(det.peak_x, det.peak_y, x, y)
+                both[key] += ok
+                if key == "spotcli" and ok:
+                    for m in err:
+                        ex = np.concatenate([run(m, b)["x"] for _, b in batches])
+                        ey = np.concatenate([run(m, b)["y"] for _, b in batches])
+                        d = np.hypot(ex[:, None] - x, ey[:, None] - y)
+                        j = np.nanargmin(np.where(np.isfinite(d), d, np.inf), axis=0)
+                        err[m] += list(ex[j] - x) + list(ey[j] - y)
             d = np.ascontiguousarray(img, dtype=np.float64)
             b = sep.Background(d)
             o = sep.extract(d - b.back(), 5.0, err=b.globalrms)
             both["sep"] += _both(o["x"], o["y"], x, y)
-        rows.append({"sep_px": s, "sep_sigma": s / 1.2, **{k: v / frames for k, v in both.items()}})
+        row = {"sep_px": s, "sep_sigma": s / 1.2, **{k: v / frames for k, v in both.items()}}
+        for m, e in err.items():
+            e = np.asarray(e, dtype=float)
+            e = e[np.isfinite(e)]
+            row[f"{m}_rms/crlb"] = np.sqrt(np.mean(e**2)) / crlb if e.size else np.nan
+        rows.append(row)
         print(rows[-1], flush=True)
     return pd.DataFrame(rows)
 

@@ -37,6 +37,7 @@ def main():
             background="mesh",
             threshold=1.5,
             smooth=True,
+            deblend_cont=1.0,  # default.sex: DEBLEND_MINCONT 1.0 (deblending off)
         ).table
         ok, _, dx, dy = matched(t, cat[good, 3] - 1, cat[good, 4] - 1)
         rows.append(

@@ -33,12 +33,15 @@ def sextractor():
 
 
 def test_sep_field_against_sextractor_catalogue(sextractor):
-    """SExtractor ran with a 64 px mesh, 3x3 filter, DETECT_THRESH 1.5 and MINAREA 5;
-    spotcli with the same settings. iwcog is a Gaussian-windowed centroid like XWIN_IMAGE.
+    """SExtractor ran with a 64 px mesh, 3x3 filter, DETECT_THRESH 1.5, MINAREA 5 and
+    DEBLEND_MINCONT 1.0 (deblending off); spotcli with the same settings. iwcog is a
+    Gaussian-windowed centroid like XWIN_IMAGE.
 
-    Measured: 51 of 53 FLAGS==0 objects within 1 px (96%); median offset to XWIN about
-    0.07 px. The two misses are extended, blended objects that SExtractor deblends and
-    spotcli (connected components, no deblending) merges."""
+    Measured: 51 of 53 FLAGS==0 objects within 1 px (96%, as before issue 8); median
+    distance to XWIN of those 0.078 px (0.073 before: the new noise estimate, 1.003x
+    SExtractor's rms map against 1.023x, changes footprints and so the auto windows).
+    The two misses are extended, blended objects. With spotcli's default deblending
+    (contrast 0.005) one more object is split: 50/53."""
     res = run_centroid(
         [data("sep", "image.fits")],
         "iwcog",
@@ -46,14 +49,15 @@ def test_sep_field_against_sextractor_catalogue(sextractor):
         threshold=1.5,
         smooth=True,
         min_area=5,
+        deblend_cont=1.0,
     )
     t = res.table.dropna(subset=["x"])
     ref = sextractor[sextractor["flags"] == 0]
     d, j = cKDTree(np.c_[t.x, t.y]).query(np.c_[ref.x, ref.y])
     ok = d < 1
-    assert ok.mean() >= 0.9
+    assert ok.sum() >= 51  # not worse than before issue 8
     dwin = np.hypot(t.x.values[j] - ref.xwin.values, t.y.values[j] - ref.ywin.values)[ok]
-    assert np.median(dwin) < 0.15
+    assert np.median(dwin) < 0.1
     # No systematic shift: a 1-based/0-based slip would show up as 1 px here.
     assert abs(np.median(t.x.values[j][ok] - ref.xwin.values[ok])) < 0.05
     assert abs(np.median(t.y.values[j][ok] - ref.ywin.values[ok])) < 0.05
