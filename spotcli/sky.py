@@ -20,7 +20,10 @@ the pre-2000 form ``'DD/MM/YY'`` = 19YY) is combined with ``TIME-OBS`` when
 present, otherwise it is not a timestamp and the MJD keywords are used instead;
 without any exposure keyword the start time is used (an instantaneous frame);
 ``DATE_OBS``/``MJD_OBS`` (Spitzer's spelling) stand in for a missing
-``DATE-OBS``/``MJD-OBS``.
+``DATE-OBS``/``MJD-OBS``. An image in a FITS extension takes the time keywords it lacks
+from the primary header (``meta["primary_header"]``), as multi-extension
+cameras write them there (the INHERIT convention, applied to time keywords
+whatever INHERIT says); the WCS is only ever the image HDU's own.
 ``TIMESYS`` (default ``UTC``, as the standard says) is honoured through
 astropy.time: ``TAI, TT`` (``TDT, ET``), ``TDB, TCG, TCB, UT1``, ``GPS``
 (TAI − 19 s); ``UT`` and ``IAT`` are read as UTC and TAI. An unknown TIMESYS
@@ -229,14 +232,15 @@ def _lookup(meta: dict, key: str):
 
 
 def _lookup1(meta: dict, key: str):
-    hdr = _header(meta)
-    if hdr is not None:
-        try:
-            if key in hdr:
-                return hdr[key]
-        except Exception:
-            pass
-    return (meta or {}).get(key)
+    meta = meta or {}
+    for hdr in (meta.get("header"), meta.get("primary_header")):
+        if hdr is not None:
+            try:
+                if key in hdr:
+                    return hdr[key]
+            except Exception:
+                pass
+    return meta.get(key)
 
 
 def _isot(date, time_obs) -> str | None:

@@ -301,3 +301,28 @@ def test_every_method_row_has_the_shape_and_photometry_columns():
         assert len(df) == 2, name
         assert np.isfinite(df[list(cols)].to_numpy(float)).all(), name
         assert ((df["snr"] > 100) & (df["a"] > 1.0) & (df["a"] < 2.0)).all(), name
+
+
+def test_multi_extension_fits_time_from_primary_wcs_from_extension(tmp_path):
+    from astropy.wcs import WCS
+
+    with fits.open(SEP) as hdul:
+        data, hdr = hdul[0].data, hdul[0].header
+        sci = _tan(hdr)
+        for k in ("DATE-OBS", "MJD-OBS", "EXPTIME"):
+            sci.remove(k, ignore_missing=True)
+        primary = fits.PrimaryHDU(
+            header=fits.Header({"DATE-OBS": "2020-06-01T00:00:00", "EXPTIME": 20.0})
+        )
+        path = tmp_path / "mef.fits"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            fits.HDUList([primary, fits.ImageHDU(data, sci, name="SCI")]).writeto(path)
+            wcs = WCS(sci)
+    df = spotcli.centroid(str(path), "cg")
+    assert (df["date_obs"] == "2020-06-01T00:00:00").all()
+    assert df["mjd"].iloc[0] == pytest.approx(
+        59001.0 + 10 / 86400, abs=1e-10
+    )  # 2020-06-01 = MJD 59001
+    ref = wcs.pixel_to_world(df["x"].to_numpy(), df["y"].to_numpy()).icrs
+    np.testing.assert_allclose(df["ra"], ref.ra.deg, rtol=0, atol=1e-10)

@@ -262,3 +262,15 @@ def test_spitzer_style_underscore_keywords():
     assert t["date_obs"] == "2004-03-10T11:55:44.478"
     assert t["mjd"] == pytest.approx(_mjd("2004-03-10T11:55:44.478", plus_s=5.2), abs=1e-11)
     assert frame_time({"header": fits.Header({"MJD_OBS": 53074.5})}, None, 0) == {"mjd": 53074.5}
+
+
+def test_extension_takes_time_keywords_from_the_primary_header():
+    primary = fits.Header({"DATE-OBS": "2022-02-02T02:02:02", "EXPTIME": 4.0, "TIMESYS": "UTC"})
+    ext = fits.Header({"EXTNAME": "SCI"})
+    t = frame_time({"header": ext, "primary_header": primary}, None, 0)
+    assert t["date_obs"] == "2022-02-02T02:02:02"
+    assert t["mjd"] == pytest.approx(_mjd("2022-02-02T02:02:02", plus_s=2), abs=1e-11)
+    ext["EXPTIME"] = 10.0  # the extension's own keyword wins
+    assert frame_time({"header": ext, "primary_header": primary}, None, 0)["mjd"] == pytest.approx(
+        _mjd("2022-02-02T02:02:02", plus_s=5), abs=1e-11
+    )

@@ -241,6 +241,8 @@ def load(path: str, hdu=None) -> Opened:
                 _check_size(path, h)
             meta = {k: hdr[k] for k in _META if k in hdr and _plain(hdr[k])}
             meta.update(extras, hdu=idx, dtype=dtype, bit_depth=bits, header=hdr)
+            if idx > 0:  # an extension: time keywords often sit in the primary header only
+                meta["primary_header"] = hdul[0].header
             is_int = int(hdr["BITPIX"]) > 0
             blank = hdr.get("BLANK") if is_int else None
             if not isinstance(blank, int) or isinstance(blank, bool):
