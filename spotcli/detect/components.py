@@ -126,6 +126,19 @@ def _objects(labels: np.ndarray, nlab: int, values: np.ndarray, valid: np.ndarra
     order = np.argsort(-key, kind="stable")
     first = np.zeros(nlab, np.int64)
     first[lab[order][::-1]] = order[::-1]  # last write wins: the brightest pixel
+    if lab.size:
+        # Ties (a saturated plateau): the tied pixel nearest the plateau's centroid,
+        # not the first in raster order (2+ px off on a saturated star).
+        top = key[first][lab]
+        tied = (key == top) & np.isfinite(key)
+        cnt = np.bincount(lab[tied], minlength=nlab)
+        if (cnt > 1).any():
+            cr = np.bincount(lab[tied], weights=rows[tied], minlength=nlab) / np.maximum(cnt, 1)
+            cc = np.bincount(lab[tied], weights=cols[tied], minlength=nlab) / np.maximum(cnt, 1)
+            ti = np.flatnonzero(tied)
+            d2 = (rows[ti] - cr[lab[ti]]) ** 2 + (cols[ti] - cc[lab[ti]]) ** 2
+            o2 = ti[np.argsort(d2, kind="stable")]
+            first[lab[o2][::-1]] = o2[::-1]
     pr = rows[first] if lab.size else np.zeros(nlab, np.int64)
     pc = cols[first] if lab.size else np.zeros(nlab, np.int64)
     flux = np.bincount(lab, weights=np.where(ok, v, 0.0), minlength=nlab)
