@@ -239,3 +239,32 @@ def test_tuning_uses_only_eligible_spots():
     assert tune("tc", {"sigma": 1.0}, bs) == {}
     empty = tune("tc", {}, [b.take(np.flatnonzero(~eligible(b))) for b in bs])
     assert empty["sigma"]["count"] == 0
+
+
+def test_saturated_star_peak_is_the_plateau_centre():
+    rng = np.random.default_rng(12)
+    img = expose(
+        render_frame((64, 64), [30.3], [33.6], 1.0, 1.0, 3e4, 1.0),
+        Camera(1, 2.5, 0),
+        rng,
+        bit_depth=8,
+    )
+    assert (img == 255).sum() > 4
+    _, det, _ = detect(img, 255.0)
+    assert det.n == 1
+    assert abs(det.peak_x[0] - 30.3) <= 1 and abs(det.peak_y[0] - 33.6) <= 1
+
+
+def test_auto_background_uses_the_mesh_on_vignetting_and_the_global_level_on_a_beam():
+    rng = np.random.default_rng(13)
+    yy, xx = np.mgrid[0:512, 0:512]
+    vignetted = 20.0 + 6.0 * np.exp(-((xx - 256) ** 2 + (yy - 256) ** 2) / (2 * 200.0**2))
+    img = expose(vignetted, Camera(1, 2.0, 0), rng, bit_depth=8)
+    assert estimate_background(img, mode="auto").mode == "mesh"
+    beam = render_frame((512, 512), [256.0], [256.0], 60.0, 60.0, 3e7, 2.0)
+    img = expose(beam, Camera(1, 1.0, 0), rng, bit_depth=8)
+    assert estimate_background(img, mode="auto").mode == "global"
+    _, det, _ = detect(img, 255.0)
+    assert det.n == 1
+    flat = expose(np.full((512, 512), 20.0), Camera(1, 2.0, 0), rng, bit_depth=8)
+    assert estimate_background(flat, mode="auto").mode == "global"

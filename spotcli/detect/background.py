@@ -19,8 +19,11 @@ The estimator (one code path for the global value and for every mesh box):
    sources are mostly removed by step 4). Clipped below at fraction ``f``:
    ``p1 = f + 0.02``, ``z2 = max(z1 + 1, 1)`` (the un-clipped side: about
    P84.13 - P50 when half the pixels are clipped).
-4. **Clipping of sources.** Two more rounds with pixels outside
-   ``level ± 3σ`` removed (bright sources, hot and dead pixels).
+4. **Clipping of sources.** The first round reads the one-sigma interval low in
+   the distribution (``[P6.7, P30.9]`` unclipped), which survives sources
+   covering up to about half the pixels (a laser beam); three more rounds use
+   the pair of step 3 with pixels outside ``level ± 3σ`` removed (sources, hot
+   and dead pixels).
 5. **Sub-step noise.** Unclipped quantised data with σ < 2q: the clipped
    standard deviation of the quantised values (σ² + q²/12, Sheppard), as the
    in-bin interpolation is off by up to ±13 % there.
@@ -166,7 +169,7 @@ def robust_stats(
     stop = n_fin.copy()
     level = np.full(m, np.nan)
     sig = np.full(m, np.nan)
-    for it in range(3):
+    for it in range(4):
         if it:
             ok = np.isfinite(level) & (sig > 0)
             lo = np.where(ok, level - 3 * sig, -np.inf)
@@ -178,9 +181,13 @@ def robust_stats(
         nn = np.maximum(n, 1)
         f_lo = np.clip(below_clip - start, 0, None) / nn
         f_hi = np.clip(stop - below_sat, 0, None) / nn
-        p1 = np.maximum(_ndtr(_Z1), f_lo + 0.02)
+        # Round 0 reads the one-sigma interval low in the distribution ([P6.7, P30.9]
+        # when unclipped), which survives sources covering up to half the sample (a
+        # laser beam); later rounds, with the sources clipped, the symmetric pair.
+        z_lo, z_hi = (-1.5, -np.inf) if it == 0 else (_Z1, 1.0)
+        p1 = np.maximum(_ndtr(z_lo), f_lo + 0.02)
         z1 = _ndtri(np.minimum(p1, 0.999))
-        p2 = np.minimum(_ndtr(np.maximum(z1 + 1.0, 1.0)), 1.0 - f_hi - 0.02)
+        p2 = np.minimum(_ndtr(np.maximum(z1 + 1.0, z_hi)), 1.0 - f_hi - 0.02)
         usable = (n >= _MIN_PIX) & (p2 - p1 >= 0.1)
         p2 = np.where(usable, p2, np.minimum(p1 + 0.1, 0.999))
         z2 = _ndtri(p2)

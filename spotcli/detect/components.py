@@ -21,8 +21,8 @@
   level loop.
 * **Cleaning** (SExtractor CLEAN, simplified): a component of ≥ 50 px models
   its wings as a Gaussian with its own second moments × 1.5 and its peak; a
-  smaller, fainter component whose detection-image peak minus that wing is
-  below the threshold is dropped (noise or fringes on the wing of a large beam
+  fainter component of at most a tenth of its area whose detection-image peak
+  minus that wing is below the threshold is dropped (noise or fringes on the wing of a large beam
   or a bright star).
 """
 
@@ -298,8 +298,8 @@ def deblend(
 def _clean(det, labels, nlab, ids, area, t) -> np.ndarray:
     """Drop faint components explained by the wing of a large one (module docstring)."""
     big = ids[area[ids - 1] >= CLEAN_AREA]
-    small = ids[area[ids - 1] < CLEAN_AREA]
-    if big.size == 0 or small.size == 0:
+    small = ids  # any component 10x smaller and fainter than a big one nearby
+    if big.size == 0 or ids.size < 2:
         return ids
     rows, cols = np.nonzero(labels)
     lab = labels[rows, cols]
@@ -338,7 +338,8 @@ def _clean(det, labels, nlab, ids, area, t) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         r2 = (d * ex * ex - 2 * b * ex * ey + a * ey * ey) / det2
         wing = pk[bi] * np.exp(-0.5 * r2)
-    hit = (det2 > 0) & (pk[si] < pk[bi]) & (pk[si] - wing < tp[si - 1])
+    hit = (det2 > 0) & (pk[si] < pk[bi]) & (area[si - 1] * 10 <= area[bi - 1])
+    hit &= pk[si] - wing < tp[si - 1]
     drop[si[hit]] = True
     return ids[~drop[ids]]
 
