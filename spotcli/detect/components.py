@@ -145,7 +145,7 @@ def _objects(labels: np.ndarray, nlab: int, values: np.ndarray, valid: np.ndarra
     return area, bbox, pr, pc, flux
 
 
-def deblend(
+def deblend_components(
     det: np.ndarray,
     labels: np.ndarray,
     ids: np.ndarray,
@@ -354,7 +354,7 @@ def detect(
     min_area: int = 5,
     max_area: int | None = None,
     *,
-    deblend_: bool = True,
+    deblend: bool = True,
     deblend_nthresh: int = 32,
     deblend_cont: float = 0.005,
     gain: float = 1.0,
@@ -392,8 +392,8 @@ def detect(
     if ids.size > 1:
         ids = _clean(det, labels, nlab, ids, area, t)
     sub = img - level
-    if deblend_ and ids.size:
-        labels, root = deblend(
+    if deblend and ids.size:
+        labels, root = deblend_components(
             det, labels, ids, t, rms, deblend_nthresh, deblend_cont, min_area, gain, smooth
         )
         nobj = root.size

@@ -64,7 +64,7 @@ def detect_frame(data, bad, settings, saturation: float, window_scale: float = 1
         _get(s, "smooth"),
         _get(s, "min_area"),
         _get(s, "max_area"),
-        deblend_=_get(s, "deblend"),
+        deblend=_get(s, "deblend"),
         deblend_nthresh=int(_get(s, "deblend_nthresh")),
         deblend_cont=float(_get(s, "deblend_cont")),
         gain=cam.gain,
