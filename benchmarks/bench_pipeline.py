@@ -102,9 +102,9 @@ def time_it(fn, frames, repeat=3):
     fn(frames[0])  # warm up (imports, caches)
     best = np.inf
     for _ in range(repeat):
-        t = time.perf_counter()
+        t = time.process_time()  # CPU time: other load on the machine disturbs it less
         n = sum(fn(f) for f in frames)
-        best = min(best, time.perf_counter() - t)
+        best = min(best, time.process_time() - t)
     return best / len(frames), n / len(frames)
 
 
