@@ -16,8 +16,9 @@ import numpy as np
 
 from spotcli.flags import Flag
 
-#: minimum peak S/N ((peak - background) / noise) of a spot used for tuning
-MIN_SNR = 20.0
+#: minimum peak S/N ((peak - background) / noise) of a spot used for tuning (a
+#: σ 1.2 px spot at peak S/N 8 has a total S/N of about 40; noise blobs stay below 5)
+MIN_SNR = 8.0
 #: minimum detected area (px): a one-pixel event is not a spot profile
 MIN_NPIX = 3
 #: flags that disqualify a spot
@@ -36,7 +37,7 @@ MAX_SPOTS = 256
 
 
 def eligible(batch, min_snr: float = MIN_SNR) -> np.ndarray:
-    """(n,) bool: spots fit to tune on: peak S/N ≥ ``min_snr``, area ≥ 3 px, no
+    """(n,) bool: spots fit to tune on: peak S/N ≥ ``min_snr`` (8), area ≥ 3 px, no
     other spot's pixels in the window, none of the :data:`EXCLUDE` flags."""
     with np.errstate(invalid="ignore", divide="ignore"):
         snr = (batch.peak - batch.background) / batch.noise
