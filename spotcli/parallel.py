@@ -194,13 +194,21 @@ def _dask_client(scheduler: str, jobs: int):
             "scheduler", "needs dask.distributed: pip install 'spotcli[dask]'"
         ) from None
     if scheduler == "local":
-        cluster = LocalCluster(
-            n_workers=jobs,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            silence_logs=logging.ERROR,
-        )
+        import signal
+
+        # Worker processes start with SIGINT ignored (Python keeps an ignored SIGINT),
+        # so Ctrl-C reaches only this process, which shuts the cluster down.
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            cluster = LocalCluster(
+                n_workers=jobs,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                silence_logs=logging.CRITICAL,
+            )
+        finally:
+            signal.signal(signal.SIGINT, old)
         return Client(cluster), cluster
     try:
         return Client(scheduler, timeout="10s"), None
@@ -217,6 +225,7 @@ def _dask_map(job, units, sources, names, offsets, jobs: int, scheduler: str):
     import contextlib
 
     client, cluster = _dask_client(scheduler, jobs)
+    done = False
     try:
         nthreads = sum(client.nthreads().values()) or 1
         ctx = client.scatter((job, sources, names, offsets), broadcast=True)
@@ -239,9 +248,11 @@ def _dask_map(job, units, sources, names, offsets, jobs: int, scheduler: str):
             if nxt is not None:
                 pending.append((nxt, client.submit(_dask_unit, ctx, nxt, pure=False)))
             yield res
+        done = True
     finally:
+        wait = 5 if done else 1  # an interrupt must end within a second or two
         with contextlib.suppress(Exception):
-            client.close(timeout=5)
+            client.close(timeout=wait)
         if cluster is not None:
             with contextlib.suppress(Exception):
-                cluster.close(timeout=5)
+                cluster.close(timeout=wait)
