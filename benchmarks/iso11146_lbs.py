@@ -1,7 +1,7 @@
 """iso11146 against laserbeamsize's ``beam_size`` on the real laser-beam frames.
 
-python benchmarks/iso11146_lbs.py [REAL_DATA_DIR] [--no-hot-pixels]
-    # markdown to stdout, results/iso11146_lbs[_nohot].{csv,md}
+python benchmarks/iso11146_lbs.py [REAL_DATA_DIR] [--no-hot-pixels] [--background-global]
+    # markdown to stdout, results/iso11146_lbs[_nohot][_global].{csv,md}
 
 Two ways per frame, both against ``lbs.beam_size(frame)`` (the ISO procedure on
 the whole frame, run here in the same process):
@@ -102,7 +102,9 @@ def main(real: Path, **settings) -> None:
     df = pd.DataFrame(rows)
     out = HERE / "results"
     out.mkdir(exist_ok=True)
-    tag = "_nohot" if settings.get("hot_pixels") is False else ""
+    tag = ("_nohot" if settings.get("hot_pixels") is False else "") + (
+        "_global" if settings.get("background") == "global" else ""
+    )
     df.to_csv(out / f"iso11146_lbs{tag}.csv", index=False)
     lines = [
         "| file | lbs centre | lbs d_major / d_minor | whole frame: Δcentre px, Δd % | "
@@ -129,7 +131,9 @@ def main(real: Path, **settings) -> None:
 if __name__ == "__main__":
     default = HERE.parents[1] / "shared" / "data" / "real"
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
-    main(
-        Path(args[0]) if args else default,
-        **({"hot_pixels": False} if "--no-hot-pixels" in sys.argv else {}),
-    )
+    kw = {}
+    if "--no-hot-pixels" in sys.argv:
+        kw["hot_pixels"] = False
+    if "--background-global" in sys.argv:
+        kw["background"] = "global"
+    main(Path(args[0]) if args else default, **kw)

@@ -110,6 +110,19 @@ def test_astigmatic_published(real_data_dir):
     assert abs(abs(o["phi"]) - 89.1) < 0.5
 
 
+def test_astigmatic_pipeline_global_background(real_data_dir):
+    """Through detection with --background global: the published numbers within
+    0.1 px and 0.5 % (the pixels detection masks in the core are interpolated)."""
+    from spotcli.pipeline import execute
+
+    path = real_data_dir / "laserbeamsize" / "astigmatic_beam_profile.tif"
+    t = execute([str(path)], "iso11146", output=None, jobs=1, background="global").table
+    row = t.loc[t["npix"].idxmax()]
+    assert np.hypot(row["x"] - 365.84, row["y"] - 260.79) < 0.1
+    assert row["d_major"] == pytest.approx(232.92, rel=0.005)
+    assert row["d_minor"] == pytest.approx(65.30, rel=0.005)
+
+
 @pytest.mark.parametrize(
     "sx, sy, theta",
     [
@@ -201,3 +214,35 @@ def test_bad_parameters():
         run("iso11146", b, k=-1.0)
     with pytest.raises(ValueError, match="'corner_fraction'"):
         run("iso11146", b, corner_fraction=0.5)
+
+
+def test_shack_hartmann_grid_through_pipeline():
+    """A lenslet-array frame: neighbouring spots inside the 6×bbox windows are other
+    detections of about the spot's own flux, dropped by -p others=auto: D4σ = 4σ."""
+    from spotcli.pipeline import execute
+
+    rng = np.random.default_rng(4)
+    h = w = 160
+    img = 50.0 + rng.normal(0, 2.0, (h, w))
+    centres = [
+        (20.0 + 24 * i + 0.3 * j, 20.0 + 24 * j + 0.2 * i) for i in range(6) for j in range(6)
+    ]
+    for cx, cy in centres:
+        img += gauss((h, w), cx, cy, 2.4, 1.8, 30.0, peak=3000.0)
+    t = execute([img], "iso11146", {"others": "auto"}, output=None, jobs=1, warn=lambda m: None)
+    t = t.table
+    assert len(t) == 36
+    inner = t[(t["x"] > 30) & (t["x"] < 130) & (t["y"] > 30) & (t["y"] < 130)]
+    assert len(inner) >= 9
+    assert np.allclose(inner["d_major"], 4 * 2.4, rtol=0.03)
+    assert np.allclose(inner["d_minor"], 4 * 1.8, rtol=0.03)
+    ref = np.array(centres)
+    d = np.hypot(
+        inner["x"].to_numpy()[:, None] - ref[:, 0], inner["y"].to_numpy()[:, None] - ref[:, 1]
+    )
+    assert d.min(axis=1).max() < 0.05
+    t2 = execute(
+        [img], "iso11146", {"others": "include"}, output=None, jobs=1, warn=lambda m: None
+    ).table
+    inner2 = t2[(t2["x"] > 30) & (t2["x"] < 130) & (t2["y"] > 30) & (t2["y"] < 130)]
+    assert inner2["d_major"].median() > 1.2 * 4 * 2.4  # the neighbours would be counted in

@@ -23,12 +23,17 @@ Interpretations (not fixed by the standard):
   with × 6 the single-beam frames of ../shared/data/real/laserbeamsize agree to
   < 0.05 px and < 0.3 %. The corners are those of the cutout's valid region,
   each ``corner_fraction`` of the side but at least 3 px.
-* Pixels of other detections in the window are kept (``others=include``): the
-  standard integrates everything in the area, and on beam frames the "other
-  detections" are fringes, streak pieces and deblended parts of the beam;
-  ``others=exclude`` drops them (several spots per frame). Pixels outside the
-  frame stay out of every sum; masked pixels inside it (``--mask``, hot pixels)
-  are interpolated from their neighbours.
+* Pixels of other detections in the window are kept by default
+  (``others=include``): the standard integrates everything in the area, and on
+  beam frames the other detections are fringes, streak pieces, hot-pixel
+  clusters and deblended parts of the beam itself (detection split the
+  astigmatic beam into 21 parts; dropping the 20 smaller ones cost 10-24 % of
+  its D4σ). On a Shack-Hartmann frame they are neighbouring spots of about the
+  spot's own flux: ``others=auto`` drops another detection whose flux in the
+  window exceeds 10 % of the spot's own footprint flux (the beam frames' fringes
+  and streaks are < 1.1 %), ``exclude`` drops all. Pixels outside the frame
+  stay out of every sum; masked pixels inside it (``--mask``, hot pixels) are
+  interpolated from their neighbours.
 * The first estimate uses the background-subtracted image with pixels below
   ``nT·σ`` set to 0 (as laserbeamsize does); the iterations keep negative
   values (ISO 11146-3: the noise must average out).
@@ -157,6 +162,69 @@ def _fill_bad(data, mask, rounds: int = 8):
     return d, valid
 
 
+def _crop(batch):
+    """The batch cut to the bounding box of its valid pixels (a beam's 6×bbox window
+    reaches far outside the frame: t-hene's is 3449² px for a 1280×960 frame)."""
+    from dataclasses import replace
+
+    rows = batch.mask.any(axis=(0, 2))
+    cols = batch.mask.any(axis=(0, 1))
+    if not rows.any():
+        return batch
+    r0, r1 = rows.argmax(), len(rows) - rows[::-1].argmax()
+    c0, c1 = cols.argmax(), len(cols) - cols[::-1].argmax()
+    h, w = batch.shape
+    if (r1 - r0) * (c1 - c0) > 0.75 * h * w:
+        return batch
+
+    def cut(a):
+        return None if a is None else a[:, r0:r1, c0:c1]
+
+    return replace(
+        batch,
+        data=cut(batch.data),
+        mask=cut(batch.mask),
+        x0=batch.x0 + c0,
+        y0=batch.y0 + r0,
+        footprint=cut(batch.footprint),
+        others=cut(batch.others),
+        neighbors=None if batch.neighbors is None else batch.neighbors - [c0, r0],
+    )
+
+
+#: ``others=auto``: another detection is a separate spot (dropped) when its flux in
+#: the window exceeds this fraction of the spot's own footprint flux
+OTHERS_FRACTION = 0.1
+
+
+def _bright_others(batch, data, fraction):
+    """(n, h, w) bool: pixels of the other detections in each window whose flux
+    (background-subtracted, positive part) exceeds ``fraction`` of the spot's own
+    footprint flux. Each other detection is a connected group of ``batch.others``
+    pixels (8-connected within a window, never across windows)."""
+    from scipy import ndimage
+
+    oth = batch.others & batch.mask
+    if fraction <= 0 or not oth.any():
+        return oth
+    st = np.zeros((3, 3, 3), dtype=bool)
+    st[1] = True
+    lab, n = ndimage.label(oth, structure=st)
+    if n == 0:
+        return oth
+    pos = np.clip(data - batch.background[:, None, None], 0.0, None)
+    if batch.footprint is not None:
+        own = np.where(batch.footprint & batch.mask, pos, 0.0).sum(axis=(1, 2))
+    else:
+        own = np.where(batch.mask & ~oth, pos, 0.0).sum(axis=(1, 2))
+    ids = np.arange(1, n + 1)
+    flux = ndimage.sum(pos, lab, ids)
+    spot = np.broadcast_to(np.arange(batch.n)[:, None, None], lab.shape)
+    which = ndimage.minimum(spot, lab, ids).astype(np.int64)
+    drop = np.concatenate([[False], flux > fraction * own[which]])
+    return drop[lab]
+
+
 def _background(batch, valid, method, fraction, nt, d):
     """Per-spot background level and noise σ (ISO/TR 11146-3 §3.4.2)."""
     if method == "detect":
@@ -247,13 +315,14 @@ def iso11146(
         raise ValueError(f"parameter 'nT' must be >= 0, got {nT}")
     if max_iter < 1:
         raise ValueError(f"parameter 'max_iter' must be >= 1, got {max_iter}")
+    batch = _crop(batch)
     n = batch.n
     h, w = batch.shape
     xs = np.arange(w, dtype=np.float64)
     ys = np.arange(h, dtype=np.float64)
     data, valid = _fill_bad(batch.data, batch.mask)
-    if others == "exclude" and batch.others is not None:
-        valid &= ~batch.others
+    if batch.others is not None and others != "include":
+        valid &= ~_bright_others(batch, data, 0.0 if others == "exclude" else OTHERS_FRACTION)
     bg, sig = _background(batch, valid, background, corner_fraction, nT, data)
     e = np.where(valid, data - bg[:, None, None], 0.0)
     # first estimate: pixels within nT·σ of the background set to 0
