@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -244,9 +245,17 @@ def _process(
     """One file through the pipeline; its rows appended and flushed."""
     t0 = time.time()
     fd = FileDone(file=path, first_frame=offset)
+    say = warn
+    if result.tuned:  # the pipeline re-checks tuning on every call; those lines are not news
+        out = warn if warn is not None else (lambda m: print(f"warning: {m}", file=sys.stderr))
+
+        def say(msg):
+            if not msg.startswith("tuned "):
+                out(msg)
+
     try:
         run = execute(
-            [path], method, params, output=None, jobs=1, warn=warn, notify=notify, **settings
+            [path], method, params, output=None, jobs=1, warn=say, notify=notify, **settings
         )
     except Interrupted:
         raise
