@@ -928,6 +928,8 @@ def execute(
         writer.close()
         raise BrokenPipeError(32, "stdout closed by the reader")  # the CLI ends quietly, exit 0
     if writer is not None:
+        if writer.rows == 0:  # no rows: the header (CSV) or the schema (Parquet) still
+            writer.write({k: np.empty(0, dtype=dt) for k, dt in job.schema.items()})
         writer.close()
         if output != "-":
             from spotcli.io import write_json

@@ -184,7 +184,10 @@ def _coerce(df):
 
     for name in df.columns:
         col = SCHEMA.get(name)
-        if col is None or len(df) == 0:
+        if col is None:
+            continue
+        if len(df) == 0:
+            df[name] = df[name].astype(col.dtype)
             continue
         kind = np.dtype(col.dtype).kind
         with contextlib.suppress(ValueError, TypeError):
@@ -370,6 +373,8 @@ class TableWriter:
         if self._names is None:
             self._names = list(t.column_names)
             header = True
+        elif t.num_rows == 0:
+            return
         else:
             if list(t.column_names) != self._names:
                 t = _reorder(t, self._names)
