@@ -214,6 +214,11 @@ def test_bad_parameters():
         run("iso11146", b, k=-1.0)
     with pytest.raises(ValueError, match="'corner_fraction'"):
         run("iso11146", b, corner_fraction=0.5)
+    from spotcli.centroid.registry import get, parse_params
+
+    # every parameter is declared, so -p reaches it from the command line
+    items = ["others=auto", "area=ellipse", "background=corners", "k=2.5", "max_iter=30"]
+    assert parse_params(get("iso11146"), items)["others"] == "auto"
 
 
 def test_shack_hartmann_grid_through_pipeline():

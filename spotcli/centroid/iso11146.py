@@ -268,15 +268,22 @@ def _background(batch, valid, method, fraction, nt, d):
             ("rect", "ellipse"),
         ),
         Param("k", 3.0, "integration area size in beam diameters (ISO: 3)", low=0, low_open=True),
+        Param(
+            "others",
+            "include",
+            "pixels of other detections in the window: include (ISO: everything), auto"
+            " (drop those with > 10 % of the spot's flux: Shack-Hartmann), exclude (all)",
+            str,
+            ("include", "auto", "exclude"),
+        ),
         Param("nT", 3.0, "un-illuminated threshold in corner noise σ (ISO/TR 11146-3: 2-4)", low=0),
         Param(
             "corner_fraction",
             0.035,
             "corner size as a fraction of the cutout side (2-5 %)",
             low=0,
-            high=0.5,
+            high=0.25,
             low_open=True,
-            high_open=True,
         ),
         Param(
             "tol",
@@ -309,8 +316,8 @@ def iso11146(
     """
     if not k > 0:
         raise ValueError(f"parameter 'k' must be > 0, got {k}")
-    if not 0 <= corner_fraction <= 0.25:
-        raise ValueError(f"parameter 'corner_fraction' must be in [0, 0.25], got {corner_fraction}")
+    if not 0 < corner_fraction <= 0.25:
+        raise ValueError(f"parameter 'corner_fraction' must be in (0, 0.25], got {corner_fraction}")
     if not nT >= 0:
         raise ValueError(f"parameter 'nT' must be >= 0, got {nT}")
     if max_iter < 1:
