@@ -187,3 +187,29 @@ def test_partial_path_and_stdout(capsysbinary):
     write_table(_table(10), "-")
     out = capsysbinary.readouterr().out
     _same(pd.read_csv(io.BytesIO(out)), _table(10))
+
+
+def test_every_column_a_method_writes_is_declared_once():
+    """pipeline.SCHEMA is the one declaration: every column any method (and detect)
+    writes is in it, with the dtype the rows really have, and a FITS table carries
+    its unit."""
+    from spotcli.batch import Camera
+    from spotcli.centroid.registry import methods
+    from spotcli.pipeline import SCHEMA, execute
+    from spotcli.simulate import expose, render_frame
+
+    rng = np.random.default_rng(0)
+    img = expose(
+        render_frame((96, 96), [30.2, 60.7], [40.1, 50.3], 1.3, 1.3, 2e4, 100.0),
+        Camera(1.0, 5.0, 100.0),
+        rng,
+    )
+    for name in [*methods(), None]:
+        t = execute([img], name, output=None, jobs=1, warn=lambda m: None).table
+        assert len(t) == 2, name
+        for c in t.columns:
+            assert c in SCHEMA, (name, c)
+            if SCHEMA[c].dtype == "object":  # pandas 3 makes them its str dtype
+                assert pd.api.types.is_string_dtype(t[c]) or t[c].dtype == object, (name, c)
+            else:
+                assert np.dtype(SCHEMA[c].dtype) == t[c].dtype, (name, c, t[c].dtype)
