@@ -231,7 +231,8 @@ def pair_recall(rng, frames=100, seps=(3.0, 4.0, 4.8, 6.0, 7.2)) -> pd.DataFrame
     a detection within 1.5 px of each. SEP with its default deblending on the same
     frames. Position RMS per axis of gf (joint fit of the blend) and iwcog (neighbour
     pixels masked) over the pairs found, against the isolated-spot bound
-    (Mortensen et al. 2010, ``spotcli.crlb.mortensen_var``)."""
+    (Mortensen et al. 2010, ``spotcli.crlb.mortensen_var``); axis errors > 1 px are
+    counted as outliers and left out of the RMS."""
     import sep
 
     from spotcli.centroid import run
@@ -269,7 +270,9 @@ def pair_recall(rng, frames=100, seps=(3.0, 4.0, 4.8, 6.0, 7.2)) -> pd.DataFrame
         for m, e in err.items():
             e = np.asarray(e, dtype=float)
             e = e[np.isfinite(e)]
-            row[f"{m}_rms/crlb"] = np.sqrt(np.mean(e**2)) / crlb if e.size else np.nan
+            out = np.abs(e) > 1.0  # a position on the wrong star or a failed fit
+            row[f"{m}_rms/crlb"] = np.sqrt(np.mean(e[~out] ** 2)) / crlb if e.size else np.nan
+            row[f"{m}_outliers"] = int(out.sum())
         rows.append(row)
         print(rows[-1], flush=True)
     return pd.DataFrame(rows)
