@@ -223,7 +223,8 @@ def test_bad_parameters():
 
 def test_shack_hartmann_grid_through_pipeline():
     """A lenslet-array frame: neighbouring spots inside the 6×bbox windows are other
-    detections of about the spot's own flux, dropped by -p others=auto: D4σ = 4σ."""
+    detections of about the spot's own flux, dropped by others=auto (the default):
+    D4σ = 4σ; with others=include they would be counted in."""
     from spotcli.pipeline import execute
 
     rng = np.random.default_rng(4)
@@ -234,7 +235,7 @@ def test_shack_hartmann_grid_through_pipeline():
     ]
     for cx, cy in centres:
         img += gauss((h, w), cx, cy, 2.4, 1.8, 30.0, peak=3000.0)
-    t = execute([img], "iso11146", {"others": "auto"}, output=None, jobs=1, warn=lambda m: None)
+    t = execute([img], "iso11146", output=None, jobs=1, warn=lambda m: None)  # others=auto
     t = t.table
     assert len(t) == 36
     inner = t[(t["x"] > 30) & (t["x"] < 130) & (t["y"] > 30) & (t["y"] < 130)]

@@ -23,17 +23,16 @@ Interpretations (not fixed by the standard):
   with × 6 the single-beam frames of ../shared/data/real/laserbeamsize agree to
   < 0.05 px and < 0.3 %. The corners are those of the cutout's valid region,
   each ``corner_fraction`` of the side but at least 3 px.
-* Pixels of other detections in the window are kept by default
-  (``others=include``): the standard integrates everything in the area, and on
-  beam frames the other detections are fringes, streak pieces, hot-pixel
-  clusters and deblended parts of the beam itself (detection split the
-  astigmatic beam into 21 parts; dropping the 20 smaller ones cost 10-24 % of
-  its D4σ). On a Shack-Hartmann frame they are neighbouring spots of about the
-  spot's own flux: ``others=auto`` drops another detection whose flux in the
-  window exceeds 10 % of the spot's own footprint flux (the beam frames' fringes
-  and streaks are < 1.1 %), ``exclude`` drops all. Pixels outside the frame
-  stay out of every sum; masked pixels inside it (``--mask``, hot pixels) are
-  interpolated from their neighbours.
+* Pixels of other detections in the window (``others=auto``, default): another
+  detection whose flux in the window exceeds 10 % of the spot's own footprint
+  flux is a separate spot (a Shack-Hartmann neighbour, a star) and is left out;
+  fainter ones are kept, as the standard integrates everything in the area. On
+  the nine laserbeamsize frames the other detections are fringes, streak
+  pieces and hot-pixel clusters of < 1.1 % of the beam's flux, so ``auto``
+  equals ``include`` there (measured); ``include`` keeps all (the standard
+  verbatim), ``exclude`` drops all. Pixels outside the frame stay out of every
+  sum; masked pixels inside it (``--mask``, hot pixels) are interpolated from
+  their neighbours.
 * The first estimate uses the background-subtracted image with pixels below
   ``nT·σ`` set to 0 (as laserbeamsize does); the iterations keep negative
   values (ISO 11146-3: the noise must average out).
@@ -270,11 +269,11 @@ def _background(batch, valid, method, fraction, nt, d):
         Param("k", 3.0, "integration area size in beam diameters (ISO: 3)", low=0, low_open=True),
         Param(
             "others",
-            "include",
-            "pixels of other detections in the window: include (ISO: everything), auto"
-            " (drop those with > 10 % of the spot's flux: Shack-Hartmann), exclude (all)",
+            "auto",
+            "pixels of other detections in the window: auto (drop those with > 10 % of the"
+            " spot's flux), include (ISO: everything), exclude (all)",
             str,
-            ("include", "auto", "exclude"),
+            ("auto", "include", "exclude"),
         ),
         Param("nT", 3.0, "un-illuminated threshold in corner noise σ (ISO/TR 11146-3: 2-4)", low=0),
         Param(
@@ -303,7 +302,7 @@ def iso11146(
     background="iso",
     area="rect",
     k=3.0,
-    others="include",
+    others="auto",
     nT=3.0,
     corner_fraction=0.035,
     tol=0.003,
