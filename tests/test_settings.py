@@ -107,14 +107,14 @@ def _repeats():
                 "smooth": "smooth",
                 "min_area": "min_area",
                 "max_area": "max_area",
-                "deblend_": "deblend",
+                "deblend": "deblend",
                 "deblend_nthresh": "deblend_nthresh",
                 "deblend_cont": "deblend_cont",
                 "gain": "gain",
             },
         ),
         (
-            components.deblend,
+            components.deblend_components,
             {"nthresh": "deblend_nthresh", "cont": "deblend_cont", "min_area": "min_area"},
         ),
     ]
