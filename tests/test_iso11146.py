@@ -143,7 +143,8 @@ def test_gaussian_analytic_and_lbs(sx, sy, theta):
     assert abs(o["x"] - xc) < 0.02 * sx and abs(o["y"] - yc) < 0.02 * sx
     assert o["d_major"] == pytest.approx(4 * sx, rel=0.02)
     assert o["d_minor"] == pytest.approx(4 * sy, rel=0.02)
-    assert o["ellipticity_iso"] == pytest.approx(sy / sx, rel=0.03)
+    assert o["d_minor"] / o["d_major"] == pytest.approx(sy / sx, rel=0.03)  # ISO ellipticity
+    assert o["b"] / o["a"] == pytest.approx(o["d_minor"] / o["d_major"])
     if sx / sy > 1.2:
         assert abs((o["phi"] - theta + 90) % 180 - 90) < 1.0
     x, y, dmaj, dmin, _ = lbs_beam(img)

@@ -47,11 +47,10 @@ Interpretations (not fixed by the standard):
   default cap here, and the row is flagged ``NOT_CONVERGED``.
 * ``CLIPPED`` is also set when the integration area reaches past the cutout's
   valid pixels (the frame edge, or a window too small for 3 diameters).
-* ISO's ellipticity ``d_minor / d_major`` (1 = round) is ``ellipticity_iso``;
-  the table's ``ellipticity`` column keeps its one meaning for every method,
-  SExtractor's ``1 − b/a`` (:mod:`spotcli.columns`), here from ``a``, ``b`` =
-  d/4 (the principal-axis σ), so it equals ``1 − ellipticity_iso``.
-  ``theta`` = ``phi``.
+* ISO's ellipticity is ``d_minor / d_major`` (1 = round). The table's
+  ``ellipticity`` column keeps its one meaning for every method, SExtractor's
+  ``1 − b/a`` (:mod:`spotcli.columns`), computed here from ``a``, ``b`` = d/4
+  (the principal-axis σ): ISO's value is ``1 − ellipticity``. ``theta`` = ``phi``.
 """
 
 from __future__ import annotations
@@ -398,7 +397,6 @@ def iso11146(
         "d_major": dmaj * nan,
         "d_minor": dmin * nan,
         "phi": phi_deg * nan,
-        "ellipticity_iso": dmin / dmaj * nan,
         "a": dmaj / 4.0 * nan,
         "b": dmin / 4.0 * nan,
         "theta": phi_deg * nan,
