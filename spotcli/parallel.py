@@ -84,18 +84,34 @@ def _dask_unit(ctx, unit):
 # ---------------------------------------------------------------- driver side
 
 
-def ordered_map(job, units, sources, names, offsets, jobs: int = 1, scheduler: str | None = None):
-    """Yield :func:`spotcli.pipeline.run_unit` of every unit, in order."""
+def ordered_map(job, units, sources, names, offsets, jobs: int = 1, scheduler=None, signals=None):
+    """Yield :func:`spotcli.pipeline.run_unit` of every unit, in order.
+
+    ``signals`` (the pipeline's signal state: ``.defer_all``, ``.pending``): with a
+    pool or a cluster, a SIGINT/SIGTERM is only recorded by the handler (raising it
+    inside the executor's locks could hang the shutdown) and is turned into
+    KeyboardInterrupt here, at the next poll (every 0.1 s)."""
     from spotcli.pipeline import run_unit
 
     if scheduler:
-        yield from _dask_map(job, units, sources, names, offsets, jobs, scheduler)
+        yield from _dask_map(job, units, sources, names, offsets, jobs, scheduler, signals)
         return
     if jobs <= 1 or len(units) <= 1:
         for u in units:
             yield run_unit(job, u, sources, names, offsets)
         return
-    yield from _pool_map(job, units, sources, names, offsets, jobs)
+    yield from _pool_map(job, units, sources, names, offsets, jobs, signals)
+
+
+def _wait(fut, signals, timeout_error):
+    """``fut.result()``, polling for a recorded signal."""
+    while True:
+        if signals is not None and signals.pending is not None:
+            raise KeyboardInterrupt(signals.pending)
+        try:
+            return fut.result(timeout=0.1)
+        except timeout_error:
+            continue
 
 
 def _mp_context():
@@ -110,8 +126,9 @@ def _mp_context():
     return mp.get_context("spawn")  # pragma: no cover - macOS/Windows
 
 
-def _pool_map(job, units, sources, names, offsets, jobs: int):
+def _pool_map(job, units, sources, names, offsets, jobs: int, signals=None):
     from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import TimeoutError as FutureTimeout
     from concurrent.futures.process import BrokenProcessPool
 
     workers = min(jobs, len(units))
@@ -124,6 +141,8 @@ def _pool_map(job, units, sources, names, offsets, jobs: int):
     pending: deque = deque()
     todo = iter(units)
     ok = False
+    if signals is not None:
+        signals.defer_all = True
     try:
         for u in todo:
             pending.append((u, ex.submit(_pool_unit, u)))
@@ -132,7 +151,7 @@ def _pool_map(job, units, sources, names, offsets, jobs: int):
         while pending:
             u, fut = pending.popleft()
             try:
-                res = fut.result()
+                res = _wait(fut, signals, FutureTimeout)
             except BrokenProcessPool:
                 raise
             except Exception as exc:  # a worker-side failure of one unit: skip its files
@@ -221,11 +240,15 @@ def _dask_client(scheduler: str, jobs: int):
         ) from None
 
 
-def _dask_map(job, units, sources, names, offsets, jobs: int, scheduler: str):
+def _dask_map(job, units, sources, names, offsets, jobs: int, scheduler: str, signals=None):
     import contextlib
+
+    from distributed import TimeoutError as DaskTimeout
 
     client, cluster = _dask_client(scheduler, jobs)
     done = False
+    if signals is not None:
+        signals.defer_all = True
     try:
         nthreads = sum(client.nthreads().values()) or 1
         ctx = client.scatter((job, sources, names, offsets), broadcast=True)
@@ -238,7 +261,7 @@ def _dask_map(job, units, sources, names, offsets, jobs: int, scheduler: str):
         while pending:
             u, fut = pending.popleft()
             try:
-                res = fut.result()
+                res = _wait(fut, signals, DaskTimeout)
             except Exception as exc:
                 res = _failed_unit(u, names, exc)
             finally:

@@ -685,7 +685,26 @@ class _Stop(KeyboardInterrupt):
     """SIGTERM (or SIGINT) turned into an exception in the main thread."""
 
 
-def _install_signals():
+class _Critical:
+    """While ``on``, SIGINT/SIGTERM are held and raised when it ends, so a unit's rows
+    and its counts in the sidecar are written together (never half a CSV line)."""
+
+    def __init__(self):
+        self.on = False
+        self.defer_all = False  # set by the pool / cluster driver, which polls ``pending``
+        self.pending = None
+
+    def __enter__(self):
+        self.on = True
+
+    def __exit__(self, *exc):
+        self.on = False
+        if self.pending is not None and exc[0] is None:
+            signum, self.pending = self.pending, None
+            raise _Stop(signum)
+
+
+def _install_signals(critical: _Critical):
     import signal
     import threading
 
@@ -693,6 +712,9 @@ def _install_signals():
         return None
 
     def handler(signum, _frame):
+        if critical.on or critical.defer_all:
+            critical.pending = signum
+            return
         raise _Stop(signum)
 
     old = {}
@@ -855,64 +877,68 @@ def execute(
     det_warned = False
     done = 0
     count_of = dict(zip(names, counts, strict=True))
-    old = _install_signals()
+    critical = _Critical()
+    old = _install_signals(critical)
     stack = contextlib.ExitStack()
     try:
-        it = parallel.ordered_map(job, units, sources, names, offsets, njobs, scheduler)
+        it = parallel.ordered_map(
+            job, units, sources, names, offsets, njobs, scheduler, signals=critical
+        )
         stack.enter_context(contextlib.closing(it))  # stops the workers however the loop ends
         for unit_out in it:
-            for msg in unit_out.notices:
-                if notify is not None:
-                    notify(msg)
-            rows = []
-            for fo in unit_out.frames:
-                if isinstance(fo, io.Skipped):
-                    if fo.file not in dead:
-                        dead.add(fo.file)
-                        result.skipped.append(fo)
-                        # the progress bar still reaches its total
-                        done += max(count_of.get(fo.file, 1) - (fo.frame_in_file or 0), 0)
-                    continue
-                if fo.file in dead:
-                    continue
-                if fo.skip is not None:
-                    result.skipped.append(io.Skipped(fo.file, fo.skip, fo.frame_in_file))
+            with critical:  # a signal now waits until this unit is written
+                for msg in unit_out.notices:
+                    if notify is not None:
+                        notify(msg)
+                rows = []
+                for fo in unit_out.frames:
+                    if isinstance(fo, io.Skipped):
+                        if fo.file not in dead:
+                            dead.add(fo.file)
+                            result.skipped.append(fo)
+                            # the progress bar still reaches its total
+                            done += max(count_of.get(fo.file, 1) - (fo.frame_in_file or 0), 0)
+                        continue
+                    if fo.file in dead:
+                        continue
+                    if fo.skip is not None:
+                        result.skipped.append(io.Skipped(fo.file, fo.skip, fo.frame_in_file))
+                        done += 1
+                        continue
+                    if fo.warning and not det_warned:
+                        det_warned = True  # one detection warning per run
+                        say(fo.warning)
+                    if fo.wcs and not result.wcs:
+                        result.wcs = fo.wcs
+                    result.frames += 1
+                    result.spots += fo.n
+                    if fo.n:
+                        result.failed += int(np.count_nonzero(fo.cols["flag"] & int(Flag.FAILED)))
+                        rows.append(fo.cols)
+                    result.frame_stats.append(fo.stats)
+                    result.last_frame = {
+                        "frame": fo.index,
+                        "file": fo.file,
+                        "frame_in_file": fo.frame_in_file,
+                    }
                     done += 1
-                    continue
-                if fo.warning and not det_warned:
-                    det_warned = True  # one detection warning per run
-                    say(fo.warning)
-                if fo.wcs and not result.wcs:
-                    result.wcs = fo.wcs
-                result.frames += 1
-                result.spots += fo.n
-                if fo.n:
-                    result.failed += int(np.count_nonzero(fo.cols["flag"] & int(Flag.FAILED)))
-                    rows.append(fo.cols)
-                result.frame_stats.append(fo.stats)
-                result.last_frame = {
-                    "frame": fo.index,
-                    "file": fo.file,
-                    "frame_in_file": fo.frame_in_file,
-                }
-                done += 1
-            if rows:
-                chunk = {
-                    k: np.concatenate([r[k] for r in rows]) for k in job.schema if k in rows[0]
-                }
-                if calibration is not None:
-                    chunk = _apply_calibration(chunk, calibration)
-                if writer is not None:
-                    writer.write(chunk)
-                    if writer.broken_pipe:
-                        result.broken_pipe = True
-                        break
-                else:
-                    chunks.append(chunk)
-                if regw is not None:
-                    regw.add(_frame_df(chunk))
-            if progress:
-                progress(done, total)
+                if rows:
+                    chunk = {
+                        k: np.concatenate([r[k] for r in rows]) for k in job.schema if k in rows[0]
+                    }
+                    if calibration is not None:
+                        chunk = _apply_calibration(chunk, calibration)
+                    if writer is not None:
+                        writer.write(chunk)
+                        if writer.broken_pipe:
+                            result.broken_pipe = True
+                            break
+                    else:
+                        chunks.append(chunk)
+                    if regw is not None:
+                        regw.add(_frame_df(chunk))
+                if progress:
+                    progress(done, total)
     except KeyboardInterrupt:
         result.interrupted = True
         stack.close()

@@ -166,8 +166,10 @@ def long_cube(tmp_path_factory):
     return d / "long.fits"
 
 
-@pytest.mark.parametrize("jobs", ["1", "2"])
-def test_sigint_keeps_old_output_and_writes_a_partial_file(long_cube, tmp_path, jobs):
+@pytest.mark.parametrize(
+    ("jobs", "sig"), [("1", signal.SIGINT), ("2", signal.SIGINT), ("2", signal.SIGTERM)]
+)
+def test_sigint_keeps_old_output_and_writes_a_partial_file(long_cube, tmp_path, jobs, sig):
     out = tmp_path / "run.csv"
     out.write_text("old\n")
     cmd = [sys.executable, "-m", "spotcli", "centroid", str(long_cube), "-o", str(out)]
@@ -186,7 +188,7 @@ def test_sigint_keeps_old_output_and_writes_a_partial_file(long_cube, tmp_path, 
         if p.poll() is not None:
             pytest.fail(f"run ended before it could be interrupted: {p.stderr.read()}")
         time.sleep(0.05)
-    p.send_signal(signal.SIGINT)
+    p.send_signal(sig)
     _, err = p.communicate(timeout=30)
     assert p.returncode == 130, err
     assert out.read_text() == "old\n"
