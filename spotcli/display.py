@@ -158,7 +158,17 @@ def show(
     from matplotlib.patches import Ellipse
     from matplotlib.ticker import MaxNLocator
 
-    ncut = min(int(cutouts), len(sel))
+    # cutouts: the brightest drawable spots whose zoom is a real zoom (< 1/4 of the
+    # frame: a beam filling the frame is not repeated next to it)
+    x, y = _positions(sel)
+    sa, sb, ang = _shape_params(sel)
+    drawn = np.isfinite(x) & np.isfinite(y)
+    half_all = np.maximum(4.0, 3.0 * np.maximum(sa, sb))
+    zoomable = drawn & (half_all < 0.25 * min(h, w))
+    flux = sel["flux"].to_numpy(float) if "flux" in sel.columns else np.ones(len(sel))
+    key = np.where(zoomable & np.isfinite(flux), flux, -np.inf)
+    order = np.argsort(-key, kind="stable")[: min(int(cutouts), int(zoomable.sum()))]
+    ncut = len(order)
     ccols = 2 if ncut > 3 else 1
     crows = int(np.ceil(ncut / ccols)) if ncut else 0
     frac = 0.64 if ncut else 0.9  # share of the width for the frame
@@ -179,14 +189,11 @@ def show(
         interpolation="nearest",
         extent=(-0.5, w - 0.5, h - 0.5, -0.5),
     )
-    x, y = _positions(sel)
     flags = (
         sel["flag"].to_numpy(np.int64) if "flag" in sel.columns else np.zeros(len(sel), np.int64)
     )
     cls = _classes(flags)
-    sa, sb, ang = _shape_params(sel)
     lw = 0.9 if len(sel) < 300 else 0.5
-    drawn = np.isfinite(x) & np.isfinite(y)
     for i in np.flatnonzero(drawn):
         ax.add_patch(
             Ellipse(
@@ -252,13 +259,9 @@ def show(
     )
 
     if ncut:
-        flux = sel["flux"].to_numpy(float) if "flux" in sel.columns else np.ones(len(sel))
-        order = np.argsort(-np.where(drawn & np.isfinite(flux), flux, -np.inf), kind="stable")[
-            :ncut
-        ]
         for j, i in enumerate(order):
             cax = fig.add_subplot(gs[j // ccols, j % ccols])
-            half = max(4.0, 3.0 * max(sa[i], sb[i]))
+            half = half_all[i]
             x0, x1 = int(np.floor(x[i] - half)), int(np.ceil(x[i] + half))
             y0, y1 = int(np.floor(y[i] - half)), int(np.ceil(y[i] + half))
             cx0, cy0 = max(x0, 0), max(y0, 0)
