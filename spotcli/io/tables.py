@@ -11,9 +11,12 @@ format follows ``fmt`` or else the file's extension (``.csv``, ``.parquet`` /
 - :func:`write_table` writes a whole DataFrame atomically.
 - :func:`open_table` is the streaming writer: ``.write(df)`` per chunk of rows,
   ``.close()`` moves the temporary file onto the destination (atomic replace),
-  ``.abort()`` drops it. CSV and Parquet rows go to disk as they are written
-  (memory stays bounded); FITS and ECSV are written by astropy at ``close``
-  from the rows kept so far (astropy has no appending table writer).
+  ``.abort()`` drops it. CSV and Parquet rows go to disk as they are written;
+  FITS rows are spooled to a temporary Parquet file and written out batch by
+  batch at ``close`` (the binary table's header needs the row count and the
+  string widths), so memory stays bounded for these three. ECSV is written by
+  astropy at ``close`` from the rows kept in memory (a text format for small
+  tables; astropy has no appending ECSV writer).
 
 CSV floats are the shortest text that reads back as the identical float64
 (pyarrow's formatter, like Python's ``repr``: ``0.1``, ``2``, ``1e+20``,
@@ -232,8 +235,8 @@ def read_table(path, fmt: str | None = None):
             with quiet_astropy():
                 t = Table.read(p, format="fits" if f == "fits" else "ascii.ecsv")
             for name in t.colnames:
-                if t[name].dtype.kind == "S":
-                    t[name] = t[name].astype(str)
+                if t[name].dtype.kind == "S":  # FITS strings: spotcli writes UTF-8 bytes
+                    t[name] = np.char.decode(np.asarray(t[name]), "utf-8", "replace")
             df = t.to_pandas()
     except pd.errors.EmptyDataError:
         raise InputError(p, "empty file (no header line)") from None
@@ -307,6 +310,84 @@ def _write_astropy(df, tmp: str, f: str, meta: dict | None) -> None:
             t.write(tmp, format="ascii.ecsv", overwrite=True)
 
 
+def _fits_header_cards(header, meta: dict | None) -> None:
+    """Short settings as keywords, the whole run description as ``COMMENT SPOTMETA``."""
+    from spotcli.io.writers import to_jsonable
+
+    info = to_jsonable({k: v for k, v in (meta or {}).items() if k != "units"}, finite=True)
+    for k, v in info.items():
+        if isinstance(v, bool | int | float) or (isinstance(v, str) and len(v) <= 60):
+            if len(k) <= 8 and k.upper() not in header:
+                header[k.upper()] = v
+    text = json.dumps(info, separators=(",", ":"))
+    for i in range(0, len(text), 60):
+        header.add_comment("SPOTMETA " + text[i : i + 60])
+
+
+def _fits_format(f, widths: dict) -> tuple[str, str]:
+    """(TFORM, big-endian numpy dtype) of a pyarrow field."""
+    import pyarrow as pa
+
+    t = f.type
+    if pa.types.is_boolean(t):
+        return "L", "u1"
+    if pa.types.is_floating(t):
+        return ("E", ">f4") if t.bit_width == 32 else ("D", ">f8")
+    if pa.types.is_integer(t):
+        bits = t.bit_width
+        if bits == 8 and not pa.types.is_signed_integer(t):
+            return "B", "u1"
+        return {16: ("I", ">i2"), 32: ("J", ">i4")}.get(bits, ("K", ">i8"))
+    w = max(widths.get(f.name, 1), 1)
+    return f"{w}A", f"S{w}"
+
+
+def _write_fits_stream(spool: str, tmp: str, schema, widths: dict, meta: dict | None) -> None:
+    """A FITS file (empty primary HDU + one SPOTS binary table) written from the
+    spooled rows one batch at a time: the header comes from astropy for a table
+    of no rows, with NAXIS2 set; the rows are big-endian records (FITS 4.0 sec. 7.3),
+    strings NUL-padded, logicals 'T'/'F'. Memory: one batch."""
+    import pyarrow.parquet as pq
+    from astropy.io import fits
+
+    from spotcli.io.readers import quiet_astropy
+
+    forms = [_fits_format(f, widths) for f in schema]
+    units = _units(schema.names, meta)
+    rec = np.dtype([(f.name, nd) for f, (_, nd) in zip(schema, forms, strict=True)])
+    src = pq.ParquetFile(spool)
+    nrows = src.metadata.num_rows
+    with quiet_astropy():
+        cols = [
+            fits.Column(name=f.name, format=tf, unit=units.get(f.name) or None)
+            for f, (tf, _) in zip(schema, forms, strict=True)
+        ]
+        hdu = fits.BinTableHDU.from_columns(cols, nrows=0, name="SPOTS")
+        hdr = hdu.header
+        hdr["NAXIS2"] = nrows
+        _fits_header_cards(hdr, meta)
+        head = fits.PrimaryHDU().header.tostring().encode() + hdr.tostring().encode()
+    assert hdr["NAXIS1"] == rec.itemsize
+    with open(tmp, "wb") as fh:
+        fh.write(head)
+        for batch in src.iter_batches(batch_size=65536):
+            out = np.empty(batch.num_rows, dtype=rec)
+            for i, f in enumerate(schema):
+                v = batch.column(i).to_numpy(zero_copy_only=False)
+                tf = forms[i][0]
+                if tf == "L":
+                    out[f.name] = np.where(v.astype(bool), ord("T"), ord("F"))
+                elif tf.endswith("A"):
+                    out[f.name] = [b"" if x is None else str(x).encode() for x in v]
+                else:
+                    out[f.name] = v
+            fh.write(out.tobytes())
+        size = nrows * rec.itemsize
+        fh.write(b"\0" * (-size % 2880))
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
 def fits_table_meta(path) -> dict:
     """The run description stored in a spotcli FITS table (the SPOTMETA comment cards)."""
     from astropy.io import fits
@@ -332,7 +413,9 @@ class TableWriter:
         self.closed = False
         self.broken_pipe = False
         self._names = None
-        self._pending: list = []  # FITS/ECSV rows (as pyarrow tables)
+        self._pending: list = []  # ECSV rows (as pyarrow tables)
+        self._spool = None  # FITS: rows spooled to a Parquet file, written out at close
+        self._widths: dict[str, int] = {}  # FITS: the longest string (bytes) per column
         self._pq = None
         self._fh = None
         self.tmp = None
@@ -395,6 +478,8 @@ class TableWriter:
                     self._pq = pq.ParquetWriter(self.tmp, self._schema)
                 if t.num_rows or self.rows == 0:
                     self._pq.write_table(t.cast(self._schema))
+            elif self.fmt == "fits":
+                self._spool_rows(t)
             else:
                 self._pending.append(t)
         except BrokenPipeError:
@@ -404,6 +489,21 @@ class TableWriter:
             self.abort()
             raise _output_error(self.path, exc) from None
         self.rows += t.num_rows
+
+    def _spool_rows(self, t) -> None:
+        import pyarrow as pa
+        import pyarrow.compute as pc
+        import pyarrow.parquet as pq
+
+        if self._spool is None:
+            self._spool_schema = t.schema
+            self._spool = pq.ParquetWriter(self.tmp + ".spool", t.schema)
+        t = t.cast(self._spool_schema)
+        for f in t.schema:
+            if pa.types.is_string(f.type) and t.num_rows:
+                w = pc.max(pc.binary_length(t.column(f.name))).as_py() or 0
+                self._widths[f.name] = max(self._widths.get(f.name, 1), w)
+        self._spool.write_table(t)
 
     def _pipe_closed(self) -> None:
         """stdout's reader went away: stop writing, and keep Python quiet at exit."""
@@ -444,6 +544,16 @@ class TableWriter:
                     pq.write_table(pa.table({}), self.tmp)
                 else:
                     self._pq.close()
+            elif self.fmt == "fits":
+                if self._spool is None:
+                    _write_astropy(_empty_frame(self._names), self.tmp, "fits", self.meta)
+                else:
+                    self._spool.close()
+                    self._spool = None
+                    _write_fits_stream(
+                        self.tmp + ".spool", self.tmp, self._spool_schema, self._widths, self.meta
+                    )
+                    os.unlink(self.tmp + ".spool")
             else:
                 import pyarrow as pa
 
@@ -478,9 +588,13 @@ class TableWriter:
         with contextlib.suppress(Exception):
             if self._fh is not None and self.path != "-":
                 self._fh.close()
+        with contextlib.suppress(Exception):
+            if self._spool is not None:
+                self._spool.close()
         if self.tmp is not None:
-            with contextlib.suppress(OSError):
-                os.unlink(self.tmp)
+            for p in (self.tmp, self.tmp + ".spool"):
+                with contextlib.suppress(OSError):
+                    os.unlink(p)
             self.tmp = None
 
     def __enter__(self):
