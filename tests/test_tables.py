@@ -137,7 +137,7 @@ def test_output_is_a_directory_or_missing_folder(tmp_path):
 @pytest.mark.parametrize(
     ("code", "text"), [(errno.ENOSPC, "no space left"), (errno.EFBIG, "too large")]
 )
-@pytest.mark.parametrize("fmt", ["csv", "parquet"])
+@pytest.mark.parametrize("fmt", ["csv", "parquet", "fits"])
 def test_disk_full_and_file_too_large_are_one_line(tmp_path, monkeypatch, code, text, fmt):
     import pyarrow.parquet as pq
 
