@@ -214,6 +214,15 @@ def test_flood_of_detections_sets_one_warning_line():
     _, det, _ = detect(img, 255.0, threshold_adu=0.5, min_area=1, smooth=False)
     assert det.warning and "\n" not in det.warning and "--threshold" in det.warning
     assert detect(img, 255.0)[1].warning is None
+    # a dense real frame (344 colloids, trackpy) is not a flood
+    from pathlib import Path
+
+    from spotcli.io import read_image
+
+    dense = read_image(str(Path(__file__).parent / "data" / "trackpy" / "T76S3F00001.png"))
+    dense = dense.max() - dense.astype(np.float64)
+    _, det, _ = detect(dense, 255.0, background="mesh", threshold=1.5)
+    assert det.n > 300 and det.warning is None
 
 
 def test_tuning_uses_only_eligible_spots():

@@ -44,10 +44,12 @@ PROMINENCE = 3.0
 #: minimum pixels of a branch (SExtractor uses DETECT_MINAREA; 5 px keeps the
 #: branches of two σ = 1.2 px stars 4 px apart below the split level: measured recall 0)
 BRANCH_AREA = 1
-#: more than ``FLOOD_COMPONENTS`` small components (< 4·min_area px) covering more than
-#: ``FLOOD_COVER`` of the frame is a noise flood (Detection.warning)
-FLOOD_COVER = 0.005
-FLOOD_COMPONENTS = 100
+#: a noise flood (Detection.warning): more than ``FLOOD_PER_MPX`` components per Mpx
+#: smaller than 5 px (or min_area), making up more than ``FLOOD_FRACTION`` of all
+#: components. Measured: 1600-31000/Mpx and > 98 % on floods from an underestimated σ;
+#: 210/Mpx and 9 % on the dense trackpy colloid frame (344 real particles)
+FLOOD_PER_MPX = 1000
+FLOOD_FRACTION = 0.5
 #: components of at least this many px clean the faint detections in their wings
 CLEAN_AREA = 50
 #: the wing model's variance is the component's second moments × this (heavier wings)
@@ -381,13 +383,13 @@ def detect(
         keep &= area <= max_area
     ids = np.nonzero(keep)[0] + 1
     warning = None
-    small = area < 4 * max(min_area, 1)
-    cover = float(area[small].sum()) / max(valid.sum(), 1)
-    if cover > FLOOD_COVER and small.sum() > FLOOD_COMPONENTS:
+    tiny = int((area < max(min_area, 5)).sum())
+    mpx = img.size / 1e6
+    if tiny > FLOOD_PER_MPX * mpx and tiny > FLOOD_FRACTION * area.size:
         warning = (
-            f"{int(small.sum())} small components cover {cover:.1%} of the frame: the noise"
-            " is probably underestimated or the background uneven; try --background mesh,"
-            " a higher --threshold or --threshold-adu"
+            f"{tiny / mpx:.0f} noise-like fragments per Mpx above the threshold: the noise"
+            " is probably underestimated (clipped or quantised data?) or the background"
+            " uneven; try a higher --threshold, --threshold-adu or --background mesh"
         )
     if ids.size > 1:
         ids = _clean(det, labels, nlab, ids, area, t)
