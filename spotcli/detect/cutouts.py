@@ -15,12 +15,26 @@ def window_sizes(
 ) -> np.ndarray:
     """Side of each spot's square window: ``window`` (odd int) for all, or for
     ``"auto"`` the component bounding box × ``scale`` plus ``margin`` px each
-    side, made odd."""
+    side, made odd, grown (up to 2×) to hold a neighbour's peak that lies at
+    most 3 px beyond it."""
     if window == "auto":
         box = np.maximum(det.bbox[:, 2], det.bbox[:, 3])
         side = np.ceil(box * scale).astype(np.int64) + 2 * margin
         side = np.maximum(side, 5)
-        return side + (side % 2 == 0)
+        side = side + (side % 2 == 0)
+        if det.n > 1:
+            # A neighbour peak just outside the window (<= 3 px beyond its edge): grow
+            # the window to hold it (at most 2x), so a joint fit can model the blend
+            # instead of fitting one spot beside half of another.
+            from scipy.spatial import cKDTree
+
+            pts = np.c_[det.peak_x, det.peak_y].astype(np.float64)
+            dn = cKDTree(pts).query(pts, k=2, p=np.inf)[0][:, 1].astype(np.int64)
+            half = side // 2
+            grow = (dn > half) & (dn <= half + 3)
+            half = np.where(grow, np.minimum(dn + 1, 2 * half), half)
+            side = 2 * half + 1
+        return side
     n = int(window)
     if n < 3 or n % 2 == 0:
         raise ValueError(f"--window must be an odd integer >= 3 or 'auto', got {window}")
