@@ -277,3 +277,29 @@ def test_auto_background_uses_the_mesh_on_vignetting_and_the_global_level_on_a_b
     assert det.n == 1
     flat = expose(np.full((512, 512), 20.0), Camera(1, 2.0, 0), rng, bit_depth=8)
     assert estimate_background(flat, mode="auto").mode == "global"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", KINDS)
+def test_slow_false_detections_per_mpx_on_16_mpx_of_noise(kind):
+    """The benchmark's figure at full size: <= 1 false detection per Mpx (issue goal)."""
+    rng = np.random.default_rng(14)
+    n = sum(detect(frame(kind, rng, (1024, 1024))[0])[1].n for _ in range(16))
+    assert n / 16.8 <= 1.0
+
+
+@pytest.mark.slow
+def test_slow_pair_recall_at_4px_beats_sep_over_200_pairs():
+    import sep
+
+    rng = np.random.default_rng(15)
+    ours = theirs = 0
+    for _ in range(200):
+        img, x, y = pair_frame(rng, 4.0)
+        det = detect(img)[1]
+        ours += both_found(det.peak_x, det.peak_y, x, y)
+        d = np.ascontiguousarray(img, dtype=np.float64)
+        b = sep.Background(d)
+        o = sep.extract(d - b.back(), 5.0, err=b.globalrms)
+        theirs += both_found(o["x"], o["y"], x, y)
+    assert ours >= 0.9 * 200 and ours >= theirs
