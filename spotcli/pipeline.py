@@ -46,8 +46,18 @@ COLUMNS = [
     "method",
 ]
 
-#: Frames per unit of work (the same whatever the number of jobs).
+#: Frames per unit of work for 1 Mpx frames (the same whatever the number of jobs).
 UNIT_FRAMES = 4
+#: Pixels per unit of work: smaller frames go in larger units (256x256: 64 frames), so
+#: opening a file and shipping a result stay small against the work.
+UNIT_PIXELS = 4 * 1024 * 1024
+
+
+def unit_frames(shape) -> int:
+    """Frames per unit for frames of ``shape`` (depends on the inputs only)."""
+    if shape is None:
+        return UNIT_FRAMES
+    return int(np.clip(UNIT_PIXELS // max(int(shape[0]) * int(shape[1]), 1), 1, 256))
 
 
 @dataclass(frozen=True)
@@ -871,7 +881,7 @@ def execute(
             raise ParameterError("regions", "region files need spotcli.io.regions") from None
         regw = RegionWriter(regions)
 
-    units = make_units(counts)
+    units = make_units(counts, unit_frames(job.shape))
     chunks: list = []  # kept only when output is None (the API)
     dead: set[str] = set()
     det_warned = False
