@@ -48,16 +48,18 @@ COLUMNS = [
 
 #: Frames per unit of work for 1 Mpx frames (the same whatever the number of jobs).
 UNIT_FRAMES = 4
-#: Pixels per unit of work: smaller frames go in larger units (256x256: 64 frames), so
-#: opening a file and shipping a result stay small against the work.
+#: Pixels per unit of work: smaller frames go in larger units (256x256: 16 frames, the
+#: most), so opening a file and shipping a result stay small against the work while the
+#: rows in flight stay bounded.
 UNIT_PIXELS = 4 * 1024 * 1024
+UNIT_MAX = 16
 
 
 def unit_frames(shape) -> int:
     """Frames per unit for frames of ``shape`` (depends on the inputs only)."""
     if shape is None:
         return UNIT_FRAMES
-    return int(np.clip(UNIT_PIXELS // max(int(shape[0]) * int(shape[1]), 1), 1, 256))
+    return int(np.clip(UNIT_PIXELS // max(int(shape[0]) * int(shape[1]), 1), 1, UNIT_MAX))
 
 
 @dataclass(frozen=True)
