@@ -837,9 +837,10 @@ def execute(
         except io.InputError:
             raise
         except ValueError as exc:
-            if tune_inputs:
+            if tune_inputs:  # frames the user named for it: an error
                 raise ParameterError("tune_inputs", str(exc)) from None
-            raise ParameterError(f"method:{m.name}", str(exc)) from None
+            # the run's own frames hold no spot to tune on: the method runs untuned
+            say(f"{exc}; its parameters stay unset (give frames with --tune-frames)")
         if label:
             result.calibrated_on = f"{label}: {result.calibrated_on}"
     result.method_params = {**(m.defaults() if m else {}), **params}
