@@ -51,10 +51,15 @@ def find_bad_pixels(
     (``--mask``, NaN), which are neither tested nor used as neighbours."""
     import cv2
 
-    a = np.asarray(img, dtype=np.float32)
-    valid = np.isfinite(a) if bad is None else np.isfinite(a) & ~bad
+    from spotcli import jit
+
+    K = jit.kernels("spotcli.detect._kernels")
+    img = np.asarray(img, dtype=np.float64)
+    h, w = img.shape
     lvl = np.asarray(level, dtype=np.float32)
-    filled = np.where(valid, a, lvl).astype(np.float32)
+    lvl2 = lvl.astype(np.float64) if lvl.ndim == 2 else np.full((1, 1), float(lvl))
+    bad2 = bad if bad is not None else np.zeros((1, 1), bool)
+    filled = K.fill_f32(img, lvl2, bad2)
     g = max(float(gain), 1e-12)
     rms2 = np.asarray(rms, dtype=np.float32) ** 2
     floor = k * np.sqrt(rms2)  # k·σ of the background: a lower bound of both tests
@@ -62,37 +67,54 @@ def find_bad_pixels(
     def at(a, r, c):
         return a[r, c] if np.ndim(a) else np.full(r.shape, float(a), np.float32)
 
-    def test(ref):
+    def nb(ref, r, c, dr, dc):
         # numpy 'reflect' = OpenCV BORDER_REFLECT_101 (an edge pixel is not its own neighbour)
-        pad = np.pad(ref, 1, mode="reflect")
+        rr, cc = r + dr, c + dc
+        rr = np.where(rr < 0, 1, np.where(rr >= h, h - 2, rr))
+        cc = np.where(cc < 0, 1, np.where(cc >= w, w - 2, cc))
+        return ref[rr, cc]
+
+    def test(ref):
+        # candidates: |value - 3×3 median of ref| > k·σ (OpenCV, float32, no numpy temporaries)
+        pad = cv2.copyMakeBorder(ref, 1, 1, 1, 1, cv2.BORDER_REFLECT_101)
         med = cv2.medianBlur(pad, 3)[1:-1, 1:-1]
-        r, c = np.nonzero(np.abs(filled - med) > floor)  # the few candidates
-        out = np.zeros(filled.shape, bool)
+        diff = cv2.absdiff(filled, med)
+        r, c = np.nonzero(diff > floor)
+        m = med[r, c]
         if r.size == 0:
-            return out, med
-        v, m = filled[r, c], med[r, c]
+            return r, c, np.zeros(0, bool), m
+        v = filled[r, c]
         lv, s2 = at(lvl, r, c), at(rms2, r, c)
         ex_v = v - lv
         sig_v = np.sqrt(s2 + np.maximum(ex_v, 0) / g)
         sig_m = np.sqrt(s2 + np.maximum(m - lv, 0) / g)
-        rp, cp = r + 1, c + 1
-        mean_h = 0.5 * (pad[rp, cp - 1] + pad[rp, cp + 1])
-        mean_v = 0.5 * (pad[rp - 1, cp] + pad[rp + 1, cp])
+        mean_h = 0.5 * (nb(ref, r, c, 0, -1) + nb(ref, r, c, 0, 1))
+        mean_v = 0.5 * (nb(ref, r, c, -1, 0) + nb(ref, r, c, 1, 0))
         mean2 = np.minimum(mean_h, mean_v) - lv
         nbmax = np.max(
-            [pad[rp + dr, cp + dc] for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc], axis=0
+            [nb(ref, r, c, dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc], axis=0
         )
         hot = (v - m > k * sig_v) & (mean2 < RHO_MIN * ex_v - 0.5 * np.sqrt(s2))
         hot &= v >= nbmax  # a spike is the maximum of its 3×3 (not a spot's shoulder)
         dead = m - v > k * sig_m
-        out[r, c] = hot | dead
-        return out, med
+        return r, c, hot | dead, m
+
+    def as_mask(r, c, flag):
+        r, c = r[flag], c[flag]
+        ok = np.isfinite(img[r, c].astype(np.float32))  # NaN/--mask pixels are not tested
+        if bad is not None:
+            ok &= ~bad[r, c]
+        out = np.zeros((h, w), bool)
+        out[r[ok], c[ok]] = True
+        return out
 
     # Two passes: the second judges every pixel against neighbours cleaned of the
     # first pass's outliers, so a hot pixel next to a spot's core does not make the
     # core's pixels look like outliers (3 % bad pixels: 2x fewer spot pixels lost).
-    bad1, med1 = test(filled)
-    if not bad1.any():
-        return bad1 & valid
-    bad2, _ = test(np.where(bad1, med1, filled).astype(np.float32))
-    return bad2 & valid
+    r1, c1, f1, m1 = test(filled)
+    if not f1.any():
+        return as_mask(r1, c1, f1)
+    ref = filled.copy()
+    ref[r1[f1], c1[f1]] = m1[f1]
+    r2, c2, f2, _ = test(ref)
+    return as_mask(r2, c2, f2)

@@ -111,23 +111,17 @@ def detection_image(img, level, bad=None, smooth=True) -> np.ndarray:
     return sub
 
 
-def _objects(labels: np.ndarray, nlab: int, values: np.ndarray, valid: np.ndarray):
-    """Per-label (0..nlab-1) area, bbox, brightest valid pixel (row, col) and flux."""
-    from scipy.ndimage import find_objects
+def _objects(pix, nlab: int, v: np.ndarray, ok: np.ndarray):
+    """Per-label (0..nlab-1) area, bbox, brightest valid pixel (row, col) and flux of the
+    labelled pixels ``pix = (rows, cols, label)`` (raster order) with values ``v``."""
+    from spotcli import jit
 
-    rows, cols = np.nonzero(labels)
-    lab = labels[rows, cols]
-    v = values[rows, cols]
-    ok = valid[rows, cols]
+    K = jit.kernels("spotcli.detect._kernels")
+    rows, cols, lab = pix
     area = np.bincount(lab, minlength=nlab)
-    bbox = np.zeros((nlab, 4), np.int64)
-    for k, sl in enumerate(find_objects(labels, max_label=nlab - 1), start=1):
-        if sl is not None:
-            bbox[k] = (sl[1].start, sl[0].start, sl[1].stop - sl[1].start, sl[0].stop - sl[0].start)
+    bbox = K.list_bbox(rows, cols, lab, nlab)
     key = np.where(ok, v, -np.inf)
-    order = np.argsort(-key, kind="stable")
-    first = np.zeros(nlab, np.int64)
-    first[lab[order][::-1]] = order[::-1]  # last write wins: the brightest pixel
+    first = K.label_argmax(lab, key, nlab)  # brightest pixel, ties: first in raster order
     if lab.size:
         # Ties (a saturated plateau): the tied pixel nearest the plateau's centroid,
         # not the first in raster order (2+ px off on a saturated star).
@@ -158,6 +152,7 @@ def deblend_components(
     min_area: int = 5,
     gain: float = 1.0,
     smooth: bool = True,
+    pix=None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Split merged components (module docstring). Returns ``(new_labels, root)``:
     a label image with ids 1..m and, per new id (index 0 unused), the id in
@@ -168,32 +163,44 @@ def deblend_components(
     nlab = int(labels.max()) + 1 if labels.size else 1
     keep = np.zeros(nlab, bool)
     keep[ids] = True
-    # Candidates: components with >= 2 local maxima of the detection image.
-    d32 = det.astype(np.float32)
-    mx = cv2.dilate(d32, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
-    inside = labels > 0
-    lm = inside & (d32 >= mx)
+    if pix is None:
+        rows, cols = np.nonzero(labels)
+        pix = (rows, cols, labels[rows, cols].astype(np.int64))
+    prow, pcol, plab = pix
+    # Candidates: components with >= 2 local maxima of the detection image (compared
+    # in float32 with a replicated border, as cv2.dilate on the float32 image), only
+    # at the labelled pixels.
+    v32 = det[prow, pcol].astype(np.float32)
+    lm = np.ones(prow.size, bool)
+    for dr in (-1, 0, 1):
+        rr = np.clip(prow + dr, 0, h - 1)
+        for dc in (-1, 0, 1):
+            if dr or dc:
+                lm &= v32 >= det[rr, np.clip(pcol + dc, 0, w - 1)].astype(np.float32)
     # A branch must rise PROMINENCE filtered-noise σ above a level >= the threshold:
     # local maxima below that (noise bumps in a star's wings) cannot start one.
     knoise = KERNEL_NOISE if smooth else 1.0
-    lm &= det >= thresh + PROMINENCE * knoise * noise
-    nmax = np.bincount(labels[lm], minlength=nlab)
+    tl = thresh if np.ndim(thresh) == 0 else thresh[prow, pcol]
+    nl = noise if np.ndim(noise) == 0 else noise[prow, pcol]
+    lm &= det[prow, pcol] >= tl + PROMINENCE * knoise * nl
+    nmax = np.bincount(plab[lm], minlength=nlab)
     cand = keep & (nmax >= 2)
     cand[0] = False
     leaf_c = None
     root_of = [0]  # leaf id -> component id
     if cand.any() and nthresh > 1:
-        region = cand[labels]
-        rr, cc = np.nonzero(region)
+        insel = cand[plab]
+        rr, cc = prow[insel], pcol[insel]
         r0, r1, c0, c1 = rr.min(), rr.max() + 1, cc.min(), cc.max() + 1
+        reg_c = np.zeros((r1 - r0, c1 - c0), bool)
+        reg_c[rr - r0, cc - c0] = True
         lab_c = labels[r0:r1, c0:c1]
-        reg_c = region[r0:r1, c0:c1]
         det_c = det[r0:r1, c0:c1]
         t_c = thresh if np.ndim(thresh) == 0 else thresh[r0:r1, c0:c1]
         n_c = noise if np.ndim(noise) == 0 else noise[r0:r1, c0:c1]
         sig_c = knoise * np.sqrt(n_c**2 + np.maximum(det_c, 0.0) / max(gain, 1e-12))
         # Per-component peak, threshold at the peak and total flux.
-        lr, lc = np.nonzero(reg_c)
+        lr, lc = rr - r0, cc - c0  # raster order inside the crop, as np.nonzero(reg_c)
         ll = lab_c[lr, lc]
         dv = det_c[lr, lc]
         peak = np.full(nlab, -np.inf)
@@ -290,21 +297,24 @@ def deblend_components(
     newid = np.arange(1, m + 1, dtype=np.int32)
     leaf_lut[kind[kind > 0]] = newid[kind > 0]
     comp_lut[-kind[kind < 0]] = newid[kind < 0]
-    out = comp_lut[labels]  # split components map to 0 here ...
+    out = np.zeros(labels.shape, np.int32)
+    out[prow, pcol] = comp_lut[plab]  # split components map to 0 here ...
     if used.size:  # ... and their pixels take their leaf's id
         sub = out[r0:r1, c0:c1]
         sub[leaf_c > 0] = leaf_lut[leaf_c[leaf_c > 0]]
     return out, np.concatenate([[0], roots])
 
 
-def _clean(det, labels, nlab, ids, area, t) -> np.ndarray:
+def _clean(det, labels, nlab, ids, area, t, pix) -> np.ndarray:
     """Drop faint components explained by the wing of a large one (module docstring)."""
     big = ids[area[ids - 1] >= CLEAN_AREA]
     small = ids  # any component 10x smaller and fainter than a big one nearby
     if big.size == 0 or ids.size < 2:
         return ids
-    rows, cols = np.nonzero(labels)
-    lab = labels[rows, cols]
+    from spotcli import jit
+
+    K = jit.kernels("spotcli.detect._kernels")
+    rows, cols, lab = pix
     v = det[rows, cols]
     wv = np.maximum(v, 0.0)
     m0 = np.bincount(lab, weights=wv, minlength=nlab)
@@ -314,10 +324,7 @@ def _clean(det, labels, nlab, ids, area, t) -> np.ndarray:
     sxx = np.bincount(lab, weights=wv * dx * dx, minlength=nlab) / np.maximum(m0, 1e-300)
     syy = np.bincount(lab, weights=wv * dy * dy, minlength=nlab) / np.maximum(m0, 1e-300)
     sxy = np.bincount(lab, weights=wv * dx * dy, minlength=nlab) / np.maximum(m0, 1e-300)
-    order = np.argsort(-v, kind="stable")
-    first = np.zeros(nlab, np.int64)
-    first[lab[order][::-1]] = order[::-1]  # last write wins: each label's brightest pixel
-    first = first[1:]
+    first = K.label_argmax(lab, v, nlab)[1:]  # each label's brightest pixel
     pr, pc = rows[first], cols[first]
     pk = np.concatenate([[-np.inf], v[first]])
     tp = t if np.ndim(t) == 0 else t[pr, pc]
@@ -370,14 +377,17 @@ def detect(
     img = np.asarray(img, dtype=np.float64)
     level, rms = background.level, background.rms
     t = threshold_adu if threshold_adu is not None else threshold * rms
-    valid = np.isfinite(img) if bad is None else np.isfinite(img) & ~bad
     det = detection_image(img, level, bad, smooth)
     above = det > t
     binary = above.view(np.uint8)
-    nlab, labels, stats, _ = cv2.connectedComponentsWithStats(
-        binary, connectivity=8, ltype=cv2.CV_32S
-    )
-    area = stats[1:, cv2.CC_STAT_AREA]
+    # Labels without OpenCV's stats pass (6 ms of 1 Mpx): area and pixel lists from
+    # the labelled pixels only; every later step works on these lists.
+    nlab, labels = cv2.connectedComponents(binary, connectivity=8, ltype=cv2.CV_32S)
+    flat = np.flatnonzero(binary)
+    prow, pcol = np.divmod(flat, w)
+    plab = labels.ravel()[flat].astype(np.int64)
+    area = np.bincount(plab, minlength=nlab)[1:]
+    pix = (prow, pcol, plab)
     keep = area >= min_area
     if max_area is not None:
         keep &= area <= max_area
@@ -392,11 +402,10 @@ def detect(
             " uneven; try a higher --threshold, --threshold-adu or --background mesh"
         )
     if ids.size > 1:
-        ids = _clean(det, labels, nlab, ids, area, t)
-    sub = img - level
+        ids = _clean(det, labels, nlab, ids, area, t, pix)
     if deblend and ids.size:
         labels, root = deblend_components(
-            det, labels, ids, t, rms, deblend_nthresh, deblend_cont, min_area, gain, smooth
+            det, labels, ids, t, rms, deblend_nthresh, deblend_cont, min_area, gain, smooth, pix
         )
         nobj = root.size
         obj = np.arange(1, nobj)
@@ -404,7 +413,13 @@ def detect(
         root = np.arange(nlab)
         nobj = nlab
         obj = ids
-    oarea, bbox, pr, pc, flux = _objects(labels, nobj, sub, valid)
+    keepl = labels[prow, pcol]
+    sel = keepl > 0
+    rows, cols, lab = prow[sel], pcol[sel], keepl[sel].astype(np.int64)
+    lv = level if np.ndim(level) == 0 else level[rows, cols]
+    iv = img[rows, cols]
+    okv = np.isfinite(iv) if bad is None else np.isfinite(iv) & ~bad[rows, cols]
+    oarea, bbox, pr, pc, flux = _objects((rows, cols, lab), nobj, iv - lv, okv)
     bbox = bbox[obj].astype(np.int64)
     r = root[obj]
     # siblings: the first object of each component is the parent of all

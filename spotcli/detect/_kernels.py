@@ -1,0 +1,64 @@
+"""numba kernels of detection: per-label reductions over the pixel lists of the
+components, and the float32 filled frame of the bad-pixel test (no full-frame
+numpy temporaries; issue 10 speed).
+
+Import through :func:`spotcli.jit.kernels` (cache set-up)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def list_bbox(rows, cols, lab, nlab):
+    """bbox (x, y, w, h) per label of a pixel list (0 for absent labels)."""
+    x0 = np.full(nlab, 1 << 62, np.int64)
+    y0 = np.full(nlab, 1 << 62, np.int64)
+    x1 = np.full(nlab, -1, np.int64)
+    y1 = np.full(nlab, -1, np.int64)
+    for i in range(rows.size):
+        lb = lab[i]
+        r, c = rows[i], cols[i]
+        x0[lb] = min(x0[lb], c)
+        x1[lb] = max(x1[lb], c)
+        y0[lb] = min(y0[lb], r)
+        y1[lb] = max(y1[lb], r)
+    bbox = np.zeros((nlab, 4), np.int64)
+    for lb in range(nlab):
+        if x1[lb] >= 0:
+            bbox[lb, 0] = x0[lb]
+            bbox[lb, 1] = y0[lb]
+            bbox[lb, 2] = x1[lb] - x0[lb] + 1
+            bbox[lb, 3] = y1[lb] - y0[lb] + 1
+    return bbox
+
+
+@njit(cache=True)
+def label_argmax(lab, key, nlab):
+    """Index (into the list) of each label's largest ``key``, ties to the first in
+    list order (= a stable argsort of -key); 0 for absent labels."""
+    best = np.zeros(nlab, np.int64)
+    seen = np.zeros(nlab, np.bool_)
+    for i in range(lab.size):
+        lb = lab[i]
+        if not seen[lb]:
+            seen[lb] = True
+            best[lb] = i
+        elif key[i] > key[best[lb]]:
+            best[lb] = i
+    return best
+
+
+@njit(cache=True)
+def fill_f32(img, lvl, bad):
+    """float32 copy of ``img`` with invalid pixels (NaN, ``bad``) set to the level."""
+    h, w = img.shape
+    out = np.empty((h, w), np.float32)
+    for r in range(h):
+        for c in range(w):
+            v = img[r, c]
+            if not np.isfinite(v) or (bad.shape[0] > 1 and bad[r, c]):
+                v = lvl[r, c] if lvl.shape[0] > 1 else lvl[0, 0]
+            out[r, c] = v
+    return out
