@@ -158,9 +158,12 @@ def robust_stats(
     """Level and σ of each row of ``cells`` (m, k) (NaN = not a sample); see the
     module docstring. Rows that cannot be estimated get NaN. Each row is sorted
     once; the clipping rounds narrow an index window into the sorted row."""
+    from spotcli import jit
+
+    K = jit.kernels("spotcli.detect._kernels")
     s = np.sort(np.asarray(cells, dtype=np.float64), axis=1)  # NaN last
     m, k = s.shape
-    sd = _dequantise(s, q)
+    sd = K.dequantise(s, float(q)) if q > 0 else s
     idx = np.arange(k)
     n_fin = np.isfinite(s).sum(axis=1)
     below_clip = (s <= clip_lo).sum(axis=1)
@@ -174,9 +177,7 @@ def robust_stats(
             ok = np.isfinite(level) & (sig > 0)
             lo = np.where(ok, level - 3 * sig, -np.inf)
             hi = np.where(ok, level + 3 * sig, np.inf)
-            with np.errstate(invalid="ignore"):
-                start = (s < lo[:, None]).sum(axis=1)
-                stop = (s <= hi[:, None]).sum(axis=1)
+            start, stop = K.count_rows(s, n_fin, lo, hi)
         n = np.maximum(stop - start, 0)
         nn = np.maximum(n, 1)
         f_lo = np.clip(below_clip - start, 0, None) / nn

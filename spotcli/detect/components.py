@@ -93,6 +93,10 @@ def detection_image(img, level, bad=None, smooth=True) -> np.ndarray:
     import cv2
 
     sub = np.asarray(img, dtype=np.float64) - level
+    if bad is None and np.isfinite(sub.sum()):  # a finite sum: every pixel finite
+        if smooth:
+            return cv2.filter2D(sub, cv2.CV_64F, SEXTRACTOR_KERNEL, borderType=cv2.BORDER_REFLECT)
+        return sub
     valid = np.isfinite(sub) if bad is None else np.isfinite(sub) & ~bad
     sub = np.where(valid, sub, 0.0)
     if smooth or not valid.all():
