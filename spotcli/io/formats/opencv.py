@@ -54,9 +54,77 @@ def _maxval(path: str) -> int | None:
     return int(m.group(4)) if m and m.group(1) in (b"2", b"3", b"5", b"6") else None
 
 
+def _png_problem(data: bytes) -> str | None:
+    """Walk the PNG chunks (PNG spec sec. 5.3: length, type, data, CRC) to IEND."""
+    pos, n = 8, len(data)
+    while pos + 8 <= n:
+        length = int.from_bytes(data[pos : pos + 4], "big")
+        kind = data[pos + 4 : pos + 8]
+        pos += 12 + length
+        if pos > n:
+            break
+        if kind == b"IEND":
+            return None
+    return f"truncated PNG file (no IEND chunk in its {n} bytes)"
+
+
+def _jpeg_problem(data: bytes) -> str | None:
+    """Walk the JPEG markers (ITU-T T.81 annex B) to the end-of-image marker.
+
+    Segments with a length field are skipped by it (so an EXIF thumbnail's EOI
+    does not count); after a start-of-scan the entropy-coded data runs to the
+    next marker that is not a stuffed ``FF00``, a restart ``FFD0..D7`` or fill.
+    """
+    n = len(data)
+    buf = np.frombuffer(data, np.uint8)
+    missing = f"truncated JPEG file (no end-of-image marker in its {n} bytes)"
+    pos = 2
+    while True:
+        while pos < n and data[pos] == 0xFF and pos + 1 < n and data[pos + 1] == 0xFF:
+            pos += 1  # fill bytes
+        if pos + 2 > n or data[pos] != 0xFF:
+            return missing
+        marker = data[pos + 1]
+        if marker == 0xD9:
+            return None
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:
+            pos += 2
+            continue
+        if pos + 4 > n:
+            return missing
+        pos += 2 + int.from_bytes(data[pos + 2 : pos + 4], "big")
+        if pos > n:
+            return missing
+        if marker == 0xDA:  # scan data: find the next real marker
+            ff = np.flatnonzero(buf[pos:-1] == 0xFF) + pos
+            nxt = buf[ff + 1]
+            real = ff[(nxt != 0x00) & ((nxt < 0xD0) | (nxt > 0xD7)) & (nxt != 0xFF)]
+            if real.size == 0:
+                return missing
+            pos = int(real[0])
+
+
+def _structure_problem(path: str) -> str | None:
+    """A truncated PNG or JPEG, found before decoding: libpng/libjpeg would print
+    to the C stderr and (JPEG) hand back a half-grey frame."""
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read()
+    except OSError:
+        return None  # imread reports it
+    if data.startswith(b"\x89PNG\r\n\x1a\n"):
+        return _png_problem(data)
+    if data[:3] == b"\xff\xd8\xff":
+        return _jpeg_problem(data)
+    return None
+
+
 def _decode(path: str) -> Plane:
     import cv2
 
+    problem = _structure_problem(path)
+    if problem:
+        raise ReadError(problem)
     with quiet_cv2(cv2):
         img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     ext = os.path.splitext(path)[1].lower() or "(no extension)"

@@ -1,0 +1,87 @@
+"""Hostile inputs from the QA corpus: each is refused or skipped with one exact
+line and the documented exit code (errors.py), nothing half-written."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from spotcli.cli import cli
+
+
+def run(args):
+    r = CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
+    return r.exit_code, r.stderr.strip()
+
+
+def spot_image(n=48, sky=20.0, amp=200.0, sigma=1.5):
+    yy, xx = np.mgrid[:n, :n]
+    img = sky + amp * np.exp(-((xx - 20.3) ** 2 + (yy - 25.7) ** 2) / (2 * sigma**2))
+    return img.clip(0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def images(tmp_path_factory):
+    import cv2
+
+    d = tmp_path_factory.mktemp("img")
+    img = spot_image()
+    cv2.imwrite(str(d / "ok.png"), img)
+    cv2.imwrite(str(d / "ok.jpg"), img)
+    for ext in ("png", "jpg"):
+        b = (d / f"ok.{ext}").read_bytes()
+        (d / f"trunc.{ext}").write_bytes(b[: len(b) // 2])
+    return d
+
+
+# --- 3: truncated PNG / JPEG are skipped, before libpng/libjpeg decode them ---
+
+
+@pytest.mark.parametrize(
+    ("ext", "problem"),
+    [
+        ("jpg", "truncated JPEG file (no end-of-image marker in its {n} bytes)"),
+        ("png", "truncated PNG file (no IEND chunk in its {n} bytes)"),
+    ],
+)
+def test_truncated_image_skipped(images, tmp_path, ext, problem):
+    bad = images / f"trunc.{ext}"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "spotcli",
+            "centroid",
+            "-q",
+            "--jobs",
+            "1",
+            images / f"ok.{ext}",
+            bad,
+            "-o",
+            tmp_path / "o.csv",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
+    assert r.returncode == 1
+    want = f"skipped {bad}: " + problem.format(n=bad.stat().st_size)
+    assert r.stderr.strip().splitlines() == [want]  # no libjpeg "Premature end" line
+    assert (tmp_path / "o.csv").exists()
+
+
+def test_jpeg_structure_variants():
+    """Progressive, restart-interval and trailing-byte JPEGs are complete; every cut is not."""
+    import cv2
+
+    from spotcli.io.formats.opencv import _jpeg_problem
+
+    img = (np.random.default_rng(1).random((64, 80)) * 255).astype(np.uint8)
+    for params in ([], [cv2.IMWRITE_JPEG_PROGRESSIVE, 1], [cv2.IMWRITE_JPEG_RST_INTERVAL, 2]):
+        b = cv2.imencode(".jpg", img, params)[1].tobytes()
+        assert _jpeg_problem(b) is None
+        assert _jpeg_problem(b + b"trailing") is None
+        for k in (20, len(b) // 3, len(b) - 2, len(b) - 1):
+            assert _jpeg_problem(b[:k]) is not None
