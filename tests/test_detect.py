@@ -2,6 +2,8 @@
 deblending, neighbours, hot pixels, tuning. Oracles: the simulation's truth, SEP,
 photutils."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -303,3 +305,31 @@ def test_slow_pair_recall_at_4px_beats_sep_over_200_pairs():
         o = sep.extract(d - b.back(), 5.0, err=b.globalrms)
         theirs += both_found(o["x"], o["y"], x, y)
     assert ours >= 0.9 * 200 and ours >= theirs
+
+
+@pytest.mark.parametrize(
+    "name", ["astigmatic_beam_profile.png", "t-hene.png"], ids=["astigmatic", "t-hene"]
+)
+def test_no_bad_pixels_inside_a_real_laser_beam(name, monkeypatch):
+    """Speckle and fringes 10-15 % below their neighbours in a beam's core are light, not
+    dead pixels (the σ-only test flagged 379 on the astigmatic beam). Beam = the frame
+    smoothed by a σ = 3 px Gaussian above 13.5 % of its maximum over the background
+    (the 1/e² contour). The row-0
+    camera-metadata pixels of t-hene lie outside it and may stay flagged."""
+    import cv2
+
+    from spotcli.detect import badpix
+
+    path = Path(__file__).parent / "data" / "laserbeamsize" / name
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.float64)
+    bg, det, _ = detect(img)
+    med = cv2.GaussianBlur(img, (0, 0), 3.0) - bg.global_level
+    beam = med > 0.135 * med.max()
+    assert beam.sum() > 1000
+    hot = det.hot if det.hot is not None else np.zeros(img.shape, bool)
+    assert not (hot & beam).any(), f"{int((hot & beam).sum())} bad pixels in the beam"
+    # the test can fail: without the ratio criterion the astigmatic core is riddled
+    monkeypatch.setattr(badpix, "DEAD_RATIO", np.inf)
+    old = find_bad_pixels(img, bg.level, bg.rms)
+    if name.startswith("astigmatic"):
+        assert (old & beam).sum() > 100

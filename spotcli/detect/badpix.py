@@ -11,8 +11,12 @@ and background noise ``σ`` is
   σ = 0.5 px 0.23), so an undersampled spot whose light is mostly in one pixel
   keeps its pixel, while a row of hot pixels (camera metadata in row 0) or a
   one-pixel-wide cosmic-ray track is still caught;
-* **dead** if ``m - v > k·σ_m`` (a pixel far below its neighbours; on a spot
-  core or on the background).
+* **dead** if ``m - v > k·σ_m`` *and* ``v - b < ρ_d·(m - b)`` with ``ρ_d = 0.5``
+  (a pixel far below its neighbours, on a spot core or on the background, that
+  keeps less than half of their signal). The ratio test keeps real structure on
+  bright beams: speckle and fringes 10-15 % below their neighbours at 20000 ADU
+  (``laserbeamsize``'s astigmatic beam: 379 such "dead" pixels in its core with
+  σ alone, since gain 1 puts the shot noise at 0.7 %).
 
 ``σ_v² = σ² + max(v - b, 0)/gain`` and ``σ_m² = σ² + max(m - b, 0)/gain``
 include the shot noise of the camera model (gain = e⁻/ADU, default 1: an
@@ -36,6 +40,8 @@ import numpy as np
 
 #: neighbour/centre ratio of a pixel-integrated Gaussian, σ = 0.25 px, centred
 RHO_MIN = 0.024
+#: a dead pixel's signal above the background is below this fraction of its 3×3 median's
+DEAD_RATIO = 0.5
 
 
 def find_bad_pixels(
@@ -96,7 +102,9 @@ def find_bad_pixels(
         )
         hot = (v - m > k * sig_v) & (mean2 < RHO_MIN * ex_v - 0.5 * np.sqrt(s2))
         hot &= v >= nbmax  # a spike is the maximum of its 3×3 (not a spot's shoulder)
-        dead = m - v > k * sig_m
+        # a dead pixel keeps less than DEAD_RATIO of its neighbours' signal: speckle and
+        # fringes in a beam (10-15 % dips, far more than shot noise with gain 1) stay
+        dead = (m - v > k * sig_m) & (v - lv < DEAD_RATIO * (m - lv))
         return r, c, hot | dead, m
 
     def as_mask(r, c, flag):
