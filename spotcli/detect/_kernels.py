@@ -51,10 +51,9 @@ def label_argmax(lab, key, nlab):
 
 
 @njit(cache=True)
-def fill_f32(img, lvl, bad):
-    """float32 copy of ``img`` with invalid pixels (NaN, ``bad``) set to the level."""
+def fill_f32(img, lvl, bad, out):
+    """``out`` (float32) = ``img`` with invalid pixels (NaN, ``bad``) set to the level."""
     h, w = img.shape
-    out = np.empty((h, w), np.float32)
     for r in range(h):
         for c in range(w):
             v = img[r, c]

@@ -58,6 +58,7 @@ def find_bad_pixels(
     import cv2
 
     from spotcli import jit
+    from spotcli.detect.components import scratch
 
     K = jit.kernels("spotcli.detect._kernels")
     img = np.asarray(img, dtype=np.float64)
@@ -65,7 +66,8 @@ def find_bad_pixels(
     lvl = np.asarray(level, dtype=np.float32)
     lvl2 = lvl.astype(np.float64) if lvl.ndim == 2 else np.full((1, 1), float(lvl))
     bad2 = bad if bad is not None else np.zeros((1, 1), bool)
-    filled = K.fill_f32(img, lvl2, bad2)
+    f4 = np.float32
+    filled = K.fill_f32(img, lvl2, bad2, scratch("bp_filled", (h, w), f4))
     g = max(float(gain), 1e-12)
     rms2 = np.asarray(rms, dtype=np.float32) ** 2
     floor = k * np.sqrt(rms2)  # k·σ of the background: a lower bound of both tests
@@ -82,10 +84,12 @@ def find_bad_pixels(
 
     def test(ref):
         # candidates: |value - 3×3 median of ref| > k·σ (OpenCV, float32, no numpy temporaries)
-        pad = cv2.copyMakeBorder(ref, 1, 1, 1, 1, cv2.BORDER_REFLECT_101)
-        med = cv2.medianBlur(pad, 3)[1:-1, 1:-1]
-        diff = cv2.absdiff(filled, med)
-        r, c = np.nonzero(diff > floor)
+        pad = cv2.copyMakeBorder(
+            ref, 1, 1, 1, 1, cv2.BORDER_REFLECT_101, dst=scratch("bp_pad", (h + 2, w + 2), f4)
+        )
+        med = cv2.medianBlur(pad, 3, dst=scratch("bp_med", (h + 2, w + 2), f4))[1:-1, 1:-1]
+        diff = cv2.absdiff(filled, med, dst=scratch("bp_diff", (h, w), f4))
+        r, c = np.nonzero(np.greater(diff, floor, out=scratch("bp_cand", (h, w), bool)))
         m = med[r, c]
         if r.size == 0:
             return r, c, np.zeros(0, bool), m

@@ -28,6 +28,7 @@
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,6 +55,26 @@ FLOOD_FRACTION = 0.5
 CLEAN_AREA = 50
 #: the wing model's variance is the component's second moments × this (heavier wings)
 CLEAN_INFLATE = 1.5
+
+
+_SCRATCH = threading.local()
+
+
+def scratch(key: str, shape, dtype) -> np.ndarray:
+    """A reusable per-thread full-frame work array (uninitialised). Fresh 8 MB arrays
+    cost their page faults on every frame (1024² float64: 1.5 ms to subtract a level
+    into a new array, 0.6 ms into this one); only for temporaries that do not leave
+    the function that asked for them."""
+    cache = getattr(_SCRATCH, "arrays", None)
+    if cache is None:
+        cache = _SCRATCH.arrays = {}
+    k = (key, tuple(shape), np.dtype(dtype).str)
+    a = cache.get(k)
+    if a is None:
+        if len(cache) > 16:  # frame size changed many times: start over
+            cache.clear()
+        a = cache[k] = np.empty(shape, dtype)
+    return a
 
 
 @dataclass
@@ -86,17 +107,27 @@ class Detection:
         return self.label.size
 
 
-def detection_image(img, level, bad=None, smooth=True) -> np.ndarray:
+def detection_image(img, level, bad=None, smooth=True, out=None) -> np.ndarray:
     """Background-subtracted (and, with ``smooth``, 3×3-filtered) float64 image;
     invalid pixels take the normalised-convolution value of their valid neighbours
-    (0 where there is none)."""
+    (0 where there is none). ``out``: a float64 array to fill when every pixel is
+    valid (the result is then ``out``; else a new array)."""
     import cv2
 
-    sub = np.asarray(img, dtype=np.float64) - level
+    img = np.asarray(img, dtype=np.float64)
+    if out is not None:
+        sub = np.subtract(img, level, out=scratch("detimg_sub", img.shape, np.float64))
+    else:
+        sub = img - level
     if bad is None and np.isfinite(sub.sum()):  # a finite sum: every pixel finite
         if smooth:
-            return cv2.filter2D(sub, cv2.CV_64F, SEXTRACTOR_KERNEL, borderType=cv2.BORDER_REFLECT)
-        return sub
+            return cv2.filter2D(
+                sub, cv2.CV_64F, SEXTRACTOR_KERNEL, dst=out, borderType=cv2.BORDER_REFLECT
+            )
+        if out is None:
+            return sub
+        np.copyto(out, sub)
+        return out
     valid = np.isfinite(sub) if bad is None else np.isfinite(sub) & ~bad
     sub = np.where(valid, sub, 0.0)
     if smooth or not valid.all():
@@ -381,8 +412,8 @@ def detect(
     img = np.asarray(img, dtype=np.float64)
     level, rms = background.level, background.rms
     t = threshold_adu if threshold_adu is not None else threshold * rms
-    det = detection_image(img, level, bad, smooth)
-    above = det > t
+    det = detection_image(img, level, bad, smooth, out=scratch("det", img.shape, np.float64))
+    above = np.greater(det, t, out=scratch("above", img.shape, bool))
     binary = above.view(np.uint8)
     # Labels without OpenCV's stats pass (6 ms of 1 Mpx): area and pixel lists from
     # the labelled pixels only; every later step works on these lists.
