@@ -94,10 +94,26 @@ def _ndtri(p):
     return ndtri(p)
 
 
-def quant_step(values: np.ndarray) -> float:
+def _unique(values: np.ndarray, counts: bool = False):
+    """np.unique of a 1-D float sample through one sort (values and counts)."""
+    s = np.sort(values)
+    if s.size == 0:
+        return (s, np.zeros(0, np.int64)) if counts else s
+    new = np.empty(s.size, bool)
+    new[0] = True
+    np.not_equal(s[1:], s[:-1], out=new[1:])
+    u = s[new]
+    if not counts:
+        return u
+    idx = np.flatnonzero(new)
+    return u, np.diff(np.append(idx, s.size))
+
+
+def quant_step(values: np.ndarray, u: np.ndarray | None = None) -> float:
     """Quantisation step of a sample: the smallest gap between distinct values if
-    every gap is an integer multiple of it, else 0 (continuous data)."""
-    u = np.unique(values)
+    every gap is an integer multiple of it, else 0 (continuous data). ``u``: the
+    sample's distinct values, if known."""
+    u = np.unique(values) if u is None else u
     if u.size < 2:
         return 0.0
     d = np.diff(u)
@@ -108,11 +124,11 @@ def quant_step(values: np.ndarray) -> float:
     return 0.0
 
 
-def clip_points(values: np.ndarray) -> tuple[float, float]:
+def clip_points(values: np.ndarray, uc=None) -> tuple[float, float]:
     """Values at which the sample is clipped (``-inf``/``inf`` if not): the lowest
     value if it holds more pixels than the next and > 1 % of the sample; the
-    highest likewise (> 0.1 %)."""
-    u, c = np.unique(values, return_counts=True)
+    highest likewise (> 0.1 %). ``uc``: (distinct values, counts), if known."""
+    u, c = np.unique(values, return_counts=True) if uc is None else uc
     lo, hi = -np.inf, np.inf
     if u.size >= 2:
         n = values.size
@@ -158,9 +174,9 @@ def robust_stats(
     """Level and σ of each row of ``cells`` (m, k) (NaN = not a sample); see the
     module docstring. Rows that cannot be estimated get NaN. Each row is sorted
     once; the clipping rounds narrow an index window into the sorted row."""
-    from spotcli import jit
+    from spotcli.detect.components import kernels
 
-    K = jit.kernels("spotcli.detect._kernels")
+    K = kernels()
     s = np.sort(np.asarray(cells, dtype=np.float64), axis=1)  # NaN last
     m, k = s.shape
     sd = K.dequantise(s, float(q)) if q > 0 else s
@@ -252,11 +268,15 @@ def _subsample(img: np.ndarray, bad: np.ndarray | None) -> np.ndarray:
     return sub[ok].astype(np.float64)
 
 
-def _box_cells(img: np.ndarray, bad: np.ndarray | None, box: int) -> tuple[np.ndarray, int, int]:
-    """(ny·nx, b²) samples of every box (NaN = invalid or outside the frame)."""
+def _box_cells(
+    img: np.ndarray, bad: np.ndarray | None, box: int, step: int | None = None
+) -> tuple[np.ndarray, int, int]:
+    """(ny·nx, b²) samples of every box (NaN = invalid or outside the frame), every
+    ``step``-th pixel (default 2 for even boxes >= 32 px, else 1)."""
     h, w = img.shape
     ny, nx = -(-h // box), -(-w // box)
-    step = 2 if box >= 32 and box % 2 == 0 else 1
+    if step is None:
+        step = 2 if box >= 32 and box % 2 == 0 else 1
     b = box // step
     sub = img[::step, ::step]
     valid = np.isfinite(sub) if bad is None else np.isfinite(sub) & ~bad[::step, ::step]
@@ -308,8 +328,9 @@ def estimate_background(
     if vals.min() == vals.max():
         v = float(vals[0])
         return Background(v, 0.0, mode, v, 0.0)
-    q = quant_step(vals)
-    lo, hi = clip_points(vals)
+    uc = _unique(vals, counts=True)  # one sort for both (finite sample: no NaN)
+    q = quant_step(vals, uc[0])
+    lo, hi = clip_points(vals, uc)
     glev, gsig = robust_stats(vals[None, :], q, lo, hi)
     gmed, grms = float(glev[0]), float(gsig[0])
     if not np.isfinite(grms) or grms <= 0:
@@ -323,15 +344,26 @@ def estimate_background(
 
     if box < 4:
         raise ValueError(f"background box size must be at least 4 px, got {box}")
-    cells, ny, nx = _box_cells(img, bad, box)
-    med, sig = robust_stats(cells, q, lo, hi)
-    med, sig = med.reshape(ny, nx), sig.reshape(ny, nx)
-    ok = np.isfinite(med) & np.isfinite(sig) & (sig > 0)
-    med = _fill(med, ok, gmed)
-    sig = _fill(sig, ok, grms)
-    if filter_size > 1:
-        med = median_filter(med, size=filter_size, mode="nearest")
-        sig = median_filter(sig, size=filter_size, mode="nearest")
+
+    def mesh(step=None):
+        cells, ny, nx = _box_cells(img, bad, box, step)
+        med, sig = robust_stats(cells, q, lo, hi)
+        med, sig = med.reshape(ny, nx), sig.reshape(ny, nx)
+        ok = np.isfinite(med) & np.isfinite(sig) & (sig > 0)
+        med = _fill(med, ok, gmed)
+        sig = _fill(sig, ok, grms)
+        if filter_size > 1:
+            med = median_filter(med, size=filter_size, mode="nearest")
+            sig = median_filter(sig, size=filter_size, mode="nearest")
+        return med, sig
+
+    if mode == "auto" and box >= 64 and box % 4 == 0:
+        # The choice first on every 4th pixel (256 samples per 64-px box, a quarter
+        # of the cost): a flat frame stays global at once; a gradient is confirmed on
+        # the full mesh below (so a mesh is only used where it always was).
+        if not _smooth_gradient(*mesh(4), gmed):
+            return Background(gmed, grms, "global", gmed, grms, q)
+    med, sig = mesh()
     if mode == "auto" and not _smooth_gradient(med, sig, gmed):
         return Background(gmed, grms, "global", gmed, grms, q)
     h, w = img.shape

@@ -57,10 +57,9 @@ def find_bad_pixels(
     (``--mask``, NaN), which are neither tested nor used as neighbours."""
     import cv2
 
-    from spotcli import jit
-    from spotcli.detect.components import scratch
+    from spotcli.detect.components import kernels, scratch
 
-    K = jit.kernels("spotcli.detect._kernels")
+    K = kernels()
     img = np.asarray(img, dtype=np.float64)
     h, w = img.shape
     lvl = np.asarray(level, dtype=np.float32)

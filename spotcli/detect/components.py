@@ -58,6 +58,17 @@ CLEAN_INFLATE = 1.5
 
 
 _SCRATCH = threading.local()
+_KERNELS = None
+
+
+def kernels():
+    """spotcli.detect._kernels, imported once through spotcli.jit (numba cache set-up)."""
+    global _KERNELS
+    if _KERNELS is None:
+        from spotcli import jit
+
+        _KERNELS = jit.kernels("spotcli.detect._kernels")
+    return _KERNELS
 
 
 def scratch(key: str, shape, dtype) -> np.ndarray:
@@ -149,9 +160,7 @@ def detection_image(img, level, bad=None, smooth=True, out=None) -> np.ndarray:
 def _objects(pix, nlab: int, v: np.ndarray, ok: np.ndarray):
     """Per-label (0..nlab-1) area, bbox, brightest valid pixel (row, col) and flux of the
     labelled pixels ``pix = (rows, cols, label)`` (raster order) with values ``v``."""
-    from spotcli import jit
-
-    K = jit.kernels("spotcli.detect._kernels")
+    K = kernels()
     rows, cols, lab = pix
     area = np.bincount(lab, minlength=nlab)
     bbox = K.list_bbox(rows, cols, lab, nlab)
@@ -346,9 +355,7 @@ def _clean(det, labels, nlab, ids, area, t, pix) -> np.ndarray:
     small = ids  # any component 10x smaller and fainter than a big one nearby
     if big.size == 0 or ids.size < 2:
         return ids
-    from spotcli import jit
-
-    K = jit.kernels("spotcli.detect._kernels")
+    K = kernels()
     rows, cols, lab = pix
     v = det[rows, cols]
     wv = np.maximum(v, 0.0)
