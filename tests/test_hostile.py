@@ -85,3 +85,50 @@ def test_jpeg_structure_variants():
         assert _jpeg_problem(b + b"trailing") is None
         for k in (20, len(b) // 3, len(b) - 2, len(b) - 1):
             assert _jpeg_problem(b[:k]) is not None
+
+
+# --- 8: method parameters that size allocations are bounded before the run ---
+
+
+@pytest.fixture(scope="module")
+def frame(tmp_path_factory):
+    from astropy.io import fits
+
+    p = tmp_path_factory.mktemp("frame") / "f.fits"
+    fits.writeto(p, spot_image().astype(np.float32))
+    return p
+
+
+@pytest.mark.parametrize(
+    ("method", "param", "line"),
+    [
+        ("fcg", "size=99999", "Error: --param size: must be in [1, 31], got 99999"),
+        ("tc", "N=1000000", "Error: --param N: must be in [1, 1000], got 1000000"),
+        ("tc", "search=1e9", "Error: --param search: must be in [0, 64], got 1e9"),
+        ("gf", "quad=99", "Error: --param quad: must be in [1, 16], got 99"),
+        (
+            "tc",
+            "N=1000",
+            "Error: --param search: N=1000 with search=1 px gives 2001x2001 shifts on a 7x7"
+            " spot image, more than 64 MiB of templates; lower N or search",
+        ),
+    ],
+)
+def test_allocation_params_refused(frame, tmp_path, method, param, line):
+    out = tmp_path / "o.csv"
+    extra = ["-p", "sigma=1"] if method == "tc" else []
+    code, err = run(["centroid", "-q", frame, "-m", method, "-p", param, *extra, "-o", out])
+    assert (code, err) == (2, line)
+    assert not out.exists()
+
+
+def test_tc_bank_bound_matches_allocation():
+    """The refused grid is the one whose (S², shifts) bank exceeds BANK_MAX elements."""
+    from spotcli.centroid import template
+    from spotcli.errors import ParameterError
+
+    template._check_bank(7, 20, 1.0)  # default: 41² shifts x 49 px
+    k = template.shift_grid(7, 300, 1.0).size
+    assert 49 * k * k > template.BANK_MAX
+    with pytest.raises(ParameterError):
+        template._check_bank(7, 300, 1.0)

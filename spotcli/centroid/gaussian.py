@@ -112,7 +112,12 @@ _FIT_PARAMS = (
         high=4,
     ),
     Param(
-        "quad", 4, "Gauss-Legendre nodes per pixel axis of the rotated integrated model", int, low=1
+        "quad",
+        4,
+        "Gauss-Legendre nodes per pixel axis of the rotated integrated model",
+        int,
+        low=1,
+        high=16,
     ),
 )
 

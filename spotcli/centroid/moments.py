@@ -152,7 +152,7 @@ def wcg(batch):
     paper="baseline; paper 000 §III (filtered CG)",
     equation="x = CG(median3x3(I) - T)",
     params=(
-        Param("size", 3, "median filter size (odd)", int, low=1, odd=True),
+        Param("size", 3, "median filter size (odd)", int, low=1, high=31, odd=True),
         Param("k", 3.0, "threshold in units of the background noise", low=0),
         Param("threshold", None, "absolute threshold T in ADU (default: background + k·noise)"),
     ),

@@ -109,13 +109,14 @@ def _pcc_chunks(data, mask, sigma: float, N: int, search: float, sampling: str):
     spots with invalid pixels: the masked form (template sums over valid pixels)."""
     n, h, w = data.shape
     T, That, _, _ = templates(h, w, int(N), float(sigma), float(search), sampling)
-    P, _ = T.shape
+    P, K = T.shape
+    chunk = max(1, min(_CHUNK, BANK_MAX // (4 * K)))  # (chunk, K) buffers stay bounded
     s = data.reshape(n, P)
     m = mask.reshape(n, P)
     full = m.all(axis=1)
     idx_full = np.flatnonzero(full)
-    for i in range(0, idx_full.size, _CHUNK):
-        j = idx_full[i : i + _CHUNK]
+    for i in range(0, idx_full.size, chunk):
+        j = idx_full[i : i + chunk]
         sc = s[j] - s[j].mean(axis=1, keepdims=True)
         v = (sc * sc).sum(axis=1)
         sc /= np.sqrt(np.where(v > 0, v, 1.0))[:, None]
@@ -125,8 +126,8 @@ def _pcc_chunks(data, mask, sigma: float, N: int, search: float, sampling: str):
     idx_m = np.flatnonzero(~full)
     if idx_m.size:
         T2 = T * T
-        for i in range(0, idx_m.size, _CHUNK):
-            j = idx_m[i : i + _CHUNK]
+        for i in range(0, idx_m.size, chunk):
+            j = idx_m[i : i + chunk]
             mk = m[j].astype(np.float64)
             s0 = np.where(m[j], s[j], 0.0)
             nv = np.maximum(mk.sum(axis=1), 1)[:, None]
@@ -304,6 +305,27 @@ calibrate.per_spot = calibrate_spots
 
 
 # ----------------------------------------------------------------------------- method
+#: most float64 elements of the (S², shifts) template bank (PCC chunks shrink to it)
+BANK_MAX = 2**23  # 64 MiB
+
+
+def _check_bank(S: int, N: int, search: float) -> None:
+    """Refuse a shift grid whose template bank would not fit in memory (a
+    :class:`ParameterError` before the allocation, naming ``search`` or ``N``)."""
+    from spotcli.errors import ParameterError
+
+    k = shift_grid(S, N, search).size
+    shifts = k * k
+    if S * S * shifts > BANK_MAX:
+        name = "search" if search > 0 else "N"
+        what = f"search={search:g} px" if search > 0 else "search=0 (the whole spot image)"
+        raise ParameterError(
+            f"param:{name}",
+            f"N={N} with {what} gives {k}x{k} shifts on a {S}x{S} spot image, more than"
+            f" {BANK_MAX // 2**20 * 8} MiB of templates; lower N or search",
+        )
+
+
 def _extract(batch, sigma: float, size: int):
     """Spot images for the PCC: ``size``² windows centred on each spot's peak pixel.
 
@@ -406,11 +428,22 @@ def _noise_var(batch, data) -> np.ndarray:
             low=0,
             low_open=True,
         ),
-        Param("N", 20, "subdivision: shifts on a 1/N px grid", int, low=1),
+        Param("N", 20, "subdivision: shifts on a 1/N px grid", int, low=1, high=1000),
         Param(
-            "search", 1.0, "search half-width in px around the peak pixel (0: eq. 11 range)", low=0
+            "search",
+            1.0,
+            "search half-width in px around the peak pixel (0: eq. 11 range)",
+            low=0,
+            high=64,
         ),
-        Param("size", 0, "spot image side in px (0: 2·ceil(3σ)+1, at most the cutout)", int, low=0),
+        Param(
+            "size",
+            0,
+            "spot image side in px (0: 2·ceil(3σ)+1, at most the cutout)",
+            int,
+            low=0,
+            high=1024,
+        ),
         Param("refine", False, "parabola through the PCC peak (beyond the paper)", bool),
         Param(
             "sampling",
@@ -473,6 +506,7 @@ def tc(
     h, w = batch.shape
     data, mask, px, py, clipped = _extract(batch, sigma, int(size))
     n, S, _ = data.shape
+    _check_bank(S, N, float(search))
     _, _, dx, dy = templates(S, S, N, sigma, float(search), sampling)
     Ky, Kx = dy.size, dx.size
     best = np.full(n, np.nan)
