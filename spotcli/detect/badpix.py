@@ -57,7 +57,7 @@ def find_bad_pixels(
     (``--mask``, NaN), which are neither tested nor used as neighbours."""
     import cv2
 
-    from spotcli.detect.components import kernels, scratch
+    from spotcli.detect.components import flat_nonzero, kernels, scratch
 
     K = kernels()
     img = np.asarray(img, dtype=np.float64)
@@ -88,7 +88,9 @@ def find_bad_pixels(
         )
         med = cv2.medianBlur(pad, 3, dst=scratch("bp_med", (h + 2, w + 2), f4))[1:-1, 1:-1]
         diff = cv2.absdiff(filled, med, dst=scratch("bp_diff", (h, w), f4))
-        r, c = np.nonzero(np.greater(diff, floor, out=scratch("bp_cand", (h, w), bool)))
+        r, c = np.divmod(
+            flat_nonzero(np.greater(diff, floor, out=scratch("bp_cand", (h, w), bool))), w
+        )
         m = med[r, c]
         if r.size == 0:
             return r, c, np.zeros(0, bool), m

@@ -61,6 +61,18 @@ _SCRATCH = threading.local()
 _KERNELS = None
 
 
+def flat_nonzero(mask: np.ndarray) -> np.ndarray:
+    """np.flatnonzero of a sparse bool/uint8 array (numba, 8 bytes at a time; the byte
+    order of the words is the machine's, so this is for little-endian hosts only)."""
+    import sys
+
+    flat = np.ascontiguousarray(mask).reshape(-1).view(np.uint8)
+    if sys.byteorder != "little":
+        return np.flatnonzero(flat)
+    nw = flat.size // 8
+    return kernels().flat_nonzero(flat[: 8 * nw].view(np.uint64), flat[8 * nw :])
+
+
 def kernels():
     """spotcli.detect._kernels, imported once through spotcli.jit (numba cache set-up)."""
     global _KERNELS
@@ -425,7 +437,7 @@ def detect(
     # Labels without OpenCV's stats pass (6 ms of 1 Mpx): area and pixel lists from
     # the labelled pixels only; every later step works on these lists.
     nlab, labels = cv2.connectedComponents(binary, connectivity=8, ltype=cv2.CV_32S)
-    flat = np.flatnonzero(binary)
+    flat = flat_nonzero(binary)
     prow, pcol = np.divmod(flat, w)
     plab = labels.ravel()[flat].astype(np.int64)
     area = np.bincount(plab, minlength=nlab)[1:]

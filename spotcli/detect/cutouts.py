@@ -66,7 +66,6 @@ def cut_batches(
     x, y of the other objects' peak pixels inside the window, NaN-padded)."""
     h, w = img.shape
     sizes = window_sizes(det, window, margin, window_scale)
-    valid_img = np.isfinite(img) if bad is None else np.isfinite(img) & ~bad
     lvl_peak, rms_peak = background.at(det.peak_y, det.peak_x)
     neighbours = neighbor_peaks(det, sizes)
     out = []
@@ -82,8 +81,11 @@ def cut_batches(
         rr = np.clip(rows, 0, h - 1)[:, :, None]
         cc = np.clip(cols, 0, w - 1)[:, None, :]
         inside = in_r[:, :, None] & in_c[:, None, :]
-        data = img[rr, cc].astype(np.float64)
-        good = inside & valid_img[rr, cc]
+        raw = img[rr, cc]
+        data = raw.astype(np.float64, copy=False)
+        good = inside & np.isfinite(raw)  # valid pixels, looked up in the windows only
+        if bad is not None:
+            good &= ~bad[rr, cc]
         if np.ndim(background.level):
             data = data - background.level[rr, cc] + lvl_peak[idx, None, None]
         lab = det.labels[rr, cc]
@@ -100,7 +102,6 @@ def cut_batches(
             user_bad = inside & ~good
         flag |= np.where(user_bad.any(axis=(1, 2)), int(Flag.MASKED), 0)
         flag |= np.where(others.any(axis=(1, 2)), int(Flag.NEIGHBOR), 0)
-        raw = img[rr, cc]
         flag |= np.where((good & (raw >= saturation)).any(axis=(1, 2)), int(Flag.SATURATED), 0)
         batch = SpotBatch(
             data=np.where(good, data, 0.0),
