@@ -46,7 +46,12 @@ smallest mesh value (bicubic overshoot never makes it ≤ 0).
 off the global level by > 0.25 median box σ, none by > 10: sky gradients, vignetting of
 star-tracker lenses, where the global level lost 5-11 of 37 stars that SEP and
 DAOStarFinder agree on), else the global value (flat frames, and frames with an
-object larger than a box, e.g. a laser beam, that a mesh would subtract).
+object larger than a box, e.g. a laser beam, that a mesh would subtract). For
+boxes of ≥ 64 px the choice is first made on every 4th pixel (256 samples per
+box, a quarter of the cost); only a frame that passes there is checked again on
+the full mesh, so the mesh is never used where the full test rejects it (a flat
+frame costs the global estimate plus the coarse mesh: 4.5 instead of 15 ms per
+1024² frame).
 
 Measured (benchmarks/detection.py, 1024² frames): σ within 2 % of the truth
 for 16-bit with offset, 8-bit with black level 0 (where the MAD σ was 0.4×
