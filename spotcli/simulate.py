@@ -194,6 +194,69 @@ def sweep_offsets(frames: int, step_x: float, step_y: float, per_position: int):
     return pos, pos * step_x, pos * step_y
 
 
+#: most pixels one simulated frame may have (8192 x 8192: ~0.5 GiB per float64 plane)
+MAX_PIXELS = 8192 * 8192
+#: most pixels a --cube stack may hold in memory (all frames are stacked first)
+MAX_CUBE_PIXELS = 2**28
+#: largest flux / peak / background in e- (numpy's Poisson draw needs lam < ~9e18)
+MAX_SIGNAL = 1e15
+
+
+def check_shape(shape, frames: int = 1, cube: bool = False, name: str = "shape") -> None:
+    """Refuse a frame (or cube) too large to render in memory, before anything is
+    allocated or written (:class:`ParameterError` naming ``name``)."""
+    from spotcli.errors import ParameterError
+
+    h, w = (int(v) for v in shape)
+    if h < 1 or w < 1:
+        raise ParameterError(name, f"must be positive, got {w}x{h}")
+    if h * w > MAX_PIXELS:
+        raise ParameterError(
+            name,
+            f"{w}x{h} is {h * w:.3g} pixels per frame, more than the {MAX_PIXELS} (8192x8192)"
+            " that simulate renders in memory",
+        )
+    if cube and frames * h * w > MAX_CUBE_PIXELS:
+        raise ParameterError(
+            name,
+            f"{frames} frames of {w}x{h} make a {frames * h * w:.3g}-pixel cube, more than the"
+            f" {MAX_CUBE_PIXELS} that fit in memory; write one file per frame (no --cube)",
+        )
+
+
+def _check_args(values: dict) -> None:
+    """Every numeric argument of :func:`simulate_sequence` finite and in range
+    (NaN would reach the Poisson draw as 'lam value too large')."""
+    from spotcli.validate import Bounds, coerce
+
+    pos, nonneg, anyf = Bounds(low=0, low_open=True), Bounds(low=0), Bounds()
+    signal = Bounds(low=0, high=MAX_SIGNAL, nullable=True)  # below numpy's Poisson limit
+    rules = {
+        "min_sep": nonneg,
+        "sigma_x": pos,
+        "sigma_y": Bounds(low=0, low_open=True, nullable=True),
+        "theta": anyf,
+        "flux": signal,
+        "peak": signal,
+        "background": signal,
+        "salt_pepper": Bounds(low=0, high=1),
+        "step_x": anyf,
+        "step_y": anyf,
+        "margin": nonneg,
+    }
+    for key, bounds in rules.items():
+        coerce(key, values[key], float, bounds)
+    for key in ("frames", "spots", "frames_per_position"):
+        coerce(key, values[key], int, Bounds(low=1))
+    cam = values["camera"]
+    coerce("gain", cam.gain, float, pos)
+    coerce("read_noise", cam.read_noise, float, nonneg)
+    coerce("offset", cam.offset, float, anyf)
+    if values["start"] is not None:
+        for v in values["start"]:
+            coerce("start", v, float, anyf)
+
+
 def simulate_sequence(
     outdir,
     *,
@@ -236,9 +299,15 @@ def simulate_sequence(
     from spotcli.io import atomic_write_csv, write_frames
 
     camera = camera or Camera()
+    _check_args(locals())
+    check_shape(shape, frames, cube)
     sy = sigma_x if sigma_y is None else sigma_y
     if peak is not None:
         flux = 2 * np.pi * sigma_x * sy * peak
+        if not flux <= MAX_SIGNAL:
+            from spotcli.errors import ParameterError
+
+            raise ParameterError("peak", f"gives a flux of {flux:.3g} e-, more than {MAX_SIGNAL:g}")
     if flux is None or flux < 0:
         raise ValueError("give a non-negative --flux or --peak")
     rng = np.random.default_rng(seed)
@@ -257,7 +326,7 @@ def simulate_sequence(
         bx, by = place_spots(spots, (h - travel_y, w - travel_x), min_sep, margin, rng)
         bx = bx + (np.minimum(dx.min(), 0) * -1)
         by = by + (np.minimum(dy.min(), 0) * -1)
-    os.makedirs(outdir, exist_ok=True)
+    _write(outdir, os.makedirs, outdir, exist_ok=True)
     full = 2.0**bit_depth - 1 if bit_depth else np.inf
     dtype = np.uint8 if bit_depth and bit_depth <= 8 else np.uint16 if bit_depth else np.float32
     ext = {"fits": "fits", "tiff": "tif"}[fmt]
@@ -274,11 +343,11 @@ def simulate_sequence(
             stack.append(img)
         else:
             name = os.path.join(outdir, f"frame_{f:05d}.{ext}")
-            write_frames(name, img, fmt, header=_header(full))
+            _write(name, write_frames, name, img, fmt, header=_header(full))
             files.append(name)
     if cube:
         name = os.path.join(outdir, f"frames.{ext}")
-        write_frames(name, np.stack(stack), fmt, header=_header(full))
+        _write(name, write_frames, name, np.stack(stack), fmt, header=_header(full))
         files.append(name)
     ns = len(bx)
     truth = pd.DataFrame(
@@ -293,13 +362,31 @@ def simulate_sequence(
             "theta": float(theta),
         }
     )
-    atomic_write_csv(truth, os.path.join(outdir, "truth.csv"))
+    name = os.path.join(outdir, "truth.csv")
+    _write(name, atomic_write_csv, truth, name)
     if step_x or step_y:
         positions = pd.DataFrame(
             {"frame": np.arange(frames), "position": pos, "x_cmd": bx[0] + dx, "y_cmd": by[0] + dy}
         )
-        atomic_write_csv(positions, os.path.join(outdir, "positions.csv"))
+        name = os.path.join(outdir, "positions.csv")
+        _write(name, atomic_write_csv, positions, name)
     return {"files": files, "frames": frames, "spots": len(bx), "saturation": full}
+
+
+def _write(name, func, *args, **kw):
+    """``func(*args, **kw)``; an OSError (full disk, no permission) becomes one
+    :class:`OutputError` line naming the file."""
+    import errno
+
+    from spotcli.errors import OutputError
+
+    try:
+        return func(*args, **kw)
+    except OSError as exc:
+        text = str(exc)
+        if exc.errno == errno.ENOSPC or "space" in text.lower():
+            raise OutputError(name, "no space left on device") from None
+        raise OutputError(name, (exc.strerror or text).lower()) from None
 
 
 def _header(full: float) -> dict:

@@ -132,3 +132,70 @@ def test_tc_bank_bound_matches_allocation():
     assert 49 * k * k > template.BANK_MAX
     with pytest.raises(ParameterError):
         template._check_bank(7, 300, 1.0)
+
+
+# --- 9-11: simulate refuses non-finite numbers and huge frames; a full disk is one line ---
+
+SIM = ["--size", "32x32", "--frames", "2", "--spots", "1", "--min-sep", "1"]
+
+
+@pytest.mark.parametrize(
+    ("args", "line"),
+    [
+        (["--sigma", "nan"], "Error: --sigma: must be a finite number, got nan"),
+        (["--sky", "nan"], "Error: --sky: must be a finite number, got nan"),
+        (["--theta", "nan"], "Error: --theta: must be a finite number, got nan"),
+        (["--peak", "nan"], "Error: --peak: must be a finite number, got nan"),
+        (["--flux", "inf"], "Error: --flux: must be a finite number, got inf"),
+        (["--start", "nan", "nan"], "Error: --start: must be a finite number, got nan"),
+        (["--offset", "nan"], "Error: --offset: must be a finite number, got nan"),
+        (["--read-noise", "inf"], "Error: --read-noise: must be a finite number, got inf"),
+        (["--step-x", "nan"], "Error: --step-x: must be a finite number, got nan"),
+        (["--flux", "1e300"], "Error: --flux: must be in [0, 1e+15], got 1e+300"),
+        (
+            ["--size", "100000x100000"],
+            "Error: --size: 100000x100000 is 1e+10 pixels per frame, more than the 67108864"
+            " (8192x8192) that simulate renders in memory",
+        ),
+        (
+            ["--size", "8000x8000", "--frames", "10", "--cube"],
+            "Error: --size: 10 frames of 8000x8000 make a 6.4e+08-pixel cube, more than the"
+            " 268435456 that fit in memory; write one file per frame (no --cube)",
+        ),
+    ],
+)
+def test_simulate_refuses(tmp_path, args, line):
+    out = tmp_path / "sim"
+    code, err = run(["simulate", out, *SIM, *args])
+    assert (code, err) == (2, line)
+    assert not out.exists()
+
+
+def test_simulate_library_checks(tmp_path):
+    from spotcli.errors import ParameterError
+    from spotcli.simulate import simulate_sequence
+
+    with pytest.raises(ParameterError, match=r"^sigma_x: must be a finite number, got nan$"):
+        simulate_sequence(tmp_path / "s", frames=1, sigma_x=float("nan"))
+    with pytest.raises(ParameterError, match=r"^background: must be a finite number"):
+        simulate_sequence(tmp_path / "s", frames=1, background=float("inf"))
+    assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize(
+    "exc",
+    [
+        OSError(28, "No space left on device"),
+        OSError("Not enough space on disk: requested 131072, available 0."),  # astropy's
+    ],
+)
+def test_simulate_full_disk(tmp_path, monkeypatch, exc):
+    import spotcli.io
+
+    def full(*a, **k):
+        raise exc
+
+    monkeypatch.setattr(spotcli.io, "write_frames", full)
+    out = tmp_path / "sim"
+    code, err = run(["simulate", out, *SIM])
+    assert (code, err) == (2, f"Error: {out / 'frame_00000.fits'}: no space left on device")
