@@ -99,9 +99,9 @@ def _ndtri(p):
     return ndtri(p)
 
 
-def _unique(values: np.ndarray, counts: bool = False):
+def _unique(values: np.ndarray, counts: bool = False, presorted: bool = False):
     """np.unique of a 1-D float sample through one sort (values and counts)."""
-    s = np.sort(values)
+    s = values if presorted else np.sort(values)
     if s.size == 0:
         return (s, np.zeros(0, np.int64)) if counts else s
     new = np.empty(s.size, bool)
@@ -174,15 +174,22 @@ def _quantiles(s: np.ndarray, n: np.ndarray, p: np.ndarray, start=0) -> np.ndarr
 
 
 def robust_stats(
-    cells: np.ndarray, q: float = 0.0, clip_lo: float = -np.inf, clip_hi: float = np.inf
+    cells: np.ndarray,
+    q: float = 0.0,
+    clip_lo: float = -np.inf,
+    clip_hi: float = np.inf,
+    presorted: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Level and σ of each row of ``cells`` (m, k) (NaN = not a sample); see the
     module docstring. Rows that cannot be estimated get NaN. Each row is sorted
-    once; the clipping rounds narrow an index window into the sorted row."""
+    once (``presorted``: already sorted, NaN last); the clipping rounds narrow an
+    index window into the sorted row."""
     from spotcli.detect.components import kernels
 
     K = kernels()
-    s = np.sort(np.asarray(cells, dtype=np.float64), axis=1)  # NaN last
+    s = np.asarray(cells, dtype=np.float64)
+    if not presorted:
+        s = np.sort(s, axis=1)  # NaN last
     m, k = s.shape
     sd = K.dequantise(s, float(q)) if q > 0 else s
     idx = np.arange(k)
@@ -333,10 +340,11 @@ def estimate_background(
     if vals.min() == vals.max():
         v = float(vals[0])
         return Background(v, 0.0, mode, v, 0.0)
-    uc = _unique(vals, counts=True)  # one sort for both (finite sample: no NaN)
+    svals = np.sort(vals)  # one sort for the step, the clip points and the quantiles
+    uc = _unique(svals, counts=True, presorted=True)
     q = quant_step(vals, uc[0])
     lo, hi = clip_points(vals, uc)
-    glev, gsig = robust_stats(vals[None, :], q, lo, hi)
+    glev, gsig = robust_stats(svals[None, :], q, lo, hi, presorted=True)
     gmed, grms = float(glev[0]), float(gsig[0])
     if not np.isfinite(grms) or grms <= 0:
         grms = float(np.hypot(np.std(vals), q / np.sqrt(12.0)))
