@@ -81,12 +81,23 @@ def find_bad_pixels(
         cc = np.where(cc < 0, 1, np.where(cc >= w, w - 2, cc))
         return ref[rr, cc]
 
+    def median3(ref):
+        # 3×3 median with numpy's 'reflect' border (OpenCV BORDER_REFLECT_101: an edge
+        # pixel is not its own neighbour). medianBlur replicates the border, which only
+        # differs on the outermost rows/columns: those are redone from 3-px strips.
+        med = cv2.medianBlur(ref, 3, dst=scratch("bp_med", (h, w), f4))
+        b101 = cv2.BORDER_REFLECT_101
+        med[0] = cv2.medianBlur(cv2.copyMakeBorder(ref[:3], 1, 1, 1, 1, b101), 3)[1, 1:-1]
+        med[-1] = cv2.medianBlur(cv2.copyMakeBorder(ref[-3:], 1, 1, 1, 1, b101), 3)[-2, 1:-1]
+        col = np.ascontiguousarray(ref[:, :3])
+        med[:, 0] = cv2.medianBlur(cv2.copyMakeBorder(col, 1, 1, 1, 1, b101), 3)[1:-1, 1]
+        col = np.ascontiguousarray(ref[:, -3:])
+        med[:, -1] = cv2.medianBlur(cv2.copyMakeBorder(col, 1, 1, 1, 1, b101), 3)[1:-1, -2]
+        return med
+
     def test(ref):
         # candidates: |value - 3×3 median of ref| > k·σ (OpenCV, float32, no numpy temporaries)
-        pad = cv2.copyMakeBorder(
-            ref, 1, 1, 1, 1, cv2.BORDER_REFLECT_101, dst=scratch("bp_pad", (h + 2, w + 2), f4)
-        )
-        med = cv2.medianBlur(pad, 3, dst=scratch("bp_med", (h + 2, w + 2), f4))[1:-1, 1:-1]
+        med = median3(ref)
         diff = cv2.absdiff(filled, med, dst=scratch("bp_diff", (h, w), f4))
         r, c = np.divmod(
             flat_nonzero(np.greater(diff, floor, out=scratch("bp_cand", (h, w), bool))), w
