@@ -138,6 +138,11 @@ def detection_image(img, level, bad=None, smooth=True, out=None) -> np.ndarray:
     import cv2
 
     img = np.asarray(img, dtype=np.float64)
+    if smooth and bad is None and np.ndim(level) == 0 and np.isfinite(img.sum()):
+        # the common case in one numba pass (bitwise equal to the filter2D below)
+        out = np.empty(img.shape) if out is None else out
+        kernels().smooth_subtract(img, float(level), out)
+        return out
     if out is not None:
         sub = np.subtract(img, level, out=scratch("detimg_sub", img.shape, np.float64))
     else:
