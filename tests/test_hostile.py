@@ -199,3 +199,96 @@ def test_simulate_full_disk(tmp_path, monkeypatch, exc):
     out = tmp_path / "sim"
     code, err = run(["simulate", out, *SIM])
     assert (code, err) == (2, f"Error: {out / 'frame_00000.fits'}: no space left on device")
+
+
+# --- 12-14: lab commands check --plot, positions columns and --step first ---
+
+STEP = 1 / 15
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    import pandas as pd
+
+    from spotcli.calibrate.sim import simulate_table, sweep_truth
+
+    d = tmp_path_factory.mktemp("lab")
+    f, c, x, y = sweep_truth((20.13, 30.41), (1.0, 0.0), STEP, 46, 2)
+    t, _ = simulate_table("cg", x, y, f, sigma=0.3, background=0.0, shot_noise=False)
+    t.to_csv(d / "sweep.csv", index=False)
+    pos = f // 2
+    pd.DataFrame({"frame": f, "position": pos, "y_cmd": np.full(f.size, 30.0)}).to_csv(
+        d / "pos_nox.csv", index=False
+    )
+    pd.DataFrame({"frame": f, "position": pos, "x_cmd": 20 + pos * STEP}).to_csv(
+        d / "pos_x.csv", index=False
+    )
+    n = 12
+    s, _ = simulate_table(
+        "cg",
+        np.tile([10.3, 40.8], n),
+        np.tile([20.6, 60.4], n),
+        np.repeat(np.arange(n), 2),
+        np.tile(np.arange(2), n),
+        sigma=0.8,
+        flux=3e4,
+        seed=1,
+    )
+    s.to_csv(d / "static.csv", index=False)
+    return d
+
+
+def test_repeatability_plot_checked_first(lab, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, err = run(
+        ["repeatability", "-q", lab / "static.csv", "--plot", "nodir/p.png", "-o", "r.csv"]
+    )
+    assert (code, err) == (2, "Error: --plot: nodir/p.png: folder nodir does not exist")
+    assert not (tmp_path / "r.csv").exists()
+    code, err = run(["repeatability", "-q", lab / "static.csv", "--plot", "p.xyz", "-o", "r.csv"])
+    assert code == 2 and err.startswith(
+        "Error: --plot: p.xyz: cannot save .xyz plots (use one of: "
+    )
+    assert not (tmp_path / "r.csv").exists()
+
+
+def test_calibrate_plot_checked_first(lab, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    args = ["calibrate", "-q", lab / "sweep.csv", "--positions", lab / "pos_x.csv", "-o", "c.json"]
+    code, err = run([*args, "--plot", "nodir/s.png"])
+    assert (code, err) == (2, "Error: --plot: nodir/s.png: folder nodir does not exist")
+    assert not (tmp_path / "c.json").exists()
+    assert run(args)[0] == 0  # the same sweep with x_cmd alone (1-D) calibrates
+
+
+def test_calibrate_positions_missing_x(lab, tmp_path):
+    pos = lab / "pos_nox.csv"
+    code, err = run(
+        ["calibrate", "-q", lab / "sweep.csv", "--positions", pos, "-o", tmp_path / "c.json"]
+    )
+    assert (code, err) == (
+        2,
+        f"Error: {pos}: missing column x_cmd (y_cmd alone never changes: 30 in every row;"
+        " found: frame, position, y_cmd)",
+    )
+    assert not (tmp_path / "c.json").exists()
+
+
+@pytest.mark.parametrize("step", ["nan", "inf"])
+def test_calibrate_step_finite(lab, tmp_path, step):
+    out = tmp_path / "c.json"
+    code, err = run(
+        [
+            "calibrate",
+            "-q",
+            lab / "sweep.csv",
+            "--step",
+            step,
+            "--frames-per-position",
+            "2",
+            "-o",
+            out,
+        ]
+    )
+    assert (code, err) == (2, f"Error: --step: must be a finite number, got {step}")
+    assert not out.exists()

@@ -26,6 +26,31 @@ def _plt():
     return plt
 
 
+def check_path(path) -> None:
+    """Refuse a plot path that cannot be written, before a command computes or
+    writes anything: matplotlib missing, a missing or read-only folder, a folder
+    in its place, or an extension matplotlib cannot save (:class:`PlotError`
+    naming ``path``)."""
+    import os
+
+    plt = _plt()
+    path = os.fspath(path)
+    d = os.path.dirname(path) or "."
+    if not os.path.isdir(d):
+        raise PlotError(f"{path}: folder {d} does not exist")
+    if os.path.isdir(path):
+        raise PlotError(f"{path}: is a folder, give a file name such as {path}/plot.png")
+    if not os.access(d, os.W_OK | os.X_OK):
+        raise PlotError(f"{path}: folder {d} is not writable")
+    ext = os.path.splitext(path)[1].lower().lstrip(".")
+    kinds = plt.figure().canvas.get_supported_filetypes()
+    plt.close("all")
+    if ext and ext not in kinds:
+        raise PlotError(
+            f"{path}: cannot save .{ext} plots (use one of: {', '.join(sorted(kinds))})"
+        )
+
+
 def _save(fig, path) -> None:
     import os
     import tempfile
@@ -33,19 +58,21 @@ def _save(fig, path) -> None:
     plt = _plt()
     d = os.path.dirname(os.path.abspath(path))
     ext = os.path.splitext(path)[1] or ".png"
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=ext, dir=d)
-    os.close(fd)
+    tmp = None
     try:
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=ext, dir=d)
+        os.close(fd)
         fig.savefig(tmp, dpi=120)
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600
         os.replace(tmp, path)
     except (OSError, ValueError) as exc:
-        raise PlotError(f"{path}: cannot write the plot ({exc})") from None
+        why = exc.strerror.lower() if isinstance(exc, OSError) and exc.strerror else exc
+        raise PlotError(f"{path}: cannot write the plot ({why})") from None
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
 
 

@@ -158,6 +158,10 @@ def commanded_from_step(
     K = int(frames_per_position)
     if K < 1:
         raise CalibrationError(f"--frames-per-position must be >= 1, got {K}")
+    if not np.isfinite(step):
+        from spotcli.errors import ParameterError
+
+        raise ParameterError("step", f"must be a finite number, got {step}")
     if not step:
         raise CalibrationError("--step must be non-zero")
     f = np.unique(np.asarray(frames, dtype=np.int64))
@@ -248,6 +252,18 @@ def commanded_from_table(
         raise ValueError(f"source must be 'positions' or 'angles', got '{source}'")
     if not np.isfinite(cmd).all():
         raise CalibrationError("commanded positions contain empty or non-numeric values")
+    if len(cmd) and (cmd == cmd[:1]).all():  # nothing moves: a dropped or mis-named column
+        names = _X_NAMES if source == "positions" else _AX_NAMES
+        other = _Y_NAMES if source == "positions" else _AY_NAMES
+        if len(cols) == 1:
+            lost = names[0] if cols[0] in other else other[0]
+            raise CalibrationError(
+                f"missing column {lost} ({cols[0]} alone never changes: "
+                f"{sweep[cols[0]].iloc[0]:g} in every row; found: {', '.join(sweep.columns)})"
+            )
+        raise CalibrationError(
+            f"the commanded positions never change ({', '.join(cols)} the same in every row)"
+        )
     out = pd.DataFrame({key: sweep[key].to_numpy()})
     if key == "frame":
         out["frame"] = out["frame"].astype(np.int64)

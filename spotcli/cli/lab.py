@@ -165,6 +165,10 @@ def repeatability(
         raise ParameterError("methods", "give --method or --methods, not both")
     if names or method:
         check_methods(names or [method], "methods" if names else "method")
+    if plot:  # before anything is computed or written
+        from spotcli.calibrate.plot import check_path
+
+        _plot(check_path, plot)
     skipped = False
     if _are_tables(inputs):
         tables = tables_by_method(list(inputs), method, names)
@@ -341,6 +345,10 @@ def calibrate(
         raise ParameterError(
             "output", "with several --methods the output name must contain {method}"
         )
+    if plot:  # before anything is computed or written
+        from spotcli.calibrate.plot import check_path
+
+        _plot(check_path, plot.replace("{method}", (names or [method or "cg"])[0]))
     table = read_centroids(centroids)
     cmd_src = centroids if forms == ["--step"] else (positions or angles)
     try:
