@@ -83,7 +83,7 @@ def photutils_count(img, thresh, minarea=5, smooth=True):
     sub = img - bkg.background
     if smooth:
         sub = convolve(sub, SEXTRACTOR_KERNEL, mode="reflect")
-    seg = detect_sources(sub, thresh * bkg.background_rms, npixels=minarea)
+    seg = detect_sources(sub, thresh * bkg.background_rms, n_pixels=minarea)
     return 0 if seg is None else seg.nlabels
 
 

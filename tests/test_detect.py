@@ -94,8 +94,8 @@ def test_photutils_and_sep_flood_on_clipped_8bit_noise_where_spotcli_does_not():
     img = frame("8bit_black0", np.random.default_rng(4))[0]
     bkg = Background2D(img, 64, filter_size=3)
     conv = convolve(img - bkg.background, SEXTRACTOR_KERNEL, mode="reflect")
-    seg = detect_sources(conv, 2.0 * bkg.background_rms, npixels=5)
-    assert seg is not None and seg.nlabels > 100
+    seg = detect_sources(conv, 2.0 * bkg.background_rms, n_pixels=5)
+    assert seg is not None and seg.n_labels > 100
     assert detect(img, 255.0, threshold=2.0)[1].n == 0
 
 
