@@ -119,6 +119,39 @@ def scan(folder: str, skip=frozenset()) -> dict[str, tuple[int, int]]:
     return out
 
 
+def check_options(output, poll: float, settle: float, folder=None) -> None:
+    """Refuse what would only fail after the watch has started: a missing
+    ``folder``, a ``poll`` or
+    ``settle`` time that is NaN, infinite or not positive (``settle`` may be 0),
+    and an output the watch cannot append to (rows are appended as CSV text, so
+    a .parquet/.fits/.ecsv name would get CSV inside)."""
+    import math
+
+    from spotcli.errors import OutputError, ParameterError
+    from spotcli.io.tables import table_format
+
+    if folder is not None and not os.path.isdir(folder):
+        raise InputError(folder, "not a folder" if os.path.exists(folder) else "no such folder")
+    for name, value, low in (("poll", poll, "> 0"), ("settle", settle, ">= 0")):
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise ParameterError(name, f"must be a number of seconds, got {value!r}") from None
+        if not math.isfinite(v):
+            raise ParameterError(name, f"must be a finite number, got {value}")
+        if v < 0 or (name == "poll" and v == 0):
+            raise ParameterError(name, f"must be {low} seconds, got {value}")
+    fmt = table_format(output)
+    name = os.fspath(output)
+    if fmt != "csv" or name.lower().endswith(".gz"):
+        kind = "gzip" if fmt == "csv" else fmt
+        raise OutputError(
+            name,
+            f"watch appends CSV only (this name means {kind}); write to a .csv and convert the"
+            " table afterwards",
+        )
+
+
 def watch(
     folder,
     output,
@@ -149,10 +182,7 @@ def watch(
 
     warn, notify = _once(warn), _once(notify)  # one line per message for the whole watch
     folder = os.fspath(folder)
-    if not os.path.isdir(folder):
-        raise InputError(folder, "not a folder" if os.path.exists(folder) else "no such folder")
-    if poll <= 0 or settle < 0:
-        raise SpotcliError("poll" if poll <= 0 else "settle", "must be positive")
+    check_options(output, poll, settle, folder)
     out_abs = os.path.abspath(os.fspath(output))
     params = dict(params or {})
     writer = open_table(output, "csv", append=True)

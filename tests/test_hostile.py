@@ -292,3 +292,50 @@ def test_calibrate_step_finite(lab, tmp_path, step):
     )
     assert (code, err) == (2, f"Error: --step: must be a finite number, got {step}")
     assert not out.exists()
+
+
+# --- 15-16: watch refuses bad timings and non-CSV outputs before it starts ---
+
+
+@pytest.mark.parametrize(
+    ("args", "line"),
+    [
+        (["-o", "w.csv", "--poll", "nan"], "Error: --poll: must be a finite number, got nan"),
+        (["-o", "w.csv", "--settle", "nan"], "Error: --settle: must be a finite number, got nan"),
+        (
+            ["-o", "w.parquet"],
+            "Error: w.parquet: watch appends CSV only (this name means parquet); write to a"
+            " .csv and convert the table afterwards",
+        ),
+        (
+            ["-o", "w.fits"],
+            "Error: w.fits: watch appends CSV only (this name means fits); write to a"
+            " .csv and convert the table afterwards",
+        ),
+        (
+            ["-o", "w.csv.gz"],
+            "Error: w.csv.gz: watch appends CSV only (this name means gzip); write to a"
+            " .csv and convert the table afterwards",
+        ),
+    ],
+)
+def test_watch_refuses_before_start(tmp_path, monkeypatch, args, line):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "in").mkdir()
+    r = CliRunner().invoke(cli, ["watch", "in", *args], catch_exceptions=False)
+    assert (r.exit_code, r.stderr.strip()) == (2, line)  # not even the "watching" line
+    assert list(tmp_path.iterdir()) == [tmp_path / "in"]
+
+
+def test_watch_library_checks(tmp_path):
+    from spotcli.errors import ParameterError
+    from spotcli.watch import watch
+
+    for kw, msg in (
+        ({"poll": float("inf")}, "poll: must be a finite number, got inf"),
+        ({"poll": 0.0}, "poll: must be > 0 seconds, got 0.0"),
+        ({"settle": -1.0}, "settle: must be >= 0 seconds, got -1.0"),
+    ):
+        with pytest.raises(ParameterError) as e:
+            watch(tmp_path, tmp_path / "w.csv", stop=lambda: True, **kw)
+        assert str(e.value) == msg

@@ -154,8 +154,10 @@ def watch(folder, output, method, params, poll, settle, existing, quiet, **kw):
       spotcli watch /data/camera -o live.csv -m gf --threshold 8
     """
     from spotcli.centroid.registry import resolve
+    from spotcli.watch import check_options
     from spotcli.watch import watch as run_watch
 
+    check_options(output, poll, settle, folder)  # before the live summary starts
     parsed = resolve(method, params)
     settings = settings_from(kw)
     live = _Live(folder, output, quiet)
