@@ -79,7 +79,11 @@ def kernels():
     if _KERNELS is None:
         from spotcli import jit
 
-        _KERNELS = jit.kernels("spotcli.detect._kernels")
+        k = jit.kernels("spotcli.detect._kernels")
+        names = ("list_bbox", "label_argmax", "fill_f32", "dequantise", "count_rows")
+        names += ("flat_nonzero", "smooth_subtract")
+        jit.announce("detection", *(getattr(k, n) for n in names))
+        _KERNELS = k
     return _KERNELS
 
 
