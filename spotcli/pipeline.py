@@ -986,7 +986,7 @@ def execute(
         if writer.rows == 0:  # no rows: the header (CSV) or the schema (Parquet) still
             writer.write({k: np.empty(0, dtype=dt) for k, dt in job.schema.items()})
         writer.close()
-        if output != "-":
+        if output != "-" and not writer.special:  # no sidecar beside /dev/null or a FIFO
             from spotcli.io import write_json
 
             write_json(_sidecar_path(output), _sidecar(result, extra_meta))
@@ -1052,6 +1052,13 @@ def _finish_partial(writer, output, result: RunResult, extra_meta) -> str | None
     """On an interrupt: the rows so far to ``run.partial.<ext>`` (+ sidecar)."""
     if writer is None or output == "-":
         return None
+    if getattr(writer, "special", False):  # a device / FIFO: the finished rows go into it
+        try:
+            writer.close()
+        except Exception:
+            writer.abort()
+            return None
+        return os.fspath(output)
     from spotcli.io import write_json
     from spotcli.io.tables import partial_path
 

@@ -149,6 +149,7 @@ def test_disk_full_and_file_too_large_are_one_line(tmp_path, monkeypatch, code, 
 
     w = open_table(path)
     if fmt == "csv":
+        w._fh.close()  # the real temp file handle, replaced by one that fails
         monkeypatch.setattr(w, "_fh", type("F", (), {"write": boom, "close": lambda s: None})())
     else:
         monkeypatch.setattr(pq.ParquetWriter, "write_table", boom)
@@ -213,3 +214,98 @@ def test_every_column_a_method_writes_is_declared_once():
                 assert pd.api.types.is_string_dtype(t[c]) or t[c].dtype == object, (name, c)
             else:
                 assert np.dtype(SCHEMA[c].dtype) == t[c].dtype, (name, c, t[c].dtype)
+
+
+# ---------------------------------------------------------------- devices and FIFOs
+
+
+def _node(path, minor):
+    """A private character device node (1, minor): 3 = null, 7 = full. Never the real ones."""
+    import stat
+
+    try:
+        os.mknod(path, stat.S_IFCHR | 0o666, os.makedev(1, minor))
+    except (PermissionError, OSError) as exc:
+        pytest.skip(f"cannot make a device node here ({exc})")
+    return str(path)
+
+
+def _is_chr(path):
+    import stat
+
+    return stat.S_ISCHR(os.lstat(path).st_mode)
+
+
+@pytest.fixture(scope="module")
+def spot_fits(tmp_path_factory):
+    from astropy.io import fits
+
+    d = tmp_path_factory.mktemp("dev")
+    yy, xx = np.mgrid[0:64, 0:64]
+    img = 100 + np.random.default_rng(0).normal(0, 3, (64, 64))
+    img += 3e3 * np.exp(-((xx - 30.3) ** 2 + (yy - 20.6) ** 2) / (2 * 1.5**2))
+    fits.writeto(d / "g.fits", img.astype("f4"))
+    return str(d / "g.fits")
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_full_device_is_an_error_and_stays_a_device(spot_fits, tmp_path, fmt):
+    from click.testing import CliRunner
+
+    from spotcli.cli import cli as main
+
+    full = _node(tmp_path / "full", 7)
+    null = _node(tmp_path / "null", 3)
+    r = CliRunner().invoke(
+        main, ["centroid", spot_fits, "-o", full, "--format", fmt, "--regions", null]
+    )
+    assert r.exit_code == 2, r.output
+    line = [ln for ln in r.output.splitlines() if ln.startswith("Error")]
+    assert line == [f"Error: {full}: cannot write: no space left on device (ENOSPC)"], r.output
+    r = CliRunner().invoke(main, ["centroid", spot_fits, "-o", null, "--format", fmt])
+    assert r.exit_code == 0, r.output
+    assert _is_chr(full) and _is_chr(null)
+    assert sorted(os.listdir(tmp_path)) == ["full", "null"]  # no sidecar, no temp file left
+
+
+def test_fifo_gets_the_same_bytes_as_a_file(spot_fits, tmp_path):
+    import threading
+
+    from spotcli.pipeline import execute
+
+    execute([spot_fits], "cg", output=str(tmp_path / "ref.csv"))
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    got = {}
+
+    def reader():
+        with open(fifo, "rb") as fh:
+            got["data"] = fh.read()
+
+    t = threading.Thread(target=reader)
+    t.start()
+    execute([spot_fits], "cg", output=str(fifo))
+    t.join(30)
+    assert got["data"] == (tmp_path / "ref.csv").read_bytes()
+    assert os.path.exists(tmp_path / "ref.meta.json")
+    assert sorted(os.listdir(tmp_path)) == ["pipe", "ref.csv", "ref.meta.json"]
+
+
+def test_writers_and_regions_write_into_devices(tmp_path):
+    from spotcli.io import atomic_write_text, write_frames, write_json
+    from spotcli.io.regions import write_regions
+
+    full = _node(tmp_path / "full", 7)
+    null = _node(tmp_path / "null", 3)
+    df = pd.DataFrame({"frame": [0], "x": [1.0], "y": [2.0], "flag": [0]})
+    for write in (
+        lambda p: write_json(p, {"a": 1}),
+        lambda p: atomic_write_text(p, "hello\n"),
+        lambda p: write_frames(p, np.zeros((2, 4, 4), np.uint16), fmt="fits"),
+        lambda p: write_regions(df, p),
+    ):
+        write(null)
+        with pytest.raises(OutputError, match="no space left on device"):
+            write(full)
+    assert _is_chr(full) and _is_chr(null)
+    assert sorted(os.listdir(tmp_path)) == ["full", "null"]

@@ -13,7 +13,10 @@ table has one (``peak_x``/``peak_y``), else left out and counted in a comment.
 
 When the rows come from more than one frame, each shape carries
 ``tag={frame K}`` (ds9 can show or hide a tag group). The file is written to a
-temporary name next to the destination and moved into place by :meth:`close`.
+temporary name next to the destination and moved into place by :meth:`close`;
+an existing destination that is not a regular file (``/dev/null``, a FIFO) is
+never renamed onto: the file is built in the system temporary folder and
+copied into it.
 """
 
 from __future__ import annotations
@@ -86,11 +89,16 @@ class RegionWriter:
     (atomic), ``abort()`` to drop the file. Also a context manager."""
 
     def __init__(self, path):
+        from spotcli.io.writers import is_special
+
         self.path = os.fspath(path)
+        self.special = is_special(self.path)
         folder = os.path.dirname(os.path.abspath(self.path))
         try:
             fd, self._tmp = tempfile.mkstemp(
-                prefix=f".{os.path.basename(self.path)}.", suffix=".tmp", dir=folder
+                prefix=f".{os.path.basename(self.path)}.",
+                suffix=".tmp",
+                dir=None if self.special else folder,
             )
         except OSError as exc:
             problem = (
@@ -140,6 +148,14 @@ class RegionWriter:
         os.fsync(self._fh.fileno())
         self._fh.close()
         self._fh = None
+        if self.special:  # a device / FIFO: copied into it, never renamed onto
+            from spotcli.io.writers import copy_into
+
+            try:
+                copy_into(self._tmp, self.path)
+            finally:
+                self.abort()
+            return
         try:
             if os.path.exists(self.path):
                 os.chmod(self._tmp, os.stat(self.path).st_mode & 0o7777)

@@ -24,6 +24,13 @@ CSV floats are the shortest text that reads back as the identical float64
 9x faster than pandas ``to_csv`` (0.03 s against 0.29 s for 40k rows × 14
 columns, benchmarks/bench_scale.py). Strings are quoted only when needed.
 
+An existing destination that is not a regular file (``/dev/null``, ``/dev/full``,
+a FIFO) is never renamed onto (that would replace the device node with a plain
+file): CSV is streamed straight into it, Parquet/FITS/ECSV are built in the
+system temporary folder and copied into it at ``close``. The run's sidecar and
+partial file are not written beside such a destination (see
+:mod:`spotcli.pipeline`).
+
 Output problems raise :class:`spotcli.errors.OutputError` with one line naming
 the output: a folder that does not exist, the path is a directory, no
 permission, disk full (ENOSPC), file too large (EFBIG).
@@ -419,12 +426,28 @@ class TableWriter:
         self._pq = None
         self._fh = None
         self.tmp = None
+        self.special = False
         if self.path == "-":
             if self.fmt != "csv":
                 raise OutputError("-", f"stdout takes CSV only, not {self.fmt}")
             self._fh = sys.stdout.buffer
             return
         folder = _check_destination(self.path)
+        from spotcli.io.writers import is_special
+
+        #: an existing device / FIFO / socket: written in place, never renamed onto
+        self.special = is_special(self.path)
+        if self.special and not append:
+            if self.fmt == "csv":  # streamed straight into it
+                try:
+                    self._fh = open(self.path, "wb")  # noqa: SIM115
+                except OSError as exc:
+                    raise _output_error(self.path, exc) from None
+                return
+            # Parquet/FITS/ECSV: built in the system temp folder, copied in at close
+            fd, self.tmp = tempfile.mkstemp(prefix="spotcli-", suffix=".tmp")
+            os.close(fd)
+            return
         if append:
             if self.fmt != "csv":
                 raise OutputError(self.path, "appending works for CSV only")
@@ -432,7 +455,7 @@ class TableWriter:
                 self._fh = open(self.path, "ab")
             except OSError as exc:
                 raise _output_error(self.path, exc) from None
-            if self._fh.tell() > 0:
+            if not self.special and self._fh.tell() > 0:
                 import pandas as pd
 
                 with contextlib.suppress(Exception):
@@ -482,7 +505,10 @@ class TableWriter:
                 self._spool_rows(t)
             else:
                 self._pending.append(t)
-        except BrokenPipeError:
+        except BrokenPipeError as exc:
+            if self.path != "-":  # a FIFO whose reader went away: an output error
+                self.abort()
+                raise _output_error(self.path, exc) from None
             self._pipe_closed()
             return
         except OSError as exc:
@@ -518,7 +544,7 @@ class TableWriter:
         if self.closed:
             return None
         self.closed = True
-        dest = self.path if to is None else os.fspath(to)
+        dest = self.path if to is None or self.special else os.fspath(to)
         try:
             if self.path == "-":
                 if not self.broken_pipe:
@@ -531,10 +557,11 @@ class TableWriter:
                 if self._names is None and not self.append:
                     self._fh.write(b"")  # no rows, no columns: an empty file
                 self._fh.flush()
-                if not self.append:
+                if not self.append and not self.special:
                     os.fsync(self._fh.fileno())
                 self._fh.close()
-                if self.append:
+                self._fh = None
+                if self.append or self.special:
                     return dest
             elif self.fmt == "parquet":
                 if self._pq is None:
@@ -564,6 +591,12 @@ class TableWriter:
                 )
                 self._pending = []
                 _write_astropy(df, self.tmp, self.fmt, self.meta)
+            if self.special:
+                from spotcli.io.writers import copy_into
+
+                copy_into(self.tmp, dest)  # OutputError naming dest
+                self._drop()
+                return dest
             mode = os.stat(dest).st_mode & 0o7777 if os.path.exists(dest) else 0o666 & ~_umask()
             os.chmod(self.tmp, mode)
             os.replace(self.tmp, dest)
@@ -591,6 +624,7 @@ class TableWriter:
         with contextlib.suppress(Exception):
             if self._spool is not None:
                 self._spool.close()
+        self._fh = None
         if self.tmp is not None:
             for p in (self.tmp, self.tmp + ".spool"):
                 with contextlib.suppress(OSError):

@@ -4,6 +4,13 @@ Every file is written to a temporary file in the destination folder and then
 moved into place with :func:`os.replace`, so a reader never sees half a file
 and an interrupted run leaves the old file intact. ``'-'`` means stdout. A destination
 that cannot be written (missing folder, no permission) raises :class:`InputError`.
+
+An existing destination that is not a regular file (a character device such as
+``/dev/null``, a FIFO, a socket) is never replaced: renaming onto it would turn
+the device node into a plain file. Text goes straight to it; a binary format
+that needs a seekable file (FITS, TIFF) is built in the system temporary folder
+and copied into it. A write error there (ENOSPC from ``/dev/full``) is an
+:class:`spotcli.errors.OutputError` naming the destination.
 """
 
 from __future__ import annotations
@@ -28,10 +35,55 @@ def _umask() -> int:
     return old
 
 
+def is_special(path) -> bool:
+    """``path`` exists and is not a regular file (a device, FIFO or socket; symlinks
+    followed): it must be written in place, never replaced by a rename."""
+    import stat
+
+    try:
+        return not stat.S_ISREG(os.stat(os.fspath(path)).st_mode)
+    except (OSError, ValueError):
+        return False
+
+
+def copy_into(src: str, dest: str) -> None:
+    """Stream the file ``src`` into the existing non-regular ``dest`` (no rename, no
+    truncation of a device). OutputError naming ``dest`` on a write error."""
+    import shutil
+
+    from spotcli.io.tables import _output_error
+
+    try:
+        with open(src, "rb") as fi, open(dest, "wb") as fo:
+            shutil.copyfileobj(fi, fo, 1 << 20)
+    except OSError as exc:
+        raise _output_error(dest, exc) from None
+
+
+@contextlib.contextmanager
+def _special_path(path: str):
+    """A temp path in the system temp folder, copied into the device ``path`` on success."""
+    fd, tmp = tempfile.mkstemp(prefix="spotcli-", suffix=".tmp")
+    os.close(fd)
+    try:
+        yield tmp
+        copy_into(tmp, path)
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+
+
 @contextlib.contextmanager
 def _atomic_path(path: str | os.PathLike):
-    """Yield a temp path next to ``path``; on success rename it onto ``path``."""
+    """Yield a temp path next to ``path``; on success rename it onto ``path``.
+
+    For an existing non-regular ``path`` (device, FIFO): a temp file elsewhere,
+    copied into it (see :func:`is_special`)."""
     path = os.fspath(path)
+    if is_special(path):
+        with _special_path(path) as tmp:
+            yield tmp
+        return
     folder = os.path.dirname(os.path.abspath(path))
     base = os.path.basename(path)
     try:
@@ -57,6 +109,15 @@ def _write_via(path, write: Callable) -> None:
     if os.fspath(path) == "-":
         write(sys.stdout)
         sys.stdout.flush()
+        return
+    if is_special(path):  # a device or FIFO: written in place, streamed
+        from spotcli.io.tables import _output_error
+
+        try:
+            with open(path, "w", encoding="utf-8", newline="") as fh:
+                write(fh)
+        except OSError as exc:
+            raise _output_error(path, exc) from None
         return
     with _atomic_path(path) as tmp:
         with open(tmp, "w", encoding="utf-8", newline="") as fh:
