@@ -68,7 +68,8 @@ def test_truncated_image_skipped(images, tmp_path, ext, problem):
     )
     assert r.returncode == 1
     want = f"skipped {bad}: " + problem.format(n=bad.stat().st_size)
-    assert r.stderr.strip().splitlines() == [want]  # no libjpeg "Premature end" line
+    lines = [ln for ln in r.stderr.splitlines() if not ln.startswith("note: ")]  # jit notes
+    assert lines == [want]  # no libjpeg "Premature end" line
     assert (tmp_path / "o.csv").exists()
 
 
@@ -84,7 +85,16 @@ def test_jpeg_structure_variants():
         assert _jpeg_problem(b) is None
         assert _jpeg_problem(b + b"trailing") is None
         for k in (20, len(b) // 3, len(b) - 2, len(b) - 1):
-            assert _jpeg_problem(b[:k]) is not None
+            assert _jpeg_problem(b[:k]) == (
+                f"truncated JPEG file (no end-of-image marker in its {k} bytes)"
+            )
+    b = bytearray(cv2.imencode(".jpg", img)[1].tobytes())
+    at = len(b) // 2
+    b[at : at + 2] = b"\xff\x10"  # a reserved marker code inside the scan: corrupt, not cut
+    assert (
+        _jpeg_problem(bytes(b))
+        == f"corrupt JPEG data (invalid marker 0xFF10 at byte {at} of {len(b)})"
+    )
 
 
 # --- 8: method parameters that size allocations are bounded before the run ---

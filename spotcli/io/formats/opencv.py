@@ -55,11 +55,18 @@ def _maxval(path: str) -> int | None:
 
 
 def _png_problem(data: bytes) -> str | None:
-    """Walk the PNG chunks (PNG spec sec. 5.3: length, type, data, CRC) to IEND."""
+    """Walk the PNG chunks (PNG spec sec. 5.3: length, type, data, CRC) to IEND.
+
+    Only a file that starts like a PNG (an IHDR chunk) and whose valid chunks run
+    past its end is called truncated; other garbage is left to the decoder."""
     pos, n = 8, len(data)
+    if data[12:16] != b"IHDR":
+        return None
     while pos + 8 <= n:
         length = int.from_bytes(data[pos : pos + 4], "big")
         kind = data[pos + 4 : pos + 8]
+        if not kind.isalpha() or length > 2**31 - 1:
+            return f"corrupt PNG file (invalid chunk at byte {pos} of {n})"
         pos += 12 + length
         if pos > n:
             break
@@ -74,39 +81,49 @@ def _jpeg_problem(data: bytes) -> str | None:
     Segments with a length field are skipped by it (so an EXIF thumbnail's EOI
     does not count); after a start-of-scan the entropy-coded data runs to the
     next marker that is not a stuffed ``FF00``, a restart ``FFD0..D7`` or fill.
+    Running out of data is a truncated file (unless the file still ends with an
+    EOI: then its structure is broken); a reserved marker code (``FF02..FFBF``,
+    which no encoder writes) is corrupt data.
     """
     n = len(data)
     buf = np.frombuffer(data, np.uint8)
-    missing = f"truncated JPEG file (no end-of-image marker in its {n} bytes)"
     pos = 2
+
+    def broken(at: int) -> str:
+        if data.rstrip(b"\x00\r\n ").endswith(b"\xff\xd9"):
+            return f"corrupt JPEG file (marker structure broken at byte {at} of {n})"
+        return f"truncated JPEG file (no end-of-image marker in its {n} bytes)"
+
     while True:
-        while pos < n and data[pos] == 0xFF and pos + 1 < n and data[pos + 1] == 0xFF:
+        while pos + 1 < n and data[pos] == 0xFF and data[pos + 1] == 0xFF:
             pos += 1  # fill bytes
         if pos + 2 > n or data[pos] != 0xFF:
-            return missing
+            return broken(pos)
         marker = data[pos + 1]
         if marker == 0xD9:
             return None
+        if 0x02 <= marker <= 0xBF or marker == 0x00:
+            return f"corrupt JPEG data (invalid marker 0xFF{marker:02X} at byte {pos} of {n})"
         if marker == 0x01 or 0xD0 <= marker <= 0xD7:
             pos += 2
             continue
         if pos + 4 > n:
-            return missing
-        pos += 2 + int.from_bytes(data[pos + 2 : pos + 4], "big")
+            return broken(pos)
+        start, pos = pos, pos + 2 + int.from_bytes(data[pos + 2 : pos + 4], "big")
         if pos > n:
-            return missing
+            return broken(start)
         if marker == 0xDA:  # scan data: find the next real marker
             ff = np.flatnonzero(buf[pos:-1] == 0xFF) + pos
             nxt = buf[ff + 1]
             real = ff[(nxt != 0x00) & ((nxt < 0xD0) | (nxt > 0xD7)) & (nxt != 0xFF)]
             if real.size == 0:
-                return missing
+                return broken(n)
             pos = int(real[0])
 
 
 def _structure_problem(path: str) -> str | None:
-    """A truncated PNG or JPEG, found before decoding: libpng/libjpeg would print
-    to the C stderr and (JPEG) hand back a half-grey frame."""
+    """A truncated or corrupt PNG or JPEG, found before decoding: libpng/libjpeg
+    would print to the C stderr and (JPEG) hand back a half-grey frame."""
     try:
         with open(path, "rb") as fh:
             data = fh.read()
