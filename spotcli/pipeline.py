@@ -958,7 +958,7 @@ def execute(
         _drop(regw)
         _restore_signals(old)
         old = None
-        where = _finish_partial(writer, output, result, extra_meta)
+        where = _finish_partial(writer, output, result, extra_meta, job.schema)
         last = result.last_frame
         after = (
             f"after frame {last['frame']} ({last['file']} frame {last['frame_in_file']})"
@@ -983,8 +983,7 @@ def execute(
         writer.close()
         raise BrokenPipeError(32, "stdout closed by the reader")  # the CLI ends quietly, exit 0
     if writer is not None:
-        if writer.rows == 0:  # no rows: the header (CSV) or the schema (Parquet) still
-            writer.write({k: np.empty(0, dtype=dt) for k, dt in job.schema.items()})
+        _header_only(writer, job.schema)
         writer.close()
         if output != "-" and not writer.special:  # no sidecar beside /dev/null or a FIFO
             from spotcli.io import write_json
@@ -1048,10 +1047,20 @@ def _sidecar(result: RunResult, extra_meta: dict | None) -> dict:
     return sidecar(result, **extra)
 
 
-def _finish_partial(writer, output, result: RunResult, extra_meta) -> str | None:
-    """On an interrupt: the rows so far to ``run.partial.<ext>`` (+ sidecar)."""
+def _header_only(writer, schema: dict) -> None:
+    """No row written yet: write the header (CSV) / schema (Parquet, FITS, ECSV), so a
+    run without rows never leaves a 0-byte or column-less table."""
+    if writer.rows == 0 and getattr(writer, "_names", None) is None:
+        writer.write({k: np.empty(0, dtype=dt) for k, dt in schema.items()})
+
+
+def _finish_partial(writer, output, result: RunResult, extra_meta, schema: dict) -> str | None:
+    """On an interrupt: the rows so far to ``run.partial.<ext>`` (+ sidecar); the
+    header / schema alone when no frame had finished."""
     if writer is None or output == "-":
         return None
+    with contextlib.suppress(Exception):
+        _header_only(writer, schema)
     if getattr(writer, "special", False):  # a device / FIFO: the finished rows go into it
         try:
             writer.close()

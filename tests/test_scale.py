@@ -244,3 +244,47 @@ def test_interface_rejects_bad_jobs(inputs, tmp_path):
     with pytest.raises(ParameterError, match="jobs"):
         _run(inputs, tmp_path / "x.csv", jobs="many")
     assert not Path(tmp_path / "x.csv").exists()
+
+
+@pytest.mark.parametrize(
+    ("fmt", "jobs", "scheduler"),
+    [
+        ("csv", 1, None),
+        ("csv", 2, None),
+        ("csv", 2, "local"),
+        ("parquet", 2, None),
+        ("fits", 1, None),
+        ("ecsv", 1, None),
+    ],
+)
+def test_a_run_without_rows_writes_the_header(inputs, tmp_path, fmt, jobs, scheduler):
+    out = tmp_path / f"none.{fmt}"
+    r = _run(inputs, out, jobs=jobs, scheduler=scheduler, threshold=1e308)
+    assert r.frames == 18 and r.spots == 0
+    t = read_table(out)
+    assert len(t) == 0 and list(t.columns) == r.columns and "x" in r.columns
+    assert t["x"].dtype == np.float64 and t["frame"].dtype == np.int64
+    if fmt == "csv":
+        assert out.read_text() == ",".join(r.columns) + "\n"
+
+
+@pytest.mark.parametrize("fmt", ["csv", "parquet", "fits", "ecsv"])
+def test_interrupt_before_any_frame_writes_a_header_only_partial(
+    inputs, tmp_path, monkeypatch, fmt
+):
+    from spotcli import parallel
+    from spotcli.errors import Interrupted
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+        yield  # a generator, like the real one
+
+    monkeypatch.setattr(parallel, "ordered_map", interrupted)
+    out = tmp_path / f"run.{fmt}"
+    with pytest.raises(Interrupted, match="before any frame finished") as e:
+        _run(inputs, out)
+    assert not out.exists()
+    part = read_table(tmp_path / f"run.partial.{fmt}")
+    assert len(part) == 0 and list(part.columns) == e.value.result.columns
+    meta = json.loads((tmp_path / "run.partial.meta.json").read_text())
+    assert meta["interrupted"] is True and meta["last_frame"] is None and meta["frames"] == 0
