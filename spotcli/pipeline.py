@@ -586,11 +586,13 @@ def _tune(m, params: dict, s: Settings, frames, warn, result: RunResult) -> None
     if not count:
         raise ValueError(f"no isolated high-SNR spots found to tune method '{m.name}'")
     res = tuning.tune(m, params, batches)
+    if not res:  # nothing was left to tune
+        return
     result.tuning = res
     for k, v in res.items():
         if params.get(k) is None and np.isfinite(v["value"]):
             params[k] = result.calibrated[k] = float(v["value"])
-    count = max([int(v["count"]) for v in res.values()] or [count])
+    count = max(int(v["count"]) for v in res.values())
     first, last = where[0], where[-1]
     span = f"{first.file} frame {first.frame_in_file}"
     if last is not first:
@@ -604,9 +606,13 @@ def _tune(m, params: dict, s: Settings, frames, warn, result: RunResult) -> None
 
 
 def _tunable_params(m) -> list[str]:
-    """The parameters a method's hook can fix (all of them when it does not say)."""
+    """The parameters a method's hook fixes: ``m.tuned`` if the method says, else
+    those without a default (``tc``'s ``sigma``); all of them when every one has a
+    default (the hook may then fill any). Tuning is skipped when all are given."""
     names = getattr(m, "tuned", None)
-    return list(names) if names else [p.name for p in m.params] or ["_"]
+    if names:
+        return list(names)
+    return [p.name for p in m.params if p.default is None] or [p.name for p in m.params] or ["_"]
 
 
 def _calibrate(method, params: dict, batches: list) -> dict:

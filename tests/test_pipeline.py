@@ -187,3 +187,26 @@ def test_columns_are_fixed_before_the_first_row(tmp_path):
     t = pd.read_csv(tmp_path / "r.csv")
     assert list(t.columns) == both.columns and len(t) == 1
     assert t.err_x.iloc[0] == pytest.approx(alone.err_x.iloc[0], rel=1e-12)
+
+
+def test_tuning_skipped_when_every_tuned_parameter_is_given(tmp_path, monkeypatch):
+    """tc with -p sigma=...: no tuning pass at all, and never a warning naming no
+    parameter; without it tuning runs and its low-count warning names sigma."""
+    from spotcli.centroid import tuning
+
+    calls = []
+    real = tuning.tune
+
+    def spy(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(tuning, "tune", spy)
+    simulate_sequence(tmp_path, frames=2, shape=(64, 64), spots=3, sigma_x=1.25, seed=2)
+    res = execute([str(tmp_path)], "tc", {"sigma": 1.3}, output=None, jobs=1, warn=print)
+    assert calls == [] and res.tuning == {} and res.method_params["sigma"] == 1.3
+    assert not [w for w in res.warnings if "tuned" in w]
+    res = execute([str(tmp_path)], "tc", output=None, jobs=1, warn=print)
+    assert calls == [1] and abs(res.method_params["sigma"] - 1.25) < 0.15
+    tuned = [w for w in res.warnings if w.startswith("tuned")]
+    assert len(tuned) == 1 and tuned[0].startswith("tuned sigma of method 'tc' on only 6 ")
