@@ -198,6 +198,8 @@ def sweep_offsets(frames: int, step_x: float, step_y: float, per_position: int):
 MAX_PIXELS = 8192 * 8192
 #: most pixels a --cube stack may hold in memory (all frames are stacked first)
 MAX_CUBE_PIXELS = 2**28
+#: most frames / spots per frame / truth rows (frames x spots) of one call
+MAX_FRAMES, MAX_SPOTS, MAX_TRUTH_ROWS = 10**6, 10**5, 10**8
 #: largest flux / peak / background in e- (numpy's Poisson draw needs lam < ~9e18)
 MAX_SIGNAL = 1e15
 
@@ -246,8 +248,16 @@ def _check_args(values: dict) -> None:
     }
     for key, bounds in rules.items():
         coerce(key, values[key], float, bounds)
-    for key in ("frames", "spots", "frames_per_position"):
-        coerce(key, values[key], int, Bounds(low=1))
+    for key, high in (("frames", MAX_FRAMES), ("spots", MAX_SPOTS), ("frames_per_position", None)):
+        coerce(key, values[key], int, Bounds(low=1, high=high))
+    if values["frames"] * values["spots"] > MAX_TRUTH_ROWS:
+        from spotcli.errors import ParameterError
+
+        raise ParameterError(
+            "frames",
+            f"{values['frames']} frames x {values['spots']} spots is more than the"
+            f" {MAX_TRUTH_ROWS:.0e} truth rows simulate keeps in memory",
+        )
     cam = values["camera"]
     coerce("gain", cam.gain, float, pos)
     coerce("read_noise", cam.read_noise, float, nonneg)

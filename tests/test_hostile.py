@@ -162,6 +162,12 @@ SIM = ["--size", "32x32", "--frames", "2", "--spots", "1", "--min-sep", "1"]
         (["--read-noise", "inf"], "Error: --read-noise: must be a finite number, got inf"),
         (["--step-x", "nan"], "Error: --step-x: must be a finite number, got nan"),
         (["--flux", "1e300"], "Error: --flux: must be in [0, 1e+15], got 1e+300"),
+        (["--frames", "1000000000"], "Error: --frames: must be in [1, 1e+06], got 1000000000"),
+        (
+            ["--frames", "100000", "--spots", "10000"],
+            "Error: --frames: 100000 frames x 10000 spots is more than the 1e+08 truth rows"
+            " simulate keeps in memory",
+        ),
         (
             ["--size", "100000x100000"],
             "Error: --size: 100000x100000 is 1e+10 pixels per frame, more than the 67108864"
