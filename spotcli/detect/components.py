@@ -218,10 +218,13 @@ def deblend_components(
     gain: float = 1.0,
     smooth: bool = True,
     pix=None,
+    inplace: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Split merged components (module docstring). Returns ``(new_labels, root)``:
     a label image with ids 1..m and, per new id (index 0 unused), the id in
-    ``labels`` of the component it came from; only components in ``ids`` are kept."""
+    ``labels`` of the component it came from; only components in ``ids`` are kept.
+    ``pix``: the labelled pixels (rows, cols, label) in raster order, if known;
+    ``inplace``: overwrite ``labels`` (int32) with the result."""
     import cv2
 
     h, w = det.shape
@@ -362,7 +365,9 @@ def deblend_components(
     newid = np.arange(1, m + 1, dtype=np.int32)
     leaf_lut[kind[kind > 0]] = newid[kind > 0]
     comp_lut[-kind[kind < 0]] = newid[kind < 0]
-    out = np.zeros(labels.shape, np.int32)
+    # ``inplace``: relabel the caller's int32 label image itself (every labelled pixel
+    # is in the list, so this equals a fresh image; a fresh one costs its page faults)
+    out = labels if inplace and labels.dtype == np.int32 else np.zeros(labels.shape, np.int32)
     out[prow, pcol] = comp_lut[plab]  # split components map to 0 here ...
     if used.size:  # ... and their pixels take their leaf's id
         sub = out[r0:r1, c0:c1]
@@ -468,7 +473,18 @@ def detect(
         ids = _clean(det, labels, nlab, ids, area, t, pix)
     if deblend and ids.size:
         labels, root = deblend_components(
-            det, labels, ids, t, rms, deblend_nthresh, deblend_cont, min_area, gain, smooth, pix
+            det,
+            labels,
+            ids,
+            t,
+            rms,
+            deblend_nthresh,
+            deblend_cont,
+            min_area,
+            gain,
+            smooth,
+            pix,
+            inplace=True,
         )
         nobj = root.size
         obj = np.arange(1, nobj)
