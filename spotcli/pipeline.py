@@ -237,10 +237,10 @@ def centroid_frame(batches, det, method: str | None, params: dict, settings: Set
             out = {}
         else:
             out = run(method, batch, **params)
-            if settings.crlb:
-                from spotcli.crlb import add_crlb
+            if settings.crlb:  # the bound of the fitted model (point / round / fixed sigma)
+                from spotcli.crlb import add_crlb, crlb_options
 
-                out = add_crlb(batch, out)
+                out = add_crlb(batch, out, **crlb_options(method, params))
             for k, v in out.items():
                 put(k, v, idx)
         if spot_columns is not None and batch.n:
@@ -422,9 +422,9 @@ def _probe_method(job: Job) -> dict:
 
             out = run(job.method, batch, **job.params)
             if job.settings.crlb:
-                from spotcli.crlb import add_crlb
+                from spotcli.crlb import add_crlb, crlb_options
 
-                out = add_crlb(batch, out)
+                out = add_crlb(batch, out, **crlb_options(job.method, job.params))
         from spotcli.columns import spot_columns
 
         out = {**out, **spot_columns(batch, out or {"flux": np.zeros(1)})}

@@ -210,3 +210,40 @@ def test_tuning_skipped_when_every_tuned_parameter_is_given(tmp_path, monkeypatc
     assert calls == [1] and abs(res.method_params["sigma"] - 1.25) < 0.15
     tuned = [w for w in res.warnings if w.startswith("tuned")]
     assert len(tuned) == 1 and tuned[0].startswith("tuned sigma of method 'tc' on only 6 ")
+
+
+@pytest.mark.parametrize(
+    "params",
+    [{"shape": "round"}, {"model": "point"}, {"sigma": 1.2}, {"shape": "round", "sigma": 1.2}],
+)
+def test_crlb_follows_the_fitted_model(tmp_path, params):
+    """--crlb with gf -p shape=round / model=point / sigma=...: the bound is crlb's own
+    function for that model (crlb_options), not the default elliptical integrated one."""
+    from spotcli.centroid import run
+    from spotcli.crlb import add_crlb, crlb_options
+    from spotcli.pipeline import frame_batches
+
+    simulate_sequence(tmp_path, frames=1, shape=(64, 64), spots=4, sigma_x=1.2, seed=3)
+    files = sorted(str(p) for p in tmp_path.glob("*.fits"))
+    res = execute(files, "gf", params, output=None, jobs=1, crlb=True, gain=2.0, read_noise=3.0)
+    got = res.table.sort_values("spot")
+    # the oracle: the same batches through gf and add_crlb with the model's options
+    from spotcli import io
+    from spotcli.settings import Settings
+
+    s = Settings(crlb=True, gain=2.0, read_noise=3.0)
+    frame = next(io.iter_frames(files[:1]))
+    data, bad = io.Calibration.load().apply(frame)
+    _, det, batches = frame_batches(data, bad, s, np.inf)
+    want = np.full(det.n, np.nan)
+    plain = np.full(det.n, np.nan)
+    for idx, batch in batches:
+        out = run("gf", batch, **params)
+        want[idx] = add_crlb(batch, dict(out), **crlb_options("gf", params))["crlb_x"]
+        plain[idx] = add_crlb(batch, dict(out))["crlb_x"]
+    assert det.n == 4 and np.isfinite(want).all()
+    np.testing.assert_allclose(got.crlb_x.to_numpy(), want, rtol=1e-12)
+    # the model matters: by far more than the match tolerance (for a symmetric spot the
+    # position information is nearly orthogonal to the widths, so shape=round and a fixed
+    # sigma move the bound by ~1e-9..1e-8 only; model=point by ~1e-2)
+    assert np.all(np.abs(want / plain - 1) > 1e-11), np.abs(want / plain - 1)
