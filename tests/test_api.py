@@ -297,7 +297,11 @@ def test_every_method_row_has_the_shape_and_photometry_columns():
     img = img + np.random.default_rng(2).normal(0.0, 2.0, img.shape)
     cols = ("a", "b", "theta", "fwhm", "ellipticity", "flux_err", "snr")
     for name in spotcli.methods()["name"]:
-        df = spotcli.centroid(img, name, gain=1.0, read_noise=2.0)
+        if name == "tc":  # tc tunes its sigma on these 2 spots: the low-count warning is right
+            with pytest.warns(spotcli.SpotcliWarning, match="tuned sigma of method 'tc'"):
+                df = spotcli.centroid(img, name, gain=1.0, read_noise=2.0)
+        else:
+            df = spotcli.centroid(img, name, gain=1.0, read_noise=2.0)
         assert len(df) == 2, name
         assert np.isfinite(df[list(cols)].to_numpy(float)).all(), name
         assert ((df["snr"] > 100) & (df["a"] > 1.0) & (df["a"] < 2.0)).all(), name
