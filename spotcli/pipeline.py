@@ -188,6 +188,7 @@ class FrameOut:
     stats: dict | None = None
     skip: str | None = None
     warning: str | None = None
+    wcs_warning: str | None = None  #: "<file>: unusable celestial WCS ..."
     wcs: dict | None = None
 
 
@@ -323,8 +324,8 @@ def _sky_time(frame, job: Job, cols: dict, n: int, out: FrameOut) -> dict:
     meta = frame.meta or {}
     if job.wcs and meta.get("header") is not None:
         w, warning = sky.frame_wcs(meta)
-        if warning and out.warning is None:
-            out.warning = warning
+        if warning:
+            out.wcs_warning = f"{frame.file}: {warning}"
         if w is not None:
             extra["ra"], extra["dec"] = sky.radec(w, cols["x"], cols["y"])
             out.wcs = sky.wcs_summary(w)
@@ -893,7 +894,7 @@ def execute(
     units = make_units(counts, unit_frames(job.shape))
     chunks: list = []  # kept only when output is None (the API)
     dead: set[str] = set()
-    det_warned = False
+    det_warned = wcs_warned = False
     done = 0
     count_of = dict(zip(names, counts, strict=True))
     critical = _Critical()
@@ -927,6 +928,9 @@ def execute(
                     if fo.warning and not det_warned:
                         det_warned = True  # one detection warning per run
                         say(fo.warning)
+                    if fo.wcs_warning and not wcs_warned:
+                        wcs_warned = True  # one WCS warning per run, naming the first file
+                        say(fo.wcs_warning)
                     if fo.wcs and not result.wcs:
                         result.wcs = fo.wcs
                     result.frames += 1

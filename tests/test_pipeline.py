@@ -247,3 +247,22 @@ def test_crlb_follows_the_fitted_model(tmp_path, params):
     # position information is nearly orthogonal to the widths, so shape=round and a fixed
     # sigma move the bound by ~1e-9..1e-8 only; model=point by ~1e-2)
     assert np.all(np.abs(want / plain - 1) > 1e-11), np.abs(want / plain - 1)
+
+
+def test_broken_wcs_warning_names_the_file(tmp_path):
+    """A singular CD matrix: one warning line 'file: unusable celestial WCS ...', no ra/dec,
+    kept apart from the detection warning."""
+    from astropy.io import fits
+
+    rng = np.random.default_rng(4)
+    img = expose(render_frame((64, 64), [30.3], [31.6], 1.2, 1.2, 2e4, 100.0), Camera(), rng)
+    h = fits.Header()
+    h.update(CTYPE1="RA---TAN", CTYPE2="DEC--TAN", CRPIX1=32, CRPIX2=32, CRVAL1=10, CRVAL2=20)
+    h.update(CD1_1=1e-4, CD1_2=1e-4, CD2_1=1e-4, CD2_2=1e-4)  # rank 1
+    path = tmp_path / "bad_wcs.fits"
+    fits.writeto(path, img.astype(np.float32), h)
+    warned = []
+    res = execute([str(path)], "cg", output=None, jobs=1, warn=warned.append)
+    wcs = [w for w in warned if "WCS" in w]
+    assert len(wcs) == 1 and wcs[0].startswith(f"{path}: unusable celestial WCS"), warned
+    assert "ra" not in res.table.columns and len(res.table) == 1
