@@ -38,6 +38,10 @@ COPIES = [
     "trackpy-examples/bulk_water_000.png",
     "laserbeamsize/reference_results.csv",
 ]
+#: whole frames re-encoded losslessly as PNG (pixels unchanged)
+REENCODED = {
+    "laserbeamsize/astigmatic_beam_profile.png": "laserbeamsize/astigmatic_beam_profile.tif",
+}
 
 
 def main() -> None:
@@ -58,6 +62,11 @@ def main() -> None:
             crop = np.ascontiguousarray(img[y0 : y0 + h, x0 : x0 + w])
             if not cv2.imwrite(dst, crop):
                 raise SystemExit(f"could not write {dst}")
+        print(name, os.path.getsize(dst))
+    for name, src in REENCODED.items():
+        dst = os.path.join(OUT, name)
+        if not cv2.imwrite(dst, tifffile.imread(os.path.join(REAL, src))):
+            raise SystemExit(f"could not write {dst}")
         print(name, os.path.getsize(dst))
 
 
