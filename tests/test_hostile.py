@@ -355,3 +355,28 @@ def test_watch_library_checks(tmp_path):
         with pytest.raises(ParameterError) as e:
             watch(tmp_path, tmp_path / "w.csv", stop=lambda: True, **kw)
         assert str(e.value) == msg
+
+
+@pytest.mark.parametrize(
+    ("args", "flag", "value"),
+    [
+        (["--positions", "pos_x.csv", "--null-p", "nan"], "--null-p", "nan"),
+        (["--positions", "pos_x.csv", "--radius", "nan"], "--radius", "nan"),
+        (
+            ["--angles", "pos_x.csv", "--focal-length-mm", "nan", "--pixel-size", "5.3"],
+            "--focal-length-mm",
+            "nan",
+        ),
+    ],
+)
+def test_lab_float_flags_finite(lab, tmp_path, monkeypatch, args, flag, value):
+    """click's FloatRange lets NaN through; every float flag of the lab commands refuses it."""
+    monkeypatch.chdir(lab)
+    out = tmp_path / "c.json"
+    code, err = run(["calibrate", "-q", "sweep.csv", *args, "-o", out])
+    assert (code, err) == (2, f"Error: {flag}: must be a finite number, got {value}")
+    assert not out.exists()
+    code, err = run(
+        ["repeatability", "-q", "static.csv", "--radius", "inf", "-o", tmp_path / "r.csv"]
+    )
+    assert (code, err) == (2, "Error: --radius: must be a finite number, got inf")

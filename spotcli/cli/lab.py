@@ -11,6 +11,7 @@ import os
 import click
 
 from spotcli.cli.options import (
+    FiniteFloat,
     detection_options,
     force_option,
     format_option,
@@ -227,9 +228,7 @@ def repeatability(
     help="Table: frame (or file) -> turntable angle_x, angle_y; needs --focal-length-mm, "
     "--pixel-size.",
 )
-@click.option(
-    "--focal-length-mm", type=click.FloatRange(0, min_open=True), help="Focal length (mm)."
-)
+@click.option("--focal-length-mm", type=FiniteFloat(0, min_open=True), help="Focal length (mm).")
 @setting_option(BY_NAME["pixel_size"])
 @click.option(
     "--angle-unit",
@@ -238,7 +237,7 @@ def repeatability(
     show_default=True,
     help="Unit of --angles.",
 )
-@click.option("--step", type=float, help="Even sweep: commanded step (px).")
+@click.option("--step", type=FiniteFloat(), help="Even sweep: commanded step (px).")
 @click.option("--frames-per-position", type=click.IntRange(1), help="Even sweep: K.")
 @method_option(help="Method to calibrate (from a mixed table).")
 @methods_option("Calibrate several methods; -o must contain {method}.")
@@ -271,7 +270,7 @@ def repeatability(
 @radius_option("Link radius (px) when frames hold several spots.")
 @click.option(
     "--null-p",
-    type=click.FloatRange(0, 1),
+    type=FiniteFloat(0, 1),
     default=1e-3,
     show_default=True,
     help="Zero the harmonic model when its terms are not significant at this p-value (0: never).",

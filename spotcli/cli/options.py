@@ -7,10 +7,22 @@ checked once, by :class:`spotcli.settings.Settings`, whose
 
 from __future__ import annotations
 
+import math
+
 import click
 
 from spotcli.io.tables import FORMATS as TABLE_FORMATS
 from spotcli.settings import HDU, PATH, SETTINGS, WINDOW, Setting
+
+
+class FiniteFloat(click.FloatRange):
+    """A float in a range that is also finite (click's FloatRange lets NaN and inf through)."""
+
+    def convert(self, value, param, ctx):
+        rv = super().convert(value, param, ctx)
+        if not math.isfinite(rv):
+            self.fail(f"must be a finite number, got {value}", param, ctx)
+        return rv
 
 
 class NOrAuto(click.ParamType):
@@ -168,7 +180,7 @@ def methods_option(help: str):
 def radius_option(help: str):
     return click.option(
         "--radius",
-        type=click.FloatRange(0, min_open=True),
+        type=FiniteFloat(0, min_open=True),
         default=1.0,
         show_default=True,
         help=help,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from spotcli.cli.options import FiniteFloat
+
 
 @click.command("show")
 @click.argument("results", type=click.Path(dir_okay=False))
@@ -27,7 +29,7 @@ import click
 )
 @click.option(
     "--width",
-    type=click.FloatRange(2, 40),
+    type=FiniteFloat(2, 40),
     default=8.0,
     show_default=True,
     help="Figure width in inches.",

@@ -2,22 +2,10 @@
 
 from __future__ import annotations
 
-import math
-
 import click
 
+from spotcli.cli.options import FiniteFloat as Finite
 from spotcli.cli.options import size_type
-
-
-class Finite(click.FloatRange):
-    """A float in a range that is also finite (click's FloatRange lets NaN and inf through)."""
-
-    def convert(self, value, param, ctx):
-        rv = super().convert(value, param, ctx)
-        if not math.isfinite(rv):
-            self.fail(f"must be a finite number, got {value}", param, ctx)
-        return rv
-
 
 POSITIVE = Finite(0, min_open=True)
 NONNEG = Finite(0)

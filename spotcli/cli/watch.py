@@ -8,6 +8,7 @@ import time
 import click
 
 from spotcli.cli.options import (
+    FiniteFloat,
     detection_options,
     method_option,
     params_option,
@@ -121,14 +122,14 @@ class _Live:
 @params_option()
 @click.option(
     "--poll",
-    type=click.FloatRange(0.01, 60),
+    type=FiniteFloat(0.01, 60),
     default=0.2,
     show_default=True,
     help="Seconds between folder scans.",
 )
 @click.option(
     "--settle",
-    type=click.FloatRange(0, 600),
+    type=FiniteFloat(0, 600),
     default=0.5,
     show_default=True,
     help="A file is complete when unchanged for this many seconds.",
