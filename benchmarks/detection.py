@@ -287,31 +287,39 @@ def _both(px, py, x, y, r=1.5):
 
 # ----------------------------------------------------------------------------- speed
 def speed(rng, reps=5) -> pd.DataFrame:
-    img, _, _ = grid_frame(rng, 2e4, n_side=20, shape=SHAPE)
-    rows = []
-    for label, kw in (
-        ("default", {}),
-        ("no deblend", {"deblend": False}),
-        ("no hot pixels", {"hot_pixels": False}),
-        ("no smooth", {"smooth": False}),
-        ("bare (as before issue 8)", {"deblend": False, "hot_pixels": False, "smooth": False}),
-        ("mesh background", {"background": "mesh"}),
-    ):
-        ours(img, 65535.0, **kw)
-        t = time.perf_counter()
-        for _ in range(reps):
-            ours(img, 65535.0, **kw)
-        rows.append({"settings": label, "frames_per_s": reps / (time.perf_counter() - t)})
+    """frames/s per setting; ``reps`` interleaved rounds (SEP included), median per
+    setting, so that load on a shared machine slows every setting alike."""
     import sep
 
+    img, _, _ = grid_frame(rng, 2e4, n_side=20, shape=SHAPE)
     d = np.ascontiguousarray(img, dtype=np.float64)
-    t = time.perf_counter()
-    for _ in range(reps):
+
+    def sep_run():
         b = sep.Background(d)
         sep.extract(d - b.back(), 5.0, err=b.globalrms)
-    rows.append(
-        {"settings": "SEP Background + extract", "frames_per_s": reps / (time.perf_counter() - t)}
-    )
+
+    runs = {
+        label: (lambda kw=kw: ours(img, 65535.0, **kw))
+        for label, kw in (
+            ("default", {}),
+            ("no deblend", {"deblend": False}),
+            ("no hot pixels", {"hot_pixels": False}),
+            ("no smooth", {"smooth": False}),
+            ("bare (as before issue 8)", {"deblend": False, "hot_pixels": False, "smooth": False}),
+            ("mesh background", {"background": "mesh"}),
+        )
+    }
+    runs["SEP Background + extract"] = sep_run
+    times = {k: [] for k in runs}
+    for fn in runs.values():
+        fn()
+    for _ in range(max(reps, 3)):
+        for k, fn in runs.items():
+            t = time.perf_counter()
+            fn()
+            fn()
+            times[k].append((time.perf_counter() - t) / 2)
+    rows = [{"settings": k, "frames_per_s": 1 / float(np.median(v))} for k, v in times.items()]
     for r in rows:
         print(r, flush=True)
     return pd.DataFrame(rows)
