@@ -380,3 +380,23 @@ def test_lab_float_flags_finite(lab, tmp_path, monkeypatch, args, flag, value):
         ["repeatability", "-q", "static.csv", "--radius", "inf", "-o", tmp_path / "r.csv"]
     )
     assert (code, err) == (2, "Error: --radius: must be a finite number, got inf")
+
+
+@pytest.mark.parametrize(
+    ("args", "line"),
+    [
+        (
+            ["--positions", "pos_x.csv", "--settle", "1000"],
+            "Error: --settle: 1000 drops every frame (a position has at most 2 frames)",
+        ),
+        (
+            ["--step", str(STEP), "--frames-per-position", "2", "--settle", "2"],
+            "Error: --settle: 2 drops every frame (a position has 2 frames)",
+        ),
+    ],
+)
+def test_calibrate_settle_drops_everything(lab, tmp_path, monkeypatch, args, line):
+    monkeypatch.chdir(lab)
+    out = tmp_path / "c.json"
+    assert run(["calibrate", "-q", "sweep.csv", *args, "-o", out]) == (2, line)
+    assert not out.exists()

@@ -164,6 +164,10 @@ def commanded_from_step(
         raise ParameterError("step", f"must be a finite number, got {step}")
     if not step:
         raise CalibrationError("--step must be non-zero")
+    if settle >= K:
+        from spotcli.errors import ParameterError
+
+        raise ParameterError("settle", f"{settle} drops every frame (a position has {K} frames)")
     f = np.unique(np.asarray(frames, dtype=np.int64))
     if f.size == 0:
         raise CalibrationError("the centroid table has no rows")
@@ -334,7 +338,15 @@ def _attach(table, commanded, settle: int, warn=None):
             f"{key}, the positions concerned average fewer frames"
         )
     merged = pd.merge(table, cmd, on=key, how="inner", validate="many_to_one")
-    return merged[merged["settled"]], int(unused)
+    kept = merged[merged["settled"]]
+    if len(merged) and not len(kept):
+        from spotcli.errors import ParameterError
+
+        most = int(cmd.groupby("position").size().max())
+        raise ParameterError(
+            "settle", f"{settle} drops every frame (a position has at most {most} frames)"
+        )
+    return kept, int(unused)
 
 
 def position_means(

@@ -385,6 +385,8 @@ def calibrate(
         except S.CalibrationError as exc:
             where = cmd_src if "commanded position" in str(exc) else centroids
             raise CalibrationError(where, str(exc)) from None
+        except ParameterError:
+            raise
         except ValueError as exc:  # track merges and other data problems
             raise InputError(centroids, str(exc)) from None
         out = output.replace("{method}", str(calib["method"]))
