@@ -400,3 +400,28 @@ def test_calibrate_settle_drops_everything(lab, tmp_path, monkeypatch, args, lin
     out = tmp_path / "c.json"
     assert run(["calibrate", "-q", "sweep.csv", *args, "-o", out]) == (2, line)
     assert not out.exists()
+
+
+def test_lab_outputs_checked_first(lab, tmp_path, monkeypatch):
+    """A second output into a missing folder fails before the first is written."""
+    monkeypatch.chdir(tmp_path)
+    missing = tmp_path / "nodir"
+    code, err = run(
+        [
+            "calibrate",
+            "-q",
+            lab / "sweep.csv",
+            "--positions",
+            lab / "pos_x.csv",
+            "-o",
+            "c.json",
+            "--points",
+            "nodir/p.csv",
+        ]
+    )
+    assert (code, err) == (2, f"Error: nodir/p.csv: cannot write: folder {missing} does not exist")
+    code, err = run(
+        ["repeatability", "-q", lab / "static.csv", "-o", "r.csv", "--compare", "nodir/x.csv"]
+    )
+    assert (code, err) == (2, f"Error: nodir/x.csv: cannot write: folder {missing} does not exist")
+    assert list(tmp_path.iterdir()) == []

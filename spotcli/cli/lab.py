@@ -27,7 +27,14 @@ from spotcli.cli.options import (
     settings_from,
     verbose_option,
 )
-from spotcli.errors import EXIT_OK, EXIT_SKIPPED, CalibrationError, InputError, ParameterError
+from spotcli.errors import (
+    EXIT_OK,
+    EXIT_SKIPPED,
+    CalibrationError,
+    InputError,
+    OutputError,
+    ParameterError,
+)
 from spotcli.settings import BY_NAME
 
 
@@ -44,6 +51,20 @@ def _write(df, path, fmt) -> None:
     from spotcli.io.tables import write_table
 
     write_table(df, path, fmt)
+
+
+def _check_outputs(*paths) -> None:
+    """Every output path can become a file (its folder exists, it is no folder),
+    checked before a command computes or writes anything (the same lines as
+    :mod:`spotcli.io.tables` gives when the write fails)."""
+    for p in paths:
+        if not p or p == "-":
+            continue
+        if os.path.isdir(p):
+            raise OutputError(p, "cannot write: it is a directory (give a file name)")
+        folder = os.path.dirname(os.path.abspath(p))
+        if not os.path.isdir(folder):
+            raise OutputError(p, f"cannot write: folder {folder} does not exist")
 
 
 def _plot(fn, *args) -> None:
@@ -166,6 +187,7 @@ def repeatability(
         raise ParameterError("methods", "give --method or --methods, not both")
     if names or method:
         check_methods(names or [method], "methods" if names else "method")
+    _check_outputs(output, compare_out)
     if plot:  # before anything is computed or written
         from spotcli.calibrate.plot import check_path
 
@@ -344,10 +366,12 @@ def calibrate(
         raise ParameterError(
             "output", "with several --methods the output name must contain {method}"
         )
+    first = (names or [method or "cg"])[0]
+    _check_outputs(*(p.replace("{method}", first) for p in (output, points) if p))
     if plot:  # before anything is computed or written
         from spotcli.calibrate.plot import check_path
 
-        _plot(check_path, plot.replace("{method}", (names or [method or "cg"])[0]))
+        _plot(check_path, plot.replace("{method}", first))
     table = read_centroids(centroids)
     cmd_src = centroids if forms == ["--step"] else (positions or angles)
     try:
