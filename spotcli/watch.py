@@ -121,10 +121,10 @@ def scan(folder: str, skip=frozenset()) -> dict[str, tuple[int, int]]:
 
 def check_options(output, poll: float, settle: float, folder=None) -> None:
     """Refuse what would only fail after the watch has started: a missing
-    ``folder``, a ``poll`` or
-    ``settle`` time that is NaN, infinite or not positive (``settle`` may be 0),
-    and an output the watch cannot append to (rows are appended as CSV text, so
-    a .parquet/.fits/.ecsv name would get CSV inside)."""
+    ``folder``; a ``poll`` or ``settle`` time that is NaN, infinite or not
+    positive (``settle`` may be 0); an output into a missing folder; and an
+    output the watch cannot append to (rows are appended as CSV text, so a
+    .parquet/.fits/.ecsv/.gz name would get plain CSV inside)."""
     import math
 
     from spotcli.errors import OutputError, ParameterError
@@ -143,6 +143,11 @@ def check_options(output, poll: float, settle: float, folder=None) -> None:
             raise ParameterError(name, f"must be {low} seconds, got {value}")
     fmt = table_format(output)
     name = os.fspath(output)
+    if os.path.isdir(name):
+        raise OutputError(name, "cannot write: it is a directory (give a file name)")
+    parent = os.path.dirname(os.path.abspath(name))
+    if not os.path.isdir(parent):
+        raise OutputError(name, f"cannot write: folder {parent} does not exist")
     if fmt != "csv" or name.lower().endswith(".gz"):
         kind = "gzip" if fmt == "csv" else fmt
         raise OutputError(

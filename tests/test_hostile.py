@@ -343,6 +343,14 @@ def test_watch_refuses_before_start(tmp_path, monkeypatch, args, line):
     assert list(tmp_path.iterdir()) == [tmp_path / "in"]
 
 
+def test_watch_output_folder_checked_first(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "in").mkdir()
+    r = CliRunner().invoke(cli, ["watch", "in", "-o", "nodir/w.csv"], catch_exceptions=False)
+    want = f"Error: nodir/w.csv: cannot write: folder {tmp_path / 'nodir'} does not exist"
+    assert (r.exit_code, r.stderr.strip()) == (2, want)
+
+
 def test_watch_library_checks(tmp_path):
     from spotcli.errors import ParameterError
     from spotcli.watch import watch
