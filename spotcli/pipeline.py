@@ -773,6 +773,7 @@ def execute(
     notify: Callable[[str], None] | None = None,
     warn: Callable[[str], None] | None = None,
     extra_meta: dict | None = None,
+    explicit=None,
     **settings,
 ) -> RunResult:
     """The whole job behind ``spotcli centroid``/``detect`` and ``spotcli.centroid()``.
@@ -790,6 +791,13 @@ def execute(
     ``tune_inputs`` are the frames for a method's tuning hook (default: the
     run's first frames). ``warn(msg)`` gets one-line warnings (without the
     ``warning:`` prefix); default: stderr.
+
+    ``explicit``: the names of the settings the user gave (the CLI: options not
+    left at their default, config-file values included); default: the keywords
+    in ``settings``. A setting not given takes the method's preference
+    (:attr:`spotcli.centroid.registry.Method.settings`, e.g. iso11146: global
+    background, no hot-pixel masking), else its global default
+    (:func:`resolve_settings`). The effective settings go into the sidecar.
 
     Raises :class:`spotcli.errors.SpotcliError` subclasses; on SIGINT/SIGTERM
     stops the workers, writes the finished frames' rows to ``run.partial.csv``
@@ -813,8 +821,8 @@ def execute(
         else:
             print(f"warning: {msg}", file=sys.stderr)
 
-    s = Settings(**settings)
     m = get(method) if method is not None else None
+    s = resolve_settings(m, settings, explicit)
     params = dict(params or {})
     sources, names = _sources(inputs)
     cal = io.Calibration.load(s.dark, s.flat, s.mask, hdu=s.hdu)
@@ -1002,6 +1010,18 @@ def execute(
     else:
         result.table = _table(chunks, job.schema, calibration is not None)
     return result
+
+
+def resolve_settings(m, settings: dict, explicit=None) -> Settings:
+    """The run's :class:`Settings`: ``settings``, except that those not in
+    ``explicit`` (default: the keys of ``settings``) take the method ``m``'s
+    preferred value (``Method.settings``) when it has one."""
+    values = dict(settings)
+    given = set(values) if explicit is None else set(explicit)
+    for k, v in (getattr(m, "settings", None) or {}).items():
+        if k not in given:
+            values[k] = v
+    return Settings(**values)
 
 
 def _drop(regw) -> None:

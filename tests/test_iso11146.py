@@ -49,7 +49,8 @@ def test_t_hene_pipeline(data_dir):
     """Through detection and the auto window (bbox × 6): the beam's row.
 
     With ``--no-hot-pixels`` the pixels are laserbeamsize's: its published
-    numbers within 1.5 px and 3 %. By default detection masks the 3 corrupt
+    numbers within 1.5 px and 3 % (also iso11146's default: Method.settings). With
+    ``--hot-pixels`` detection masks the 3 corrupt
     pixels in the top-left corner (193, 210, 168 ADU among 0-5), which
     laserbeamsize counts into its corner noise: the oracle is then
     laserbeamsize on the frame with those pixels replaced (run here)."""
@@ -72,7 +73,7 @@ def test_t_hene_pipeline(data_dir):
     assert img[0, :3].min() > 150 and img[0, 3:6].max() < 10
     img[0, :3] = img[0, 3:6].mean()
     x, y, dmaj, dmin, _ = lbs_beam(img)
-    row = beam()
+    row = beam(hot_pixels=True)
     assert np.hypot(row["x"] - x, row["y"] - y) < 0.1
     assert row["d_major"] == pytest.approx(dmaj, rel=0.002)
     assert row["d_minor"] == pytest.approx(dmin, rel=0.002)

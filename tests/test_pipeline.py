@@ -266,3 +266,58 @@ def test_broken_wcs_warning_names_the_file(tmp_path):
     wcs = [w for w in warned if "WCS" in w]
     assert len(wcs) == 1 and wcs[0].startswith(f"{path}: unusable celestial WCS"), warned
     assert "ra" not in res.table.columns and len(res.table) == 1
+
+
+LBS = __import__("pathlib").Path(__file__).resolve().parent / "data" / "laserbeamsize"
+
+
+@pytest.mark.parametrize("name", ["astigmatic_beam_profile.png", "t-hene.png"])
+def test_iso11146_method_defaults_match_laserbeamsize(tmp_path, name):
+    """`spotcli centroid BEAM -m iso11146` with no detection option: the method's preferred
+    settings (global background, no hot-pixel masking; laserbeamsize uses every pixel)
+    give laserbeamsize 2.5's beam_size on the raw frame within 1.5 px and 3 %. An explicit
+    --hot-pixels (or a config-file value) still wins and is recorded in the sidecar."""
+    import json
+
+    import cv2
+    from click.testing import CliRunner
+
+    lbs = pytest.importorskip("laserbeamsize")
+    from spotcli.cli import cli
+
+    path = LBS / name
+    xc, yc, dmaj, dmin, _ = lbs.beam_size(cv2.imread(str(path), cv2.IMREAD_UNCHANGED))
+    out = tmp_path / "b.csv"
+
+    def run(*extra, config=None):
+        args = ([f"--config={config}"] if config else []) + ["centroid", str(path)]
+        r = CliRunner().invoke(cli, [*args, "-m", "iso11146", "-o", str(out), *extra])
+        assert r.exit_code == 0, r.output
+        return pd.read_csv(out), json.loads(out.with_suffix(".meta.json").read_text())["settings"]
+
+    t, s = run()
+    row = t.iloc[int(np.nanargmin(np.hypot(t.x - xc, t.y - yc)))]
+    assert s["background"] == "global" and s["hot_pixels"] is False
+    assert abs(row.x - xc) < 1.5 and abs(row.y - yc) < 1.5
+    assert abs(row.d_major / dmaj - 1) < 0.03 and abs(row.d_minor / dmin - 1) < 0.03
+    assert not row.flag & int(Flag.BAD_PIXEL)
+    _, s = run("--hot-pixels")
+    assert s["hot_pixels"] is True and s["background"] == "global"
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[centroid]\nhot_pixels = true\nbackground = 'mesh'\n")
+    _, s = run(config=cfg)
+    assert s["hot_pixels"] is True and s["background"] == "mesh"
+
+
+def test_method_settings_only_fill_what_was_not_given():
+    from spotcli.centroid import get
+    from spotcli.pipeline import resolve_settings
+
+    m = get("iso11146")
+    assert m.settings == {"background": "global", "hot_pixels": False}
+    s = resolve_settings(m, {"threshold": 5.0})
+    assert (s.background, s.hot_pixels, s.threshold) == ("global", False, 5.0)
+    s = resolve_settings(m, {"hot_pixels": True, "background": "auto"}, explicit={"hot_pixels"})
+    assert (s.background, s.hot_pixels) == ("global", True)
+    s = resolve_settings(get("cg"), {})
+    assert (s.background, s.hot_pixels) == ("auto", True)  # the global defaults

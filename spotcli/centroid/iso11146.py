@@ -298,6 +298,9 @@ def _background(batch, valid, method, fraction, nt, d):
         ),
     ),
     window_scale=6.0,
+    # ISO 11146 subtracts its own background and uses every pixel (as laserbeamsize,
+    # the reference): no mesh background, no hot-pixel masking unless asked for
+    settings={"background": "global", "hot_pixels": False},
 )
 def iso11146(
     batch,

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -86,6 +86,10 @@ class Method:
     #: ``--window auto`` cutout side = component bounding box × ``window_scale`` +
     #: margin (1 for spot methods; ISO 11146 integrates over 3 beam diameters)
     window_scale: float = 1.0
+    #: preferred detection settings (``{"background": "global", "hot_pixels": False}``
+    #: for iso11146), used by :func:`spotcli.pipeline.execute` for the settings the
+    #: user did not give; otherwise the global default of :mod:`spotcli.settings`
+    settings: dict = field(default_factory=dict, hash=False, compare=False)
 
     def defaults(self) -> dict:
         return {p.name: p.default for p in self.params}
@@ -111,6 +115,7 @@ def register(
     params: tuple[Param, ...] = (),
     tune: Callable | None = None,
     window_scale: float = 1.0,
+    settings: dict | None = None,
 ):
     """Decorator adding ``func`` to the registry under ``name``."""
 
@@ -119,7 +124,16 @@ def register(
             raise ValueError(f"method '{name}' registered twice")
         family = func.__module__.rsplit(".", 1)[-1]
         REGISTRY[name] = Method(
-            name, func, summary, paper, equation, tuple(params), family, tune, window_scale
+            name,
+            func,
+            summary,
+            paper,
+            equation,
+            tuple(params),
+            family,
+            tune,
+            window_scale,
+            dict(settings or {}),
         )
         return func
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import click
+from click.core import ParameterSource
 
 from spotcli.cli.options import (
     detection_options,
@@ -40,6 +41,16 @@ def _run(ctx, inputs, method, parsed, kwargs, **extra):
     output, fmt = kwargs.pop("output"), kwargs.pop("fmt")
     reporter = Reporter(quiet=kwargs.pop("quiet"), verbose=kwargs.pop("verbose"))
     settings = settings_from(kwargs)
+    # the settings the user gave (command line or config file): the others may take
+    # the method's preferred value (iso11146: global background, no hot-pixel masking)
+    explicit = sorted(
+        {
+            p.name.split("__alias_")[0]
+            for p in ctx.command.params
+            if p.name and ctx.get_parameter_source(p.name) not in (None, ParameterSource.DEFAULT)
+        }
+        & set(settings)
+    )
     config = ctx.find_root().meta.get("config")
     if config:
         reporter.debug(f"config {config}")
@@ -55,6 +66,7 @@ def _run(ctx, inputs, method, parsed, kwargs, **extra):
             notify=reporter.notice,
             warn=reporter.warn,
             extra_meta={"config": config, **extra.pop("meta", {})},
+            explicit=explicit,
             **run,
             **extra,
             **settings,
