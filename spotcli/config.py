@@ -100,6 +100,68 @@ def _checked(convert, path, section: str, command: str, key: str, value):
         raise ConfigError(path, f"[{section}] {key}: {exc}") from None
 
 
+def _toml_kind(value) -> str:
+    """What a TOML value is, as a user would say it."""
+    import datetime
+
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, int):
+        return "an integer"
+    if isinstance(value, float):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, list | tuple):
+        return "a list"
+    if isinstance(value, dict):
+        return "a table"
+    if isinstance(value, datetime.date | datetime.time):
+        return "a date/time"
+    return type(value).__name__
+
+
+def type_mismatch(param, value) -> str | None:
+    """Why the TOML ``value`` cannot stand for one value of the click option
+    ``param`` (``"must be a number, got a list"``), or ``None``. Click would
+    otherwise truncate ``2.5`` to an int, read ``true`` as 1.0 or crash on a list.
+    A string is left to click (it parses ``"4"`` like the flag would)."""
+    import click
+
+    t = param.type
+    if getattr(param, "is_flag", False) or isinstance(t, click.types.BoolParamType):
+        want = "true or false"
+        ok = isinstance(value, bool | str)
+    elif isinstance(t, click.types.IntParamType):
+        want = "an integer"
+        ok = isinstance(value, str) or (
+            isinstance(value, int | float)
+            and not isinstance(value, bool)
+            and float(value).is_integer()
+        )
+    elif isinstance(t, click.types.FloatParamType):
+        want = "a number"
+        ok = isinstance(value, int | float | str) and not isinstance(value, bool)
+    elif t.name in ("N|auto",) or "auto" in (t.name or ""):
+        want = "an integer or 'auto'"
+        ok = isinstance(value, str) or (
+            isinstance(value, int | float)
+            and not isinstance(value, bool)
+            and float(value).is_integer()
+        )
+    else:  # strings, choices, paths and the command's own types
+        want = "a string" if isinstance(t, click.types.StringParamType | click.Path) else None
+        ok = isinstance(value, str | int | float) and not isinstance(value, bool)
+        if want is None:
+            want = "a single value"
+            ok = not isinstance(value, list | tuple | dict)
+    if ok:
+        return None
+    return f"must be {want}, got {_toml_kind(value)}" + (
+        f" ({value})" if isinstance(value, int | float) and not isinstance(value, bool) else ""
+    )
+
+
 def apply_config(ctx, path: str | None, commands: dict) -> str | None:
     """Load the config (``path`` or ./spotcli.toml), check every value against
     the click option of ``commands`` it sets, and install it as
@@ -115,6 +177,11 @@ def apply_config(ctx, path: str | None, commands: dict) -> str | None:
         from spotcli.settings import BY_NAME
 
         param = params[command][key]
+        multiple = getattr(param, "multiple", False) or (param.nargs or 1) != 1
+        for item in value if multiple and isinstance(value, list) else [value]:
+            problem = type_mismatch(param, item)
+            if problem:
+                raise ValueError(problem)
         try:
             if getattr(param, "multiple", False) and not isinstance(value, list | tuple):
                 value = [value]

@@ -143,6 +143,7 @@ SETTINGS: tuple[Setting, ...] = (
         float,
         None,
         "Saturation level (ADU); default: SATURATE header or dtype maximum.",
+        P,
         group="camera",
     ),
     Setting(
