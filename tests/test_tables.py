@@ -309,3 +309,28 @@ def test_writers_and_regions_write_into_devices(tmp_path):
             write(full)
     assert _is_chr(full) and _is_chr(null)
     assert sorted(os.listdir(tmp_path)) == ["full", "null"]
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_symlinked_output_replaces_the_target_and_keeps_the_link(tmp_path, fmt):
+    from spotcli.io import write_json
+    from spotcli.io.regions import write_regions
+
+    (tmp_path / "data").mkdir()
+    target = tmp_path / "data" / f"run{EXT[fmt]}"
+    target.write_text("old\n")
+    link = tmp_path / f"latest{EXT[fmt]}"
+    link.symlink_to(target)
+    df = _table(20)
+    write_table(df, link)
+    assert link.is_symlink() and os.readlink(link) == str(target)
+    _same(read_table(target), df)
+    for name, write in (
+        ("j.json", lambda p: write_json(p, {"a": 1})),
+        ("r.reg", lambda p: write_regions(df.assign(flag=0), p)),
+    ):
+        (tmp_path / "data" / name).write_text("old\n")
+        (tmp_path / name).symlink_to(tmp_path / "data" / name)
+        write(tmp_path / name)
+        assert (tmp_path / name).is_symlink()
+        assert (tmp_path / "data" / name).read_text() != "old\n"

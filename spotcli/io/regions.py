@@ -89,14 +89,15 @@ class RegionWriter:
     (atomic), ``abort()`` to drop the file. Also a context manager."""
 
     def __init__(self, path):
-        from spotcli.io.writers import is_special
+        from spotcli.io.writers import is_special, replace_target
 
         self.path = os.fspath(path)
         self.special = is_special(self.path)
-        folder = os.path.dirname(os.path.abspath(self.path))
+        self._target = replace_target(self.path)  # a symlink's target; the link stays
+        folder = os.path.dirname(os.path.abspath(self._target))
         try:
             fd, self._tmp = tempfile.mkstemp(
-                prefix=f".{os.path.basename(self.path)}.",
+                prefix=f".{os.path.basename(self._target)}.",
                 suffix=".tmp",
                 dir=None if self.special else folder,
             )
@@ -157,13 +158,13 @@ class RegionWriter:
                 self.abort()
             return
         try:
-            if os.path.exists(self.path):
-                os.chmod(self._tmp, os.stat(self.path).st_mode & 0o7777)
+            if os.path.exists(self._target):
+                os.chmod(self._tmp, os.stat(self._target).st_mode & 0o7777)
             else:
                 umask = os.umask(0)
                 os.umask(umask)
                 os.chmod(self._tmp, 0o666 & ~umask)
-            os.replace(self._tmp, self.path)
+            os.replace(self._tmp, self._target)
         except OSError as exc:
             self.abort()
             raise OutputError(self.path, f"cannot write regions: {exc.strerror}") from None

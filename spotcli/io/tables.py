@@ -427,13 +427,14 @@ class TableWriter:
         self._fh = None
         self.tmp = None
         self.special = False
+        self._target = self.path
         if self.path == "-":
             if self.fmt != "csv":
                 raise OutputError("-", f"stdout takes CSV only, not {self.fmt}")
             self._fh = sys.stdout.buffer
             return
         folder = _check_destination(self.path)
-        from spotcli.io.writers import is_special
+        from spotcli.io.writers import is_special, replace_target
 
         #: an existing device / FIFO / socket: written in place, never renamed onto
         self.special = is_special(self.path)
@@ -461,7 +462,10 @@ class TableWriter:
                 with contextlib.suppress(Exception):
                     self._names = list(pd.read_csv(self.path, nrows=0).columns)
             return
-        base = os.path.basename(self.path)
+        # a symlink: its target is replaced, the link stays
+        self._target = replace_target(self.path)
+        folder = os.path.dirname(os.path.abspath(self._target))
+        base = os.path.basename(self._target)
         try:
             fd, self.tmp = tempfile.mkstemp(prefix=f".{base}.", suffix=".tmp", dir=folder)
         except OSError as exc:
@@ -597,9 +601,17 @@ class TableWriter:
                 copy_into(self.tmp, dest)  # OutputError naming dest
                 self._drop()
                 return dest
-            mode = os.stat(dest).st_mode & 0o7777 if os.path.exists(dest) else 0o666 & ~_umask()
+            real = self._target if to is None else dest
+            mode = os.stat(real).st_mode & 0o7777 if os.path.exists(real) else 0o666 & ~_umask()
             os.chmod(self.tmp, mode)
-            os.replace(self.tmp, dest)
+            try:
+                os.replace(self.tmp, real)
+            except OSError as exc:
+                if exc.errno != errno.EXDEV:  # a partial file beside a link to another disk
+                    raise
+                import shutil
+
+                shutil.move(self.tmp, real)
             self.tmp = None
             return dest
         except OSError as exc:

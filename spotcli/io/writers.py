@@ -46,6 +46,13 @@ def is_special(path) -> bool:
         return False
 
 
+def replace_target(path) -> str:
+    """The file an atomic replace must land on: a symlink's target (so the link
+    stays a link), else ``path`` itself."""
+    path = os.fspath(path)
+    return os.path.realpath(path) if os.path.islink(path) else path
+
+
 def copy_into(src: str, dest: str) -> None:
     """Stream the file ``src`` into the existing non-regular ``dest`` (no rename, no
     truncation of a device). OutputError naming ``dest`` on a write error."""
@@ -84,14 +91,15 @@ def _atomic_path(path: str | os.PathLike):
         with _special_path(path) as tmp:
             yield tmp
         return
+    name, path = path, replace_target(path)  # errors name what the user gave
     folder = os.path.dirname(os.path.abspath(path))
     base = os.path.basename(path)
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{base}.", suffix=".tmp", dir=folder)
     except OSError as exc:
         if not os.path.isdir(folder):
-            raise InputError(path, f"cannot write: folder {folder} does not exist") from None
-        raise InputError(path, f"cannot write: {exc.strerror or exc}") from None
+            raise InputError(name, f"cannot write: folder {folder} does not exist") from None
+        raise InputError(name, f"cannot write: {exc.strerror or exc}") from None
     os.close(fd)
     try:
         yield tmp
