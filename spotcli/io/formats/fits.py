@@ -7,7 +7,9 @@ byte conventions) is read raw and scaled here in float64: astropy would scale a
 precision for ``BZERO = 1e8`` (issue 9). ``BLANK`` pixels of integer data become
 NaN. ``SATURATE`` sets the full scale. Tile-compressed images (``.fz``,
 ``CompImageHDU``) are decompressed by astropy; their header is the image header.
-``meta["header"]`` is the HDU's astropy ``Header`` (shared by its planes).
+``meta["header"]`` is the HDU's astropy ``Header`` (shared by its planes). A plain
+uncompressed primary image skips astropy's HDU machinery: the header blocks go to
+``Header.fromstring`` and each plane is one ``np.fromfile`` (bit-identical).
 """
 
 from __future__ import annotations
@@ -227,7 +229,97 @@ def _quick_layout(cards: dict) -> int | None:
 _BITPIX = (8, 16, 32, 64, -32, -64)
 
 
+def _fast_header(path: str, hdu):
+    """(astropy Header, data offset) of a plain uncompressed primary image, read
+    from the raw header blocks; ``None`` when the file needs astropy (gzip,
+    ``--hdu`` other than 0, an empty primary, random groups, odd headers)."""
+    if hdu not in (None, 0, "0"):
+        return None
+    try:
+        with open(path, "rb") as fh:
+            raw = b""
+            for n in range(1, 37):  # up to 36 header blocks (1296 cards)
+                block = fh.read(2880)
+                if len(block) < 2880 or (n == 1 and not block.startswith(b"SIMPLE  =")):
+                    return None
+                raw += block
+                if any(block[i : i + 8] == b"END     " for i in range(0, 2880, 80)):
+                    break
+            else:
+                return None
+    except OSError:
+        return None
+    from astropy.io import fits
+
+    try:
+        with quiet_warnings():
+            hdr = fits.Header.fromstring(raw)
+            if hdr.get("SIMPLE") is not True or hdr.get("GROUPS") is True:
+                return None
+            if int(hdr.get("NAXIS", 0)) == 0 or int(hdr["BITPIX"]) not in _BITPIX:
+                return None
+            if int(hdr.get("PCOUNT", 0)) != 0 or int(hdr.get("GCOUNT", 1)) != 1:
+                return None
+    except Exception:
+        return None
+    return hdr, n * 2880
+
+
+def _fast_load(path: str, hdu) -> Opened | None:
+    """:func:`load` without astropy's HDU machinery for a plain primary image:
+    each plane is one ``np.fromfile`` of the stored big-endian values, scaled as
+    :func:`load` scales astropy's (bit-identical); ``None`` to use astropy."""
+    got = _fast_header(path, hdu)
+    if got is None:
+        return None
+    hdr, start = got
+    try:
+        with quiet_warnings():
+            shape, sq = _layout(hdr)
+            dtype, bits, full, bscale, bzero, extras = _scaling(hdr)
+            meta = {k: hdr[k] for k in _META if k in hdr and _plain(hdr[k])}
+            bitpix = int(hdr["BITPIX"])
+            blank = hdr.get("BLANK") if bitpix > 0 else None
+    except Exception:
+        return None  # let astropy's path say what is wrong
+    if not isinstance(blank, int) or isinstance(blank, bool):
+        blank = None
+    stored = np.dtype(_STORED[bitpix] if bitpix > 0 else f"f{-bitpix // 8}").newbyteorder(">")
+    plane = int(np.prod(shape[-2:]))
+    count = 1 if len(sq) == 2 else sq[0]
+    if os.path.getsize(path) < start + int(np.prod(shape)) * stored.itemsize:
+        return None  # truncated: astropy's path raises the message
+    meta.update(extras, hdu=0, dtype=dtype, bit_depth=bits, header=hdr)
+    scaled = bscale != 1.0 or bzero != 0.0
+    fh = open(path, "rb")
+
+    def planes(first: int = 0) -> Iterator[Plane]:
+        for i in range(first, count):
+            fh.seek(start + i * plane * stored.itemsize)
+            raw = np.fromfile(fh, dtype=stored, count=plane)
+            if raw.size < plane:
+                raise ReadError(f"truncated or corrupt FITS data in plane {i}")
+            raw = raw.reshape(shape[-2:])
+            if blank is not None or (scaled and bscale != 1.0):
+                data = raw.astype(np.float64)
+                if blank is not None:
+                    data[raw == blank] = np.nan
+                if scaled:  # in float64: physical = BZERO + BSCALE * stored (FITS 4.0 eq. 3)
+                    data *= bscale
+                    data += bzero
+            elif scaled:  # BSCALE = 1: float64(stored) + BZERO in one pass
+                data = np.add(raw, bzero, dtype=np.float64)
+            else:
+                data = raw
+            yield Plane(i, data, full, dict(meta))
+
+    return Opened(count, planes, fh.close)
+
+
 def load(path: str, hdu=None) -> Opened:
+    fast = _fast_load(path, hdu)
+    if fast is not None:
+        return fast
     hdul = _open_hdul(path)
     count = None
     try:
