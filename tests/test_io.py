@@ -138,7 +138,8 @@ def test_tiff_12bit_packed(tmp_path):
     img = np.random.default_rng(5).integers(0, 4096, (7, 10)).astype(np.uint16)
     img[0, 0], img[-1, -1] = 4095, 0
     write_tiff_packed(tmp_path / "p12.tif", img, 12)
-    assert tifffile.TiffFile(tmp_path / "p12.tif").pages[0].bitspersample == 12
+    with tifffile.TiffFile(tmp_path / "p12.tif") as tif:
+        assert tif.pages[0].bitspersample == 12
     (f,) = only_frames(frames_of([tmp_path / "p12.tif"]))
     assert np.array_equal(f.data, img.astype(np.float64))
     assert f.meta["bit_depth"] == 12

@@ -212,6 +212,7 @@ def test_closed_stdout_pipe_is_quiet(long_cube):
     head = [p.stdout.readline() for _ in range(3)]
     p.stdout.close()  # like `| head -3`
     err = p.stderr.read().decode()
+    p.stderr.close()
     p.wait(timeout=60)
     assert head[0].startswith(b"frame,file,")
     assert p.returncode == 0, err
