@@ -227,23 +227,42 @@ def camera_is_default(settings) -> bool:
     return all(getattr(settings, k) == BY_NAME[k].default for k in CAMERA)
 
 
-def check_frame(settings, shape: tuple[int, ...]) -> None:
+def check_frame(settings, shape: tuple[int, ...], explicit=None) -> None:
     """Refuse sizes that cannot fit a frame of ``shape`` (rows, cols) before
     anything is allocated: a fixed ``window`` or ``2 * margin + 1`` larger than
     the frame's shorter side, a mesh ``back_size`` larger than its longer side
-    (its boxes are padded to ``back_size``², 80 GB for 100000), ``min_area``
-    larger than the frame."""
+    (its boxes are padded to ``back_size``², 80 GB for 100000), a mesh
+    ``back_filter`` wider than the mesh (scipy's median filter allocates a
+    ``back_filter``² footprint: 9 GB for 100000), ``min_area`` larger than the frame.
+
+    Only values the user gave are refused (``explicit``: their names; default:
+    the settings whose value differs from the declared default). A default never
+    makes a usage error: a frame too small for the defaults is left to the
+    detection, which works on it or skips it with its own reason."""
     h, w = int(shape[0]), int(shape[1])
     size = f"the {w}x{h} frame"
-    if isinstance(settings.window, int) and settings.window > min(h, w):
+    if explicit is None:
+        given = {s.name for s in SETTINGS if getattr(settings, s.name, s.default) != s.default}
+    else:
+        given = set(explicit)
+    if "window" in given and isinstance(settings.window, int) and settings.window > min(h, w):
         raise ParameterError("window", f"cutout side {settings.window} does not fit {size}")
-    if 2 * settings.margin + 1 > min(h, w):
+    if "margin" in given and settings.window == "auto" and 2 * settings.margin + 1 > min(h, w):
         raise ParameterError("margin", f"{settings.margin} px on each side does not fit {size}")
-    if settings.background == "mesh" and settings.back_size > max(h, w):
+    box = settings.back_size
+    if "back_size" in given and settings.background == "mesh" and box > max(h, w):
         raise ParameterError(
             "back_size",
-            f"mesh box {settings.back_size} px is larger than {size}"
-            " (use a smaller box or --background global)",
+            f"mesh box {box} px is larger than {size} (use a smaller box or --background global)",
         )
-    if settings.min_area > h * w:
+    mesh = settings.background == "mesh" or (settings.background == "auto" and box <= max(h, w))
+    if "back_filter" in given and mesh and settings.back_filter > 1:
+        ny, nx = -(-h // box), -(-w // box)
+        if settings.back_filter > max(ny, nx):
+            raise ParameterError(
+                "back_filter",
+                f"{settings.back_filter} boxes is wider than the {nx}x{ny} background mesh"
+                f" of {size} (boxes of {box} px)",
+            )
+    if "min_area" in given and settings.min_area > h * w:
         raise ParameterError("min_area", f"{settings.min_area} px is more than {size} holds")

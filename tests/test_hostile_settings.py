@@ -78,3 +78,94 @@ def test_config_type_mismatch(frame, tmp_path, text, line):
     code, err = run(["centroid", "-q", "--jobs", "1", frame, "--config", cfg, "-o", out])
     assert (code, err) == (2, f"Error: {cfg}: {line}")
     assert not out.exists()
+
+
+# --- 6: every size-like setting given explicitly is checked against the frame ---
+
+
+@pytest.mark.parametrize(
+    ("args", "line"),
+    [
+        (
+            ["--back-size", "16", "--back-filter", "100000"],
+            "--back-filter: 100000 boxes is wider than the 3x3 background mesh"
+            " of the 48x48 frame (boxes of 16 px)",
+        ),
+        (
+            ["--background", "mesh", "--back-size", "16", "--back-filter", "5"],
+            "--back-filter: 5 boxes is wider than the 3x3 background mesh"
+            " of the 48x48 frame (boxes of 16 px)",
+        ),
+        (
+            ["--background", "mesh", "--back-size", "100000"],
+            "--back-size: mesh box 100000 px is larger than the 48x48 frame"
+            " (use a smaller box or --background global)",
+        ),
+        (["--window", "49"], "--window: cutout side 49 does not fit the 48x48 frame"),
+        (["--margin", "24"], "--margin: 24 px on each side does not fit the 48x48 frame"),
+        (["--min-area", "2305"], "--min-area: 2305 px is more than the 48x48 frame holds"),
+    ],
+)
+def test_size_setting_checked_before_the_run(frame, tmp_path, args, line):
+    out = tmp_path / "o.csv"
+    code, err = run(["centroid", "-q", "--jobs", "1", frame, *args, "-o", out])
+    assert (code, err) == (2, f"Error: {line}")
+    assert not out.exists()
+
+
+def test_size_settings_that_fit_run(frame, tmp_path):
+    """The largest values that fit run: the two spots found at their truth."""
+    import pandas as pd
+
+    out = tmp_path / "o.csv"
+    args = ["--background", "mesh", "--back-size", "16", "--back-filter", "3", "--margin", "3"]
+    code, err = run(["centroid", "-q", "--jobs", "1", frame, *args, "-o", out])
+    assert (code, err) == (0, "")
+    df = pd.read_csv(out).sort_values("x")
+    np.testing.assert_allclose(df[["x", "y"]].to_numpy(), [[14.3, 17.7], [33.6, 30.2]], atol=0.1)
+
+
+# --- 7: a default never makes a usage error; only values the user gave ---
+
+
+def test_small_frame_with_defaults_is_read(tmp_path):
+    """A 4x4 frame is smaller than the default margin's 5 px but is read: its spot found."""
+    from astropy.io import fits
+
+    yy, xx = np.mgrid[:4, :4]
+    img = 100.0 + 2000.0 * np.exp(-((xx - 1.6) ** 2 + (yy - 1.8) ** 2) / (2 * 0.7**2))
+    p = tmp_path / "p4.fits"
+    fits.writeto(p, img.astype(np.int16))
+    out = tmp_path / "o.csv"
+    code, err = run(["centroid", "-q", "--jobs", "1", p, "--min-area", "1", "-o", out])
+    assert (code, err) == (0, "")
+    import pandas as pd
+
+    df = pd.read_csv(out)
+    assert len(df) == 1
+    np.testing.assert_allclose(df[["x", "y"]].to_numpy()[0], [1.6, 1.8], atol=0.1)
+    code, err = run(["centroid", "-q", "--jobs", "1", p, "--margin", "2", "-o", out])
+    assert code in (0, 1) and "Error" not in err  # the default, typed: not a usage error
+    code, err = run(["centroid", "-q", "--jobs", "1", p, "--margin", "3", "-o", out])
+    assert (code, err) == (2, "Error: --margin: 3 px on each side does not fit the 4x4 frame")
+
+
+def test_too_small_frame_skipped(tmp_path):
+    from astropy.io import fits
+
+    p = tmp_path / "p2.fits"
+    fits.writeto(p, np.full((2, 2), 7, np.int16))
+    code, err = run(["centroid", "-q", "--jobs", "1", p, "-o", tmp_path / "o.csv"])
+    assert (code, err) == (
+        1,
+        f"skipped {p}: image is 2x2 pixels: too small for spot detection (needs at least 3x3)",
+    )
+
+
+def test_check_frame_default_values_never_refused():
+    from spotcli.settings import Settings, check_frame
+
+    check_frame(Settings(), (4, 4))  # margin 2 (5 px) > 4: a default, not refused
+    check_frame(Settings(margin=3), (4, 4), explicit=())  # method/default, not given
+    with pytest.raises(Exception, match="margin"):
+        check_frame(Settings(margin=2), (4, 4), explicit=("margin",))
