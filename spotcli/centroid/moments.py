@@ -108,8 +108,23 @@ def cg(batch):
     Negative pixels are kept, as in ``photutils.centroids.centroid_com``.
     """
     batch = isolated(batch)
-    s = batch.subtracted()
-    return add_moment_errors(weighted_centroid(s, batch), np.ones_like(s), s, batch)
+    s = batch.subtracted()  # already 0 off the mask: the weights as they are
+    tot = s.sum(axis=(1, 2))
+    h, wd = batch.shape
+    c, r = np.arange(wd, dtype=np.float64), np.arange(h, dtype=np.float64)
+    ok = tot > 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x = np.where(ok, s.sum(axis=1) @ c / tot, np.nan) + batch.x0
+        y = np.where(ok, s.sum(axis=2) @ r / tot, np.nan) + batch.y0
+        # add_moment_errors with dw = 1 on the mask (same arithmetic, fewer temporaries)
+        g = batch.mask * pixel_variance(batch, np.clip(s, 0.0, None))
+        g /= (tot**2)[:, None, None]
+        dx = c - (x - batch.x0)[:, None]
+        dy = r - (y - batch.y0)[:, None]
+        err_x = np.sqrt((g * (dx * dx)[:, None, :]).sum(axis=(1, 2)))
+        err_y = np.sqrt((g * (dy * dy)[:, :, None]).sum(axis=(1, 2)))
+    flag = np.where(ok, 0, int(Flag.FAILED))
+    return {"x": x, "y": y, "flag": flag, "flux": tot, "err_x": err_x, "err_y": err_y}
 
 
 @register(
