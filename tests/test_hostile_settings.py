@@ -169,3 +169,57 @@ def test_check_frame_default_values_never_refused():
     check_frame(Settings(margin=3), (4, 4), explicit=())  # method/default, not given
     with pytest.raises(Exception, match="margin"):
         check_frame(Settings(margin=2), (4, 4), explicit=("margin",))
+
+
+# --- 4: a frame of huge (or tiny) magnitude is detected in a scaled space ---
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered in square:RuntimeWarning")  # model.py
+@pytest.mark.parametrize("bscale", [1e300, 1e-300, 1e20])
+def test_huge_bscale_frame_found_like_the_raw_frame(tmp_path, bscale):
+    """int16 BSCALE=1e300 (read in float64, values ~1e303): the same spots at the
+    same positions as the unscaled frame, fluxes scaled by BSCALE (was an
+    OverflowError in float32 detection, exit 1)."""
+    import pandas as pd
+    from astropy.io import fits
+
+    raw = spots().astype(np.int16)
+    fits.writeto(tmp_path / "raw.fits", raw)
+    h = fits.PrimaryHDU(raw)
+    h.header["BSCALE"], h.header["BZERO"] = bscale, 0.0
+    h.writeto(tmp_path / "big.fits", output_verify="ignore")
+    got = {}
+    for name in ("raw", "big"):
+        out = tmp_path / f"{name}.csv"
+        code, err = run(["centroid", "-q", "--jobs", "1", tmp_path / f"{name}.fits", "-o", out])
+        assert (code, err) == (0, "")
+        got[name] = pd.read_csv(out).sort_values("x").reset_index(drop=True)
+    a, b = got["raw"], got["big"]
+    assert len(a) == len(b) == 2
+    np.testing.assert_allclose(b[["x", "y"]], a[["x", "y"]], atol=1e-9)
+    np.testing.assert_allclose(
+        b[["flux", "background", "peak"]] / bscale, a[["flux", "background", "peak"]], rtol=1e-9
+    )
+
+
+def test_scaled_detection_is_the_raw_detection():
+    """detect_frame on a frame x 2**-1000: background, detection and batches are
+    the raw frame's, x 2**-1000 (exact powers of two)."""
+    from spotcli.detect import detect_frame
+    from spotcli.detect.frame import magnitude_scale
+    from spotcli.settings import Settings
+
+    img = spots()
+    assert magnitude_scale(img) == 1.0
+    s = 2.0**-1000
+    assert magnitude_scale(img * s) != 1.0
+    bg0, det0, b0 = detect_frame(img, None, Settings(), 60000.0)
+    bg1, det1, b1 = detect_frame(img * s, None, Settings(), 60000.0 * s)
+    assert bg1.global_rms / s == pytest.approx(bg0.global_rms, rel=1e-12)
+    np.testing.assert_array_equal(det1.labels, det0.labels)
+    np.testing.assert_allclose(det1.flux / s, det0.flux, rtol=1e-12)
+    for (i0, x0), (i1, x1) in zip(b0, b1, strict=True):
+        np.testing.assert_array_equal(i0, i1)
+        np.testing.assert_allclose(x1.data / s, x0.data, rtol=1e-12)
+        np.testing.assert_array_equal(x1.flag, x0.flag)
+        assert x1.saturation / s == pytest.approx(x0.saturation)
