@@ -162,7 +162,8 @@ def pixel_variance(batch, clipped=None) -> np.ndarray:
     """
     if clipped is None:
         clipped = np.clip(batch.subtracted(), 0.0, None)
-    return batch.noise[:, None, None] ** 2 + clipped / batch.camera.gain
+    with np.errstate(over="ignore"):  # noise beyond ~1e154 ADU: inf variance, NaN errors
+        return batch.noise[:, None, None] ** 2 + clipped / batch.camera.gain
 
 
 def variance_e(mu_e, read_noise_e, shot_noise: bool = True) -> np.ndarray:

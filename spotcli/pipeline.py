@@ -617,14 +617,14 @@ def _tunable_params(m) -> list[str]:
 
 
 def _calibrate(method, params: dict, batches: list) -> dict:
-    """Fill the parameters the user left unset from ``method.calibrate``; return them."""
+    """Fill the parameters the user left unset from ``method.tune``; return them."""
     if not batches:
         raise ValueError(f"no spots found to calibrate method '{method.name}'")
     kwargs = {**method.defaults(), **params}
     values: dict[str, list] = {}
     fixed: dict = {}
     for batch in batches:
-        for k, v in method.calibrate(batch, **kwargs).items():
+        for k, v in method.tune(batch, **kwargs).items():
             values.setdefault(k, []).append((v, batch.n))
     for k, pairs in values.items():
         if params.get(k) is None:
@@ -837,7 +837,7 @@ def execute(
     first = _first_frame(sources, names, counts, s)
     if first is not None:
         check_frame(s, first.data.shape)
-    tunable = m is not None and (m.calibrate is not None or getattr(m, "tune", None) is not None)
+    tunable = m is not None and m.tune is not None
     if tunable and any(params.get(k) is None for k in _tunable_params(m)):
         if tune_inputs:
             tsrc, tnames = _sources(tune_inputs)

@@ -94,11 +94,6 @@ class Method:
     def defaults(self) -> dict:
         return {p.name: p.default for p in self.params}
 
-    @property
-    def calibrate(self) -> Callable | None:
-        """Old name of :attr:`tune` (read-only, for callers not yet renamed)."""
-        return self.tune
-
 
 REGISTRY: dict[str, Method] = {}
 

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import click
-from click.core import ParameterSource
 
 from spotcli.cli.options import (
     detection_options,
+    explicit_settings,
     force_option,
     method_option,
     output_options,
@@ -41,16 +41,7 @@ def _run(ctx, inputs, method, parsed, kwargs, **extra):
     output, fmt = kwargs.pop("output"), kwargs.pop("fmt")
     reporter = Reporter(quiet=kwargs.pop("quiet"), verbose=kwargs.pop("verbose"))
     settings = settings_from(kwargs)
-    # the settings the user gave (command line or config file): the others may take
-    # the method's preferred value (iso11146: global background, no hot-pixel masking)
-    explicit = sorted(
-        {
-            p.name.split("__alias_")[0]
-            for p in ctx.command.params
-            if p.name and ctx.get_parameter_source(p.name) not in (None, ParameterSource.DEFAULT)
-        }
-        & set(settings)
-    )
+    explicit = explicit_settings(ctx, settings)
     config = ctx.find_root().meta.get("config")
     if config:
         reporter.debug(f"config {config}")

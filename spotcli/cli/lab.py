@@ -13,6 +13,7 @@ import click
 from spotcli.cli.options import (
     FiniteFloat,
     detection_options,
+    explicit_settings,
     force_option,
     format_option,
     method_option,
@@ -86,7 +87,13 @@ def _centroid_frames(ctx, inputs, names, params, kwargs, reporter) -> tuple[dict
     for name in names:
         parsed = resolve(name, params) if params else {}
         result = pipeline.execute(
-            list(inputs), name, parsed, notify=reporter.notice, warn=reporter.warn, **settings
+            list(inputs),
+            name,
+            parsed,
+            notify=reporter.notice,
+            warn=reporter.warn,
+            explicit=explicit_settings(ctx, settings),
+            **settings,
         )
         reporter.skipped(result)
         if result.frames and not result.spots:

@@ -112,6 +112,20 @@ def settings_options(*groups: str):
 detection_options = settings_options("input", "detection", "camera")
 
 
+def explicit_settings(ctx: click.Context, settings: dict) -> list[str]:
+    """The settings the user gave (command line or config file), so that the
+    others may take a method's preferred value (iso11146: global background,
+    no hot-pixel masking) and only given values are checked against the frame."""
+    from click.core import ParameterSource
+
+    given = {
+        p.name.split("__alias_")[0]
+        for p in ctx.command.params
+        if p.name and ctx.get_parameter_source(p.name) not in (None, ParameterSource.DEFAULT)
+    }
+    return sorted(given & set(settings))
+
+
 def settings_from(kwargs: dict, *groups: str) -> dict:
     """Pop the settings of ``groups`` (default: all) out of ``kwargs``; the
     validated values as a dict (ParameterError naming the setting)."""

@@ -10,6 +10,7 @@ import click
 from spotcli.cli.options import (
     FiniteFloat,
     detection_options,
+    explicit_settings,
     method_option,
     params_option,
     quiet_option,
@@ -161,6 +162,7 @@ def watch(folder, output, method, params, poll, settle, existing, quiet, **kw):
     check_options(output, poll, settle, folder)  # before the live summary starts
     parsed = resolve(method, params)
     settings = settings_from(kw)
+    settings["explicit"] = explicit_settings(click.get_current_context(), settings)
     live = _Live(folder, output, quiet)
     with live:
         res = run_watch(
