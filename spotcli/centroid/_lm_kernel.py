@@ -82,6 +82,26 @@ def _axis(n, c, s, integrated, E, dEc, dEs):
             dEs[i] = g * (d * d / (s * s * s) - 1.0 / s)
 
 
+# Helpers shared by the fast kernel and the general model below. They are left
+# to LLVM's inliner (inline="never" = no numba IR inlining): IR-inlining them
+# made gf 7x7 ~5 % slower (same session A/B, benchmarks/bench_fit.py case).
+@numba.njit(cache=True, inline="never")
+def _pixel(z, mu, mode, wt, r, c):
+    """One pixel's cost term, weight ``q`` and residual: Poisson deviance
+    ``λ - z ln λ`` (λ = max(μ, 1e-9), q = 1/λ), else ``q (z - μ)²`` with
+    q = 1 (LS) or ``wt[r, c]`` (WLS)."""
+    if mode == POISSON:
+        lam = mu if mu > 1e-9 else 1e-9
+        if z > 0.0:
+            dc = lam - z * math.log(lam)
+        else:
+            dc = lam
+        return dc, 1.0 / lam, z - lam
+    q = 1.0 if mode == LS else wt[r, c]
+    res = z - mu
+    return q * res * res, q, res
+
+
 @numba.njit(cache=True)
 def _eval(d, m, wt, p, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, H, g):
     """Cost, normal matrix ``H`` (upper triangle) and gradient ``g`` at ``p``.
@@ -118,19 +138,8 @@ def _eval(d, m, wt, p, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, H, g):
             j2 = ady * ex
             j3 = aey * dSx[c]
             j4 = ads * ex
-            z = d[r, c]
-            if mode == POISSON:
-                lam = mu if mu > 1e-9 else 1e-9
-                if z > 0.0:
-                    cost += lam - z * math.log(lam)
-                else:
-                    cost += lam
-                q = 1.0 / lam
-                res = z - lam
-            else:
-                q = 1.0 if mode == LS else wt[r, c]
-                res = z - mu
-                cost += q * res * res
+            dc, q, res = _pixel(d[r, c], mu, mode, wt, r, c)
+            cost += dc
             qr = q * res
             g0 += qr * j0
             g1 += qr * j1
@@ -259,6 +268,41 @@ def _pearson(d, m, p, integrated, Ex, dEx, dSx, Ey, dEy, dSy):
     return s
 
 
+@numba.njit(cache=True, inline="never")
+def _leverage(Hi, Ja, na):
+    """Pixel leverage ``Jᵀ H⁻¹ J`` over the ``na`` active parameters."""
+    lev = 0.0
+    for i in range(na):
+        t = 0.0
+        for j in range(na):
+            t += Hi[i, j] * Ja[j]
+        lev += Ja[i] * t
+    return lev
+
+
+@numba.njit(cache=True, inline="never")
+def _add_outer(B, Ja, na, v):
+    """Lower triangle of ``B += v J Jᵀ``."""
+    for i in range(na):
+        vi = v * Ja[i]
+        for j in range(i + 1):
+            B[i, j] += vi * Ja[j]
+
+
+@numba.njit(cache=True, inline="never")
+def _sandwich_diag(Hi, B, act, na, out):
+    """``out[act] = diag(H⁻¹ B H⁻¹)`` with ``B`` given by its lower triangle."""
+    for a in range(na):
+        for b in range(a):
+            B[b, a] = B[a, b]
+    for i in range(na):
+        s = 0.0
+        for a in range(na):
+            for b in range(na):
+                s += Hi[i, a] * B[a, b] * Hi[b, i]
+        out[act[i]] = s
+
+
 @numba.njit(cache=True)
 def _sandwich(d, m, p, integrated, act, na, H, L, Ex, dEx, dSx, Ey, dEy, dSy, vb, ig, out):
     """Covariance diagonal ``H⁻¹ (Σ v J Jᵀ) H⁻¹`` of an unweighted fit.
@@ -292,29 +336,13 @@ def _sandwich(d, m, p, integrated, act, na, H, L, Ex, dEx, dSx, Ey, dEy, dSy, vb
             res = d[r, c] - (p[0] * J[0] + p[5])
             for i in range(na):
                 Ja[i] = J[act[i]]
-            lev = 0.0
-            for i in range(na):
-                t = 0.0
-                for j in range(na):
-                    t += Hi[i, j] * Ja[j]
-                lev += Ja[i] * t
+            lev = _leverage(Hi, Ja, na)
             if ig >= 0.0:
                 r2 = vb + max(p[0] * J[0], 0.0) * ig
             else:
                 r2 = res * res / max(1.0 - lev, 1e-3)
-            for i in range(na):
-                ri = r2 * Ja[i]
-                for j in range(i + 1):
-                    B[i, j] += ri * Ja[j]
-    for a in range(na):
-        for b in range(a):
-            B[b, a] = B[a, b]
-    for i in range(na):
-        s = 0.0
-        for a in range(na):
-            for b in range(na):
-                s += Hi[i, a] * B[a, b] * Hi[b, i]
-        out[act[i]] = s
+            _add_outer(B, Ja, na, r2)
+    _sandwich_diag(Hi, B, act, na, out)
     return True
 
 
@@ -418,6 +446,60 @@ def _start(d, m, valid, sat_peak, fixed_sx, fixed_sy, lo, hi, p):
     return True
 
 
+@numba.njit(cache=True, inline="never")
+def _count(m):
+    """Number of True pixels of ``m``."""
+    h, w = m.shape
+    npix = 0
+    for r in range(h):
+        for c in range(w):
+            if m[r, c]:
+                npix += 1
+    return npix
+
+
+@numba.njit(cache=True, inline="never")
+def _damp(H, Hd, P, lam):
+    """Upper triangle of the damped normal matrix ``Hd = H + λ diag(H)``."""
+    for i in range(P):
+        for j in range(i, P):
+            Hd[i, j] = H[i, j]
+        Hd[i, i] = H[i, i] * (1.0 + lam) + 1e-30
+
+
+@numba.njit(cache=True, inline="never")
+def _free(p, g, lo, hi, act, na, act2):
+    """Projected LM: ``act2[:nb]`` = the active parameters not on a bound whose
+    gradient points outward (clamping them would spoil the step); returns nb."""
+    nb = 0
+    for i in range(na):
+        j = act[i]
+        if (p[j] <= lo[j] and g[j] < 0.0) or (p[j] >= hi[j] and g[j] > 0.0):
+            continue
+        act2[nb] = j
+        nb += 1
+    return nb
+
+
+@numba.njit(cache=True, inline="never")
+def _trial(p, dp, lo, hi, act2, nb, P, pn):
+    """``pn = p`` plus the step ``dp`` on the free parameters, clamped to the bounds."""
+    for i in range(P):
+        pn[i] = p[i]
+    for i in range(nb):
+        pn[act2[i]] = min(max(p[act2[i]] + dp[i], lo[act2[i]]), hi[act2[i]])
+
+
+@numba.njit(cache=True, inline="never")
+def _accept(p, g, H, pn, gn, Hn, P):
+    """Take the trial point: ``p, g, H = pn, gn, Hn`` (upper triangle of H)."""
+    for i in range(P):
+        p[i] = pn[i]
+        g[i] = gn[i]
+        for j in range(i, P):
+            H[i, j] = Hn[i, j]
+
+
 @numba.njit(cache=True)
 def lm_batch(
     data,
@@ -483,11 +565,7 @@ def lm_batch(
             out_var[k, i] = np.nan
         out_cost[k] = np.nan
         out_iter[k] = 0
-        npix = 0
-        for r in range(h):
-            for c in range(w):
-                if m[r, c]:
-                    npix += 1
+        npix = _count(m)
         out_npix[k] = npix
         fixed = fixed_sx[k] > 0
         na = 0
@@ -531,19 +609,8 @@ def lm_batch(
         it = 0
         while it < max_iter:
             it += 1
-            for i in range(6):
-                for j in range(i, 6):
-                    Hd[i, j] = H[i, j]
-                Hd[i, i] = H[i, i] * (1.0 + lam) + 1e-30
-            # projected LM: parameters on a bound whose gradient points outward
-            # are frozen for this step (clamping them would spoil the step)
-            nb = 0
-            for i in range(na):
-                j = act[i]
-                if (p[j] <= lo[j] and g[j] < 0.0) or (p[j] >= hi[j] and g[j] > 0.0):
-                    continue
-                act2[nb] = j
-                nb += 1
+            _damp(H, Hd, 6, lam)
+            nb = _free(p, g, lo, hi, act, na, act2)
             if nb == 0:
                 status = OK
                 break
@@ -553,21 +620,14 @@ def lm_batch(
                     status = FAILED
                     break
                 continue
-            for i in range(6):
-                pn[i] = p[i]
-            for i in range(nb):
-                pn[act2[i]] = min(max(p[act2[i]] + dp[i], lo[act2[i]]), hi[act2[i]])
+            _trial(p, dp, lo, hi, act2, nb, 6, pn)
             cn = _eval(d, m, wt, pn, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, Hn, gn)
             if cn <= cost:
                 step = max(
                     max(abs(pn[1] - p[1]), abs(pn[2] - p[2])),
                     max(abs(pn[3] - p[3]), abs(pn[4] - p[4])),
                 )
-                for i in range(6):
-                    p[i] = pn[i]
-                    g[i] = gn[i]
-                    for j in range(i, 6):
-                        H[i, j] = Hn[i, j]
+                _accept(p, g, H, pn, gn, Hn, 6)
                 dec = cost - cn
                 rel = dec / max(abs(cost), 1e-300)
                 cost = cn
@@ -787,19 +847,8 @@ def _geval(d, m, wt, p, nc, ns, shape, fsig, integrated, mode, W, MU, JJ, H, g):
                 continue
             mu = MU[r, c]
             row = r * w + c
-            z = d[r, c]
-            if mode == POISSON:
-                lam = mu if mu > 1e-9 else 1e-9
-                if z > 0.0:
-                    cost += lam - z * math.log(lam)
-                else:
-                    cost += lam
-                q = 1.0 / lam
-                res = z - lam
-            else:
-                q = 1.0 if mode == LS else wt[r, c]
-                res = z - mu
-                cost += q * res * res
+            dc, q, res = _pixel(d[r, c], mu, mode, wt, r, c)
+            cost += dc
             qr = q * res
             for i in range(P):
                 ji = JJ[row, i]
@@ -845,27 +894,10 @@ def _gsandwich(d, m, p, nc, ns, shape, fsig, integrated, W, MU, JJ, act, na, H, 
             if ig >= 0.0:
                 v = vb + max(mu - p[0], 0.0) * ig
             else:
-                lev = 0.0
-                for i in range(na):
-                    t = 0.0
-                    for j in range(na):
-                        t += Hi[i, j] * Ja[j]
-                    lev += Ja[i] * t
                 res = d[r, c] - mu
-                v = res * res / max(1.0 - lev, 1e-3)
-            for i in range(na):
-                vi = v * Ja[i]
-                for j in range(i + 1):
-                    B[i, j] += vi * Ja[j]
-    for a in range(na):
-        for b in range(a):
-            B[b, a] = B[a, b]
-    for i in range(na):
-        s = 0.0
-        for a in range(na):
-            for b in range(na):
-                s += Hi[i, a] * B[a, b] * Hi[b, i]
-        out[act[i]] = s
+                v = res * res / max(1.0 - _leverage(Hi, Ja, na), 1e-3)
+            _add_outer(B, Ja, na, v)
+    _sandwich_diag(Hi, B, act, na, out)
     return True
 
 
@@ -1021,11 +1053,7 @@ def lm_general(
             out_var[k, i] = np.nan
         out_cost[k] = np.nan
         out_iter[k] = 0
-        npix = 0
-        for r in range(h):
-            for c in range(w):
-                if m[r, c]:
-                    npix += 1
+        npix = _count(m)
         out_npix[k] = npix
         nc = ncomp[k]
         fs = fixed_s[k]
@@ -1076,16 +1104,8 @@ def lm_general(
         it = 0
         while it < max_iter:
             it += 1
-            for i in range(P):
-                for j in range(i, P):
-                    Hd[i, j] = H[i, j]
-                Hd[i, i] = H[i, i] * (1.0 + lam) + 1e-30
-            nb = 0
-            for j in range(P):
-                if (p[j] <= lo[j] and g[j] < 0.0) or (p[j] >= hi[j] and g[j] > 0.0):
-                    continue
-                act2[nb] = j
-                nb += 1
+            _damp(H, Hd, P, lam)
+            nb = _free(p, g, lo, hi, act, P, act2)
             if nb == 0:
                 status = OK
                 break
@@ -1095,10 +1115,7 @@ def lm_general(
                     status = FAILED
                     break
                 continue
-            for i in range(P):
-                pn[i] = p[i]
-            for i in range(nb):
-                pn[act2[i]] = min(max(p[act2[i]] + dp[i], lo[act2[i]]), hi[act2[i]])
+            _trial(p, dp, lo, hi, act2, nb, P, pn)
             cn = _geval(d, m, wt, pn, nc, ns, shape, fs, integrated, mode, W, MU, JJ, Hn, gn)
             if cn <= cost:
                 step = 0.0
@@ -1111,11 +1128,7 @@ def lm_general(
                     if shape == ELLIPTICAL:  # dσ ≈ dC / 2σ
                         ds = ds / (2.0 * math.sqrt(max(p[1], p[2])))
                     step = max(step, ds)
-                for i in range(P):
-                    p[i] = pn[i]
-                    g[i] = gn[i]
-                    for j in range(i, P):
-                        H[i, j] = Hn[i, j]
+                _accept(p, g, H, pn, gn, Hn, P)
                 dec = cost - cn
                 rel = dec / max(abs(cost), 1e-300)
                 cost = cn
