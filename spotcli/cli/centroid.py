@@ -5,10 +5,10 @@ from __future__ import annotations
 import click
 
 from spotcli.cli.options import (
+    algorithm_option,
     detection_options,
     explicit_settings,
     force_option,
-    method_option,
     output_options,
     params_option,
     run_options,
@@ -18,12 +18,6 @@ from spotcli.cli.options import (
 )
 from spotcli.errors import EXIT_OK, EXIT_SKIPPED
 from spotcli.settings import BY_NAME
-
-
-def _method_names() -> list[str]:
-    from spotcli.centroid.registry import methods
-
-    return sorted(methods())
 
 
 def _run(ctx, inputs, method, parsed, kwargs, **extra):
@@ -68,12 +62,7 @@ def _run(ctx, inputs, method, parsed, kwargs, **extra):
 
 @click.command()
 @click.argument("inputs", nargs=-1, required=True)
-@method_option(
-    type=click.Choice(_method_names()),
-    default="cg",
-    show_default=True,
-    help="Centroid algorithm (see 'spotcli methods').",
-)
+@algorithm_option()
 @params_option()
 @setting_option(BY_NAME["crlb"])
 @click.option(

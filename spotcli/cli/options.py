@@ -183,6 +183,23 @@ def method_option(**kw):
     return click.option("-m", "--method", **kw)
 
 
+def method_names() -> list[str]:
+    from spotcli.centroid.registry import methods
+
+    return sorted(methods())
+
+
+def algorithm_option():
+    """``-m/--method`` of the commands that centroid frames (``centroid``, ``watch``):
+    a registered method, default ``cg``."""
+    return method_option(
+        type=click.Choice(method_names()),
+        default="cg",
+        show_default=True,
+        help="Centroid algorithm (see 'spotcli methods').",
+    )
+
+
 def params_option(help: str = "Method parameter KEY=VALUE, repeatable (see 'spotcli methods')."):
     return click.option("-p", "--param", "params", multiple=True, metavar="KEY=VALUE", help=help)
 

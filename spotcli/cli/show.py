@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import click
 
-from spotcli.cli.options import FiniteFloat
+from spotcli.cli.options import FiniteFloat, output_option, quiet_option, setting_option
+from spotcli.settings import BY_NAME
 
 
 @click.command("show")
@@ -16,9 +17,7 @@ from spotcli.cli.options import FiniteFloat
     default=None,
     help="Global frame index (the table's 'frame' column) to draw; default: the first.",
 )
-@click.option(
-    "-o", "--output", default="show.png", show_default=True, help="Picture (png, pdf, svg)."
-)
+@output_option("Picture (png, pdf, svg).", default="show.png")
 @click.option(
     "--cutouts",
     "-n",
@@ -41,8 +40,8 @@ from spotcli.cli.options import FiniteFloat
     show_default=True,
     help="Resolution (the PNG is width × dpi pixels wide).",
 )
-@click.option("--hdu", default=None, help="FITS HDU of the frames (as given to centroid).")
-@click.option("-q", "--quiet", is_flag=True, default=False, help="Print nothing.")
+@setting_option(BY_NAME["hdu"], help="FITS HDU of the frames (as given to centroid).")
+@quiet_option("Print nothing.")
 def show(results, frame, output, cutouts, width, dpi, hdu, quiet):
     """Draw a frame of a results table with its spots (zscale + asinh stretch,
     markers coloured by flag, zoomed cutouts with the fitted centres).

@@ -9,19 +9,14 @@ import click
 
 from spotcli.cli.options import (
     FiniteFloat,
+    algorithm_option,
     detection_options,
     explicit_settings,
-    method_option,
+    output_option,
     params_option,
     quiet_option,
     settings_from,
 )
-
-
-def _method_names() -> list[str]:
-    from spotcli.centroid.registry import methods
-
-    return sorted(methods())
 
 
 class _Live:
@@ -107,19 +102,12 @@ class _Live:
 
 @click.command("watch")
 @click.argument("folder", type=click.Path(file_okay=False))
-@click.option(
-    "-o",
-    "--output",
+@output_option(
+    "CSV table the rows are appended to (created if missing).",
     required=True,
     type=click.Path(dir_okay=False),
-    help="CSV table the rows are appended to (created if missing).",
 )
-@method_option(
-    type=click.Choice(_method_names()),
-    default="cg",
-    show_default=True,
-    help="Centroid algorithm (see 'spotcli methods').",
-)
+@algorithm_option()
 @params_option()
 @click.option(
     "--poll",
