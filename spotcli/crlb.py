@@ -29,6 +29,20 @@ import numpy as np
 from spotcli.model import axis_profile, variance_e
 
 
+def _information(J: list, var: np.ndarray, mask) -> np.ndarray:
+    """``Σ_pixels J Jᵀ / var`` (k, p, p) from the per-parameter derivatives ``J``
+    (each (k, h, w)) over the ``mask`` pixels; zero-variance pixels carry none.
+    ``var`` broadcasts to (k, h, w) (read noise only: (k, 1, 1))."""
+    k, h, w = J[0].shape
+    var = np.broadcast_to(var, (k, h, w))
+    J = np.stack(J, axis=-1).reshape(k, h * w, -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.where(var > 0, 1.0 / var, 0.0).reshape(k, h * w)
+    if mask is not None:
+        q = q * np.broadcast_to(mask, (k, h, w)).reshape(k, h * w)
+    return np.einsum("kn,kni,knj->kij", q, J, J)
+
+
 def fisher(
     shape,
     x,
@@ -69,12 +83,7 @@ def fisher(
     elif fit_sigma:
         J += [F * Ey[:, :, None] * dSx[:, None, :], F * dSy[:, :, None] * Ex[:, None, :]]
     J.append(np.ones_like(E))
-    J = np.stack(J, axis=-1).reshape(k, h * w, -1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q = np.where(var > 0, 1.0 / var, 0.0).reshape(k, h * w)
-    if mask is not None:
-        q = q * np.broadcast_to(mask, (k, h, w)).reshape(k, h * w)
-    return np.einsum("kn,kni,knj->kij", q, J, J)
+    return _information(J, var, mask)
 
 
 def fisher_rotated(
@@ -126,12 +135,7 @@ def fisher_rotated(
     J.append(np.ones_like(E))
     mu = F[:, None, None] * E + b[:, None, None]
     var = variance_e(mu, rn[:, None, None], shot_noise)
-    J = np.stack(J, axis=-1).reshape(k, h * w, -1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q = np.where(var > 0, 1.0 / var, 0.0).reshape(k, h * w)
-    if mask is not None:
-        q = q * np.broadcast_to(mask, (k, h, w)).reshape(k, h * w)
-    return np.einsum("kn,kni,knj->kij", q, J, J)
+    return _information(J, var, mask)
 
 
 def crlb_xy(
@@ -186,6 +190,9 @@ def crlb_xy(
         cxy = np.broadcast_to(np.asarray(sigma_xy, dtype=np.float64), (n,))
         good = np.isfinite(cxy[idx])
         idx, rn_a, mask = idx[good], rn_a[good], mask[good]
+    kw = dict(mask=mask, shot_noise=shot_noise, sampling=sampling)
+    bg = np.clip(b[idx], 0.0, None)
+    if sigma_xy is not None:
         fi = fisher_rotated(
             batch.shape,
             lx[idx],
@@ -194,32 +201,25 @@ def crlb_xy(
             sy[idx] ** 2,
             cxy[idx],
             F[idx],
-            np.clip(b[idx], 0.0, None),
+            bg,
             rn_a,
-            mask=mask,
-            shot_noise=shot_noise,
-            sampling=sampling,
+            **kw,
         )
-        inv = _inverse(fi)
-        cx[idx] = np.sqrt(inv[:, 1, 1])
-        cy[idx] = np.sqrt(inv[:, 2, 2])
-        return cx, cy
-    if shape == "round" and fit_sigma:
-        fit_sigma = "round"
-    fi = fisher(
-        batch.shape,
-        lx[idx],
-        ly[idx],
-        sx[idx],
-        sy[idx],
-        F[idx],
-        np.clip(b[idx], 0.0, None),
-        rn_a,
-        mask=mask,
-        shot_noise=shot_noise,
-        fit_sigma=fit_sigma,
-        sampling=sampling,
-    )
+    else:
+        if shape == "round" and fit_sigma:
+            fit_sigma = "round"
+        fi = fisher(
+            batch.shape,
+            lx[idx],
+            ly[idx],
+            sx[idx],
+            sy[idx],
+            F[idx],
+            bg,
+            rn_a,
+            fit_sigma=fit_sigma,
+            **kw,
+        )
     inv = _inverse(fi)
     cx[idx] = np.sqrt(inv[:, 1, 1])
     cy[idx] = np.sqrt(inv[:, 2, 2])
