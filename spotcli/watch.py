@@ -179,8 +179,6 @@ def watch(
     each poll without work (for a live display). ``settings`` and ``params`` as
     for :func:`spotcli.pipeline.execute`. Returns a :class:`WatchResult`
     (``interrupted`` when ended by a signal: the normal end of a watch)."""
-    import numpy as np
-
     from spotcli.io.paths import natural_key
     from spotcli.io.tables import open_table
     from spotcli.pipeline import execute
@@ -205,6 +203,17 @@ def watch(
             old[sig] = signal.signal(sig, guard.handler)
         except ValueError:  # not the main thread: no signal handling
             break
+    job = {  # what every file's _process shares
+        "guard": guard,
+        "execute": execute,
+        "method": method,
+        "params": params,
+        "settings": settings,
+        "writer": writer,
+        "result": result,
+        "warn": warn,
+        "notify": notify,
+    }
     try:
         while True:
             if stop is not None and stop():
@@ -231,21 +240,7 @@ def watch(
             for path in ready:
                 done.add(path)
                 seen.pop(path, None)
-                fd = _process(
-                    guard,
-                    path,
-                    cur[path][1],
-                    execute,
-                    method,
-                    params,
-                    settings,
-                    offset,
-                    writer,
-                    result,
-                    warn,
-                    notify,
-                    np,
-                )
+                fd = _process(path, cur[path][1], offset, **job)
                 offset = max(offset, fd.first_frame + fd.frames)
                 if on_file is not None:
                     on_file(fd, result)
@@ -263,21 +258,23 @@ def watch(
 
 
 def _process(
-    guard,
     path,
     mtime_ns,
+    offset,
+    *,
+    guard,
     execute,
     method,
     params,
     settings,
-    offset,
     writer,
     result,
     warn,
     notify,
-    np,
 ) -> FileDone:
     """One file through the pipeline; its rows appended and flushed."""
+    import numpy as np
+
     t0 = time.time()
     fd = FileDone(file=path, first_frame=offset)
     say = warn
