@@ -194,18 +194,15 @@ def show(
     )
     cls = _classes(flags)
     lw = 0.9 if len(sel) < 300 else 0.5
-    for i in np.flatnonzero(drawn):
-        ax.add_patch(
-            Ellipse(
-                (x[i], y[i]),
-                2 * sa[i],
-                2 * sb[i],
-                angle=ang[i],
-                fill=False,
-                ec=COLORS[cls[i]],
-                lw=lw,
-            )
+
+    def ring(i, lw):
+        """Spot ``i``'s marker ellipse (semi-axes sa, sb at ang), coloured by its flag class."""
+        return Ellipse(
+            (x[i], y[i]), 2 * sa[i], 2 * sb[i], angle=ang[i], fill=False, ec=COLORS[cls[i]], lw=lw
         )
+
+    for i in np.flatnonzero(drawn):
+        ax.add_patch(ring(i, lw))
     if drawn.sum() <= 2000:
         ax.plot(x[drawn], y[drawn], "+", ms=4, mew=0.6, color="#00bfff", alpha=0.9)
     big = drawn & (sa > 0.02 * max(h, w))  # beams: draw the principal axes too
@@ -277,17 +274,7 @@ def show(
                 interpolation="nearest",
                 extent=(cx0 - 0.5, cx0 + cut.shape[1] - 0.5, cy0 + cut.shape[0] - 0.5, cy0 - 0.5),
             )
-            cax.add_patch(
-                Ellipse(
-                    (x[i], y[i]),
-                    2 * sa[i],
-                    2 * sb[i],
-                    angle=ang[i],
-                    fill=False,
-                    ec=COLORS[cls[i]],
-                    lw=0.9,
-                )
-            )
+            cax.add_patch(ring(i, 0.9))
             cax.plot([x[i]], [y[i]], "+", ms=9, mew=1.2, color="#00bfff")
             cax.set_xlim(x0 - 0.5, x1 + 0.5)
             cax.set_ylim(y1 + 0.5, y0 - 0.5)
