@@ -128,6 +128,20 @@ def _kernel():
     return jit.kernels("spotcli.centroid._lm_kernel")
 
 
+def _kernel_outputs(m: int, width: int) -> tuple:
+    """The output arrays of :func:`lm_batch` / :func:`lm_general` for ``m`` spots:
+    parameters and variances (m, width), cost, iterations, status, fitted pixels."""
+    i64 = np.int64
+    return (
+        np.empty((m, width)),
+        np.empty((m, width)),
+        np.empty(m),
+        np.empty(m, i64),
+        np.empty(m, i64),
+        np.empty(m, i64),
+    )
+
+
 def fit_batch(
     batch,
     *,
@@ -242,13 +256,7 @@ def fit_batch(
         def pick(a):
             return a if sel is None else a[sel]
 
-        m = n if sel is None else len(sel)
-        P = np.empty((m, 6))
-        V = np.empty((m, 6))
-        C = np.empty(m)
-        it = np.empty(m, dtype=np.int64)
-        stt = np.empty(m, dtype=np.int64)
-        npx = np.empty(m, dtype=np.int64)
+        out = _kernel_outputs(n if sel is None else len(sel), 6)
         jit.announce(method_name, k.lm_batch)
         k.lm_batch(
             pick(data),
@@ -268,14 +276,9 @@ def fit_batch(
             s_hi,
             b_lo,
             pick(nm),
-            P,
-            V,
-            C,
-            it,
-            stt,
-            npx,
+            *out,
         )
-        return P, V, C, it, stt, npx
+        return out
 
     kshape = {"round": k.ROUND, "axes": k.AXES, "elliptical": k.ELLIPTICAL}[shape]
     nbr, ncomp = _groups(batch, joint, max_group, k.KMAX)
@@ -287,12 +290,8 @@ def fit_batch(
 
     def run_general(sel, fs_sel, nc_sel, shp):
         m = len(sel)
-        PP = np.empty((m, k.PMAX))
-        VV = np.empty((m, k.PMAX))
-        C = np.empty(m)
-        it = np.empty(m, dtype=np.int64)
-        stt = np.empty(m, dtype=np.int64)
-        npx = np.empty(m, dtype=np.int64)
+        out = _kernel_outputs(m, k.PMAX)
+        PP, VV, C, it, stt, npx = out
         jit.announce(method_name, k.lm_general)
         k.lm_general(
             data[sel],
@@ -314,12 +313,7 @@ def fit_batch(
             s_hi,
             b_lo,
             nm[sel],
-            PP,
-            VV,
-            C,
-            it,
-            stt,
-            npx,
+            *out,
         )
         ns = 0 if (m and fs_sel[0] > 0) else {k.ROUND: 1, k.AXES: 2, k.ELLIPTICAL: 3}[shp]
         b0 = 1 + ns
