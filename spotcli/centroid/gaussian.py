@@ -252,6 +252,8 @@ def fit_batch(
     use_start = start is not None
     st = np.ascontiguousarray(start, dtype=np.float64) if use_start else np.zeros((1, 6))
 
+    loop = (kmode, int(max_iter), float(tol), s_lo, s_hi, b_lo)  # both kernels' LM settings
+
     def run(sel, fsx_sel):
         def pick(a):
             return a if sel is None else a[sel]
@@ -269,12 +271,7 @@ def fit_batch(
             fsx_sel,
             fsx_sel,
             integ,
-            kmode,
-            int(max_iter),
-            float(tol),
-            s_lo,
-            s_hi,
-            b_lo,
+            *loop,
             pick(nm),
             *out,
         )
@@ -306,12 +303,7 @@ def fit_batch(
             integ,
             gu,
             gw,
-            kmode,
-            int(max_iter),
-            float(tol),
-            s_lo,
-            s_hi,
-            b_lo,
+            *loop,
             nm[sel],
             *out,
         )
