@@ -110,33 +110,33 @@ def count_rows(s, nfin, lo, hi):
 
 
 @njit(cache=True)
-def flat_nonzero(words, tail):
-    """np.flatnonzero of a sparse 1-byte mask given as its uint64 ``words`` and the
-    trailing bytes ``tail`` (skips empty 8-byte words)."""
-    n = 0
-    for i in range(words.size):
-        x = words[i]
-        if x:
-            for b in range(8):
-                if (x >> np.uint64(8 * b)) & np.uint64(0xFF):
-                    n += 1
-    for j in range(tail.size):
-        if tail[j]:
-            n += 1
-    out = np.empty(n, np.int64)
+def _nonzero_scan(words, tail, out, fill):
+    """Count the set bytes of ``words`` (uint64) then ``tail``; with ``fill``
+    also write their flat indices to ``out``."""
     k = 0
     for i in range(words.size):
         x = words[i]
         if x:
             for b in range(8):
                 if (x >> np.uint64(8 * b)) & np.uint64(0xFF):
-                    out[k] = 8 * i + b
+                    if fill:
+                        out[k] = 8 * i + b
                     k += 1
     base = 8 * words.size
     for j in range(tail.size):
         if tail[j]:
-            out[k] = base + j
+            if fill:
+                out[k] = base + j
             k += 1
+    return k
+
+
+@njit(cache=True)
+def flat_nonzero(words, tail):
+    """np.flatnonzero of a sparse 1-byte mask given as its uint64 ``words`` and the
+    trailing bytes ``tail`` (skips empty 8-byte words): a counting pass, then a filling one."""
+    out = np.empty(_nonzero_scan(words, tail, np.empty(0, np.int64), False), np.int64)
+    _nonzero_scan(words, tail, out, True)
     return out
 
 
