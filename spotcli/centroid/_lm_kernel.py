@@ -447,15 +447,29 @@ def _start(d, m, valid, sat_peak, fixed_sx, fixed_sy, lo, hi, p):
 
 
 @numba.njit(cache=True, inline="never")
-def _count(m):
-    """Number of True pixels of ``m``."""
+def _reset(out_p, out_var, out_cost, out_iter, out_npix, k, m):
+    """Spot ``k``'s outputs to NaN / 0 and its fitted-pixel count (returned)."""
+    for i in range(out_p.shape[1]):
+        out_p[k, i] = np.nan
+        out_var[k, i] = np.nan
+    out_cost[k] = np.nan
+    out_iter[k] = 0
     h, w = m.shape
     npix = 0
     for r in range(h):
         for c in range(w):
             if m[r, c]:
                 npix += 1
+    out_npix[k] = npix
     return npix
+
+
+@numba.njit(cache=True, inline="never")
+def _converged(step, tol, lam, cost, cn):
+    """An accepted step from ``cost`` to ``cn`` ends the fit: a tiny step under
+    heavy damping is not convergence, unless the cost no longer decreases either."""
+    rel = (cost - cn) / max(abs(cost), 1e-300)
+    return step < tol and (lam <= 1e-2 or rel < 1e-13)
 
 
 @numba.njit(cache=True, inline="never")
@@ -560,13 +574,7 @@ def lm_batch(
         d = data[k]
         m = mask[k]
         wt = wts[k] if mode == WLS else wts[0]
-        for i in range(6):
-            out_p[k, i] = np.nan
-            out_var[k, i] = np.nan
-        out_cost[k] = np.nan
-        out_iter[k] = 0
-        npix = _count(m)
-        out_npix[k] = npix
+        npix = _reset(out_p, out_var, out_cost, out_iter, out_npix, k, m)
         fixed = fixed_sx[k] > 0
         na = 0
         for i in range(6):
@@ -628,12 +636,9 @@ def lm_batch(
                     max(abs(pn[3] - p[3]), abs(pn[4] - p[4])),
                 )
                 _accept(p, g, H, pn, gn, Hn, 6)
-                dec = cost - cn
-                rel = dec / max(abs(cost), 1e-300)
+                done = _converged(step, tol, lam, cost, cn)
                 cost = cn
-                # a tiny step under heavy damping is not convergence, unless the
-                # cost no longer decreases either
-                if step < tol and (lam <= 1e-2 or rel < 1e-13):
+                if done:
                     status = OK
                     break
                 lam = max(lam * 0.1, 1e-9)
@@ -1048,13 +1053,7 @@ def lm_general(
         d = data[k]
         m = mask[k]
         wt = wts[k] if mode == WLS else wts[0]
-        for i in range(PMAX):
-            out_p[k, i] = np.nan
-            out_var[k, i] = np.nan
-        out_cost[k] = np.nan
-        out_iter[k] = 0
-        npix = _count(m)
-        out_npix[k] = npix
+        npix = _reset(out_p, out_var, out_cost, out_iter, out_npix, k, m)
         nc = ncomp[k]
         fs = fixed_s[k]
         if fs > 0:
@@ -1129,10 +1128,9 @@ def lm_general(
                         ds = ds / (2.0 * math.sqrt(max(p[1], p[2])))
                     step = max(step, ds)
                 _accept(p, g, H, pn, gn, Hn, P)
-                dec = cost - cn
-                rel = dec / max(abs(cost), 1e-300)
+                done = _converged(step, tol, lam, cost, cn)
                 cost = cn
-                if step < tol and (lam <= 1e-2 or rel < 1e-13):
+                if done:
                     status = OK
                     break
                 lam = max(lam * 0.1, 1e-9)
