@@ -17,7 +17,7 @@ class Flag(IntFlag):
     NOT_CONVERGED = 32  #: an iterative method hit its iteration cap (position kept)
     MASKED = 64  #: bad pixels (``--mask``, NaN) inside the window were excluded
     SIGMA_COLLAPSE = 128  #: the width was ill-determined (gf/mle: ran to its bound; fgf: singular axis); refitted with sigma fixed
-    DEBLENDED = 256  #: the spot was split from a merged component (its ``parent`` id names the component)
+    DEBLENDED = 256  #: split from a merged component (``parent`` names it)
     BAD_PIXEL = 512  #: hot/dead pixels or cosmic-ray hits were found in the window and excluded
 
 

@@ -180,6 +180,9 @@ def _kill_pool(ex) -> None:
 
     procs = list(getattr(ex, "_processes", {}).values())
     with contextlib.suppress(Exception):
+        # the queue's feeder thread must not block interpreter exit on dead workers
+        ex._call_queue.cancel_join_thread()
+    with contextlib.suppress(Exception):
         ex.shutdown(wait=False, cancel_futures=True)
     for p in procs:
         with contextlib.suppress(Exception):

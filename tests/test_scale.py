@@ -189,7 +189,12 @@ def test_sigint_keeps_old_output_and_writes_a_partial_file(long_cube, tmp_path, 
             pytest.fail(f"run ended before it could be interrupted: {p.stderr.read()}")
         time.sleep(0.05)
     p.send_signal(sig)
-    _, err = p.communicate(timeout=30)
+    try:
+        _, err = p.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.communicate()
+        pytest.fail("the interrupted run did not exit within 30 s")
     assert p.returncode == 130, err
     assert out.read_text() == "old\n"
     assert "Traceback" not in err

@@ -29,7 +29,7 @@ from spotcli.cli.methods import methods_cmd
 from spotcli.cli.show import show
 from spotcli.cli.simulate import simulate
 from spotcli.cli.watch import watch
-from spotcli.errors import EXIT_OK, EXIT_USAGE, Interrupted, SpotcliError
+from spotcli.errors import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, Interrupted, SpotcliError
 
 
 def _hoist_config(args: list[str]) -> list[str]:
@@ -89,6 +89,12 @@ class SpotGroup(click.Group):
                 exc = KeyboardInterrupt()
             message, code = describe(exc)
             click.echo(f"Error: {message}", err=True)
+            if code == EXIT_INTERRUPTED:
+                # Everything is written and closed (partial file, sidecar); leave at once
+                # rather than wait in interpreter shutdown for a killed pool's threads.
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(code)
             sys.exit(code)
         sys.exit(rv if isinstance(rv, int) else EXIT_OK)
 

@@ -24,6 +24,11 @@ class FiniteFloat(click.FloatRange):
             self.fail(f"must be a finite number, got {value}", param, ctx)
         return rv
 
+    def _describe_range(self) -> str:
+        if self.min is None and self.max is None:
+            return "finite"  # click would print 'x<=None'
+        return super()._describe_range()
+
 
 class NOrAuto(click.ParamType):
     """An integer or ``auto`` (range checked by the library)."""
