@@ -89,12 +89,6 @@ class SpotGroup(click.Group):
                 exc = KeyboardInterrupt()
             message, code = describe(exc)
             click.echo(f"Error: {message}", err=True)
-            if code == EXIT_INTERRUPTED:
-                # Everything is written and closed (partial file, sidecar); leave at once
-                # rather than wait in interpreter shutdown for a killed pool's threads.
-                sys.stdout.flush()
-                sys.stderr.flush()
-                os._exit(code)
             sys.exit(code)
         sys.exit(rv if isinstance(rv, int) else EXIT_OK)
 
@@ -151,7 +145,16 @@ for _cmd in (
 
 def main() -> None:
     """Entry point of the ``spotcli`` script and ``python -m spotcli``."""
-    cli.main(prog_name="spotcli")
+    try:
+        cli.main(prog_name="spotcli")
+    except SystemExit as exc:
+        if exc.code == EXIT_INTERRUPTED:
+            # Everything is written and closed (partial file, sidecar): leave at once
+            # rather than wait in interpreter shutdown for a killed pool's threads.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(EXIT_INTERRUPTED)
+        raise
 
 
 __all__ = ["EXIT_USAGE", "cli", "main"]
