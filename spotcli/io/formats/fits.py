@@ -299,21 +299,27 @@ def _fast_load(path: str, hdu) -> Opened | None:
             raw = np.fromfile(fh, dtype=stored, count=plane)
             if raw.size < plane:
                 raise ReadError(f"truncated or corrupt FITS data in plane {i}")
-            raw = raw.reshape(shape[-2:])
-            if blank is not None or (scaled and bscale != 1.0):
-                data = raw.astype(np.float64)
-                if blank is not None:
-                    data[raw == blank] = np.nan
-                if scaled:  # in float64: physical = BZERO + BSCALE * stored (FITS 4.0 eq. 3)
-                    data *= bscale
-                    data += bzero
-            elif scaled:  # BSCALE = 1: float64(stored) + BZERO in one pass
-                data = np.add(raw, bzero, dtype=np.float64)
-            else:
-                data = raw
+            data = _physical(raw.reshape(shape[-2:]), blank, scaled, bscale, bzero)
             yield Plane(i, data, full, dict(meta))
 
     return Opened(count, planes, fh.close)
+
+
+def _physical(raw: np.ndarray, blank, scaled: bool, bscale: float, bzero: float) -> np.ndarray:
+    """Stored values to physical ones, in float64 (FITS 4.0 eq. 3: BZERO + BSCALE ×
+    stored), BLANK (integers only) to NaN; unscaled data without BLANK as stored.
+    One home for the fast reader and the astropy one, so both give the same bits."""
+    if blank is not None or (scaled and bscale != 1.0):
+        data = raw.astype(np.float64)
+        if blank is not None:
+            data[raw == blank] = np.nan
+        if scaled:
+            data *= bscale
+            data += bzero
+        return data
+    if scaled:  # BSCALE = 1: float64(stored) + BZERO in one pass
+        return np.add(raw, bzero, dtype=np.float64)
+    return raw
 
 
 def load(path: str, hdu=None) -> Opened:
@@ -364,17 +370,6 @@ def load(path: str, hdu=None) -> Opened:
                     f"({type(exc).__name__}: {one_line(exc, 160)})"
                 ) from None
             check_dtype(raw.dtype)
-            if raw.dtype.kind in "ui" and (scaled or blank is not None):
-                data = raw.astype(np.float64)
-                if blank is not None:
-                    data[raw == blank] = np.nan
-                if scaled:  # in float64: physical = BZERO + BSCALE * stored (FITS 4.0 eq. 3)
-                    data *= bscale
-                    data += bzero
-            elif scaled:
-                data = raw.astype(np.float64) * bscale + bzero
-            else:
-                data = raw
-            yield Plane(i, data, full, dict(meta))
+            yield Plane(i, _physical(raw, blank, scaled, bscale, bzero), full, dict(meta))
 
     return Opened(count, planes, hdul.close)
