@@ -100,7 +100,8 @@ def test_tiff_roundtrip_single_and_multipage(tmp_path, dtype):
     stack = ramp((4, 5, 9), dtype, seed=2)
     tifffile.imwrite(tmp_path / "one.tif", img)
     tifffile.imwrite(tmp_path / "many.tiff", stack, photometric="minisblack")
-    assert len(tifffile.TiffFile(tmp_path / "many.tiff").pages) == 4
+    with tifffile.TiffFile(tmp_path / "many.tiff") as tf:
+        assert len(tf.pages) == 4
     out = only_frames(frames_of([tmp_path / "one.tif", tmp_path / "many.tiff"]))
     assert [f.frame_in_file for f in out] == [0, 0, 1, 2, 3]
     assert np.array_equal(out[0].data, img.astype(np.float64))
@@ -114,7 +115,8 @@ def test_tiff_roundtrip_single_and_multipage(tmp_path, dtype):
 def test_imagej_stack_roundtrip(tmp_path, dtype):
     stack = ramp((6, 8, 10), dtype, seed=3)
     tifffile.imwrite(tmp_path / "ij.tif", stack, imagej=True, metadata={"axes": "TYX"})
-    assert tifffile.TiffFile(tmp_path / "ij.tif").is_imagej
+    with tifffile.TiffFile(tmp_path / "ij.tif") as tf:
+        assert tf.is_imagej
     out = only_frames(frames_of([tmp_path / "ij.tif"]))
     assert len(out) == 6 == io.count_frames([str(tmp_path / "ij.tif")])
     for k, f in enumerate(out):
