@@ -150,7 +150,6 @@ def watch(folder, output, method, params, poll, settle, existing, quiet, **kw):
     check_options(output, poll, settle, folder)  # before the live summary starts
     parsed = resolve(method, params)
     settings = settings_from(kw)
-    settings["explicit"] = explicit_settings(click.get_current_context(), settings)
     live = _Live(folder, output, quiet)
     with live:
         res = run_watch(
@@ -165,6 +164,7 @@ def watch(folder, output, method, params, poll, settle, existing, quiet, **kw):
             on_idle=live.idle,
             warn=lambda m: click.echo(f"warning: {m}", err=True),
             notify=None if quiet else (lambda m: click.echo(f"note: {m}", err=True)),
+            explicit=explicit_settings(click.get_current_context(), settings),
             **settings,
         )
     if not quiet:
