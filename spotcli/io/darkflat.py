@@ -89,8 +89,9 @@ class DarkFlat:
                 bad = fbad if bad is None else bad | fbad
         return cls(dark=d, flat=f, bad=bad)
 
-    def apply(self, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
-        """(corrected data, bad-pixel mask incl. NaN/inf pixels) for ``frame``.
+    def apply(self, frame: Frame) -> tuple[np.ndarray, np.ndarray | None]:
+        """(corrected data, bad-pixel mask incl. NaN/inf pixels, or None when no
+        pixel is bad) for ``frame``.
 
         Returns ``frame.data`` itself (no copy) when there is nothing to apply.
         Raises :class:`InputError` naming ``frame.file`` when shapes differ.
@@ -106,6 +107,8 @@ class DarkFlat:
                 data = data - self.dark
             if self.flat is not None:
                 data = data / self.flat
+        if self.bad is None and np.isfinite(data.sum()):
+            return data, None  # every pixel finite, no mask: detection's fast paths
         bad = ~np.isfinite(data)
         if self.bad is not None:
             bad |= self.bad

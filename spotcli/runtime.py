@@ -1,0 +1,66 @@
+"""Process set-up for batch runs (the CLI and its pool workers).
+
+spotcli's parallelism is one process per job (``--jobs``), so every library that
+would start threads of its own is held to one per process:
+
+* **BLAS** (numpy's, scipy's and OpenCV's OpenBLAS, MKL, OpenMP): an idle
+  OpenBLAS thread server *spins* after each call. A single ``np.dot`` on a 1 Mpx
+  frame made a ``--jobs 1`` run use 1.7 cores, and two such processes on two
+  cores starved each other (``--jobs 2`` no faster than ``--jobs 1``).
+* **OpenCV**'s own ``parallel_for`` pool (``cv2.setNumThreads``).
+* **glibc malloc**: full-frame temporaries (8 MB per 1 Mpx float64 array) are
+  allocated and freed on every frame; by default each one is a fresh ``mmap``
+  whose pages are faulted in and zeroed again (8-12 ms of system time per
+  frame). A high mmap/trim threshold keeps freed memory in the heap for the
+  next frame.
+
+Environment variables the user set are respected (``setdefault``); the malloc
+tuning is skipped where there is no glibc. Only the command line calls
+:func:`configure`: the Python API leaves its host process alone.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+#: thread-count variables of the BLAS/OpenMP libraries and OpenCV
+THREAD_VARS = (
+    "OPENBLAS_NUM_THREADS",
+    "OMP_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "OPENCV_FOR_THREADS_NUM",
+)
+#: glibc mallopt parameters (malloc.h) and the values used
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD = 1 << 30  # allocations below 1 GiB come from the heap
+TRIM_THRESHOLD = 1 << 31  # freed heap memory is kept for reuse up to 2 GiB
+
+_DONE = False
+
+
+def configure() -> None:
+    """One thread per library and a reusing allocator; idempotent. Call before
+    numpy is imported for the thread limits to take effect."""
+    global _DONE
+    if _DONE:
+        return
+    _DONE = True
+    for var in THREAD_VARS:
+        os.environ.setdefault(var, "1")
+    _tune_malloc()
+
+
+def _tune_malloc() -> None:
+    if not sys.platform.startswith("linux") or os.environ.get("SPOTCLI_NO_MALLOPT"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # musl, no libc symbol: leave malloc alone
+        return
+    mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
+    mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)
+    mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)
