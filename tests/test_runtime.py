@@ -1,0 +1,52 @@
+"""spotcli.runtime: the process set-up of the command line (threads, malloc)."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from spotcli import runtime
+
+PROBE = (
+    "import os, sys\n"
+    "from spotcli import runtime\n"
+    "runtime.configure()\n"
+    "import numpy as np\n"
+    "a = np.ones((2048, 2048)); del a\n"  # allocate and free a large array
+    "print(' '.join(os.environ[v] for v in runtime.THREAD_VARS))\n"
+)
+
+
+def _run(env_extra):
+    env = {k: v for k, v in os.environ.items() if k not in runtime.THREAD_VARS}
+    env.update(env_extra)
+    p = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, env=env)
+    assert p.returncode == 0, p.stderr
+    return p.stdout.split()
+
+
+def test_one_thread_per_library_by_default():
+    assert _run({}) == ["1"] * len(runtime.THREAD_VARS)
+
+
+def test_user_thread_settings_are_kept():
+    got = _run({"OPENBLAS_NUM_THREADS": "4", "OMP_NUM_THREADS": "3"})
+    assert got[:2] == ["4", "3"] and got[2:] == ["1"] * (len(runtime.THREAD_VARS) - 2)
+
+
+def test_malloc_tuning_can_be_turned_off():
+    assert _run({"SPOTCLI_NO_MALLOPT": "1"}) == ["1"] * len(runtime.THREAD_VARS)
+
+
+@pytest.mark.parametrize("args", [["-m", "spotcli", "--version"]])
+def test_entry_point_runs(args):
+    p = subprocess.run([sys.executable, *args], capture_output=True, text=True)
+    assert p.returncode == 0 and "spotcli" in p.stdout
+
+
+def test_configure_is_idempotent(monkeypatch):
+    monkeypatch.setattr(runtime, "_DONE", True)
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    runtime.configure()  # already done: changes nothing
+    assert "OPENBLAS_NUM_THREADS" not in os.environ
