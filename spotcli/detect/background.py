@@ -144,33 +144,37 @@ def clip_points(values: np.ndarray, uc=None) -> tuple[float, float]:
     return lo, hi
 
 
-def _dequantise(s: np.ndarray, q: float) -> np.ndarray:
-    """Spread each run of equal values of the row-sorted ``s`` (NaN last) evenly
-    over its bin of width ``q``."""
-    if q <= 0:
-        return s
-    m, k = s.shape
-    idx = np.broadcast_to(np.arange(k), (m, k))
-    new = np.ones((m, k), bool)
-    new[:, 1:] = s[:, 1:] != s[:, :-1]
-    start = np.maximum.accumulate(np.where(new, idx, 0), axis=1)
-    last = np.ones((m, k), bool)
-    last[:, :-1] = new[:, 1:]
-    end = np.minimum.accumulate(np.where(last, idx, k - 1)[:, ::-1], axis=1)[:, ::-1]
-    frac = (idx - start + 0.5) / (end - start + 1) - 0.5
-    return s + q * frac
+_KERNELS = None
+_TAB = None
 
 
-def _quantiles(s: np.ndarray, n: np.ndarray, p: np.ndarray, start=0) -> np.ndarray:
-    """Linear-interpolated quantile ``p`` (m,) of the ``n`` values of each sorted row
-    that begin at index ``start``."""
-    pos = np.clip(p * (n - 1), 0, np.maximum(n - 1, 0))
-    i0 = np.floor(pos).astype(np.int64)
-    i1 = np.minimum(i0 + 1, np.maximum(n - 1, 0))
-    t = pos - i0
-    r = np.arange(s.shape[0])
-    k = s.shape[1] - 1
-    return s[r, np.minimum(start + i0, k)] * (1 - t) + s[r, np.minimum(start + i1, k)] * t
+def _kernels():
+    """spotcli.detect._bg_kernels, imported once through spotcli.jit (numba cache set-up)."""
+    global _KERNELS
+    if _KERNELS is None:
+        from spotcli import jit
+
+        k = jit.kernels("spotcli.detect._bg_kernels")
+        names = ("compact", "int_runs", "box_cells", "median_nearest", "smooth_gradient")
+        names += ("stats_runs", "stats_rows")
+        jit.announce("background", *(getattr(k, n) for n in names))
+        _KERNELS = k
+    return _KERNELS
+
+
+def _tab() -> np.ndarray:
+    """scipy's ndtr/ndtri at the unclipped quantile pairs of round 0 and of the later
+    rounds: (ndtr(z_lo), z1 = ndtri of it, ndtr(max(z1 + 1, z_hi)), ndtri of that)."""
+    global _TAB
+    if _TAB is None:
+        tab = np.empty((2, 4))
+        for r, (z_lo, z_hi) in enumerate(((-1.5, -np.inf), (_Z1, 1.0))):
+            p1 = float(_ndtr(z_lo))
+            z1 = float(_ndtri(min(p1, 0.999)))
+            p2 = float(_ndtr(max(z1 + 1.0, z_hi)))
+            tab[r] = p1, z1, p2, float(_ndtri(p2))
+        _TAB = tab
+    return _TAB
 
 
 def robust_stats(
@@ -183,75 +187,17 @@ def robust_stats(
     """Level and σ of each row of ``cells`` (m, k) (NaN = not a sample); see the
     module docstring. Rows that cannot be estimated get NaN. Each row is sorted
     once (``presorted``: already sorted, NaN last); the clipping rounds narrow an
-    index window into the sorted row."""
-    from spotcli.detect.components import kernels
-
-    K = kernels()
+    index window into the sorted row (one numba pass per row over its runs of
+    equal values, :mod:`spotcli.detect._bg_kernels`)."""
     s = np.asarray(cells, dtype=np.float64)
-    if not presorted:
-        s = np.sort(s, axis=1)  # NaN last
-    m, k = s.shape
-    sd = K.dequantise(s, float(q)) if q > 0 else s
-    idx = np.arange(k)
-    n_fin = np.isfinite(s).sum(axis=1)
-    below_clip = (s <= clip_lo).sum(axis=1)
-    below_sat = (s < clip_hi).sum(axis=1)
-    start = np.zeros(m, np.int64)
-    stop = n_fin.copy()
-    level = np.full(m, np.nan)
-    sig = np.full(m, np.nan)
-    for it in range(4):
-        if it:
-            ok = np.isfinite(level) & (sig > 0)
-            lo = np.where(ok, level - 3 * sig, -np.inf)
-            hi = np.where(ok, level + 3 * sig, np.inf)
-            start, stop = K.count_rows(s, n_fin, lo, hi)
-        n = np.maximum(stop - start, 0)
-        nn = np.maximum(n, 1)
-        f_lo = np.clip(below_clip - start, 0, None) / nn
-        f_hi = np.clip(stop - below_sat, 0, None) / nn
-        # Round 0 reads the one-sigma interval low in the distribution ([P6.7, P30.9]
-        # when unclipped), which survives sources covering up to half the sample (a
-        # laser beam); later rounds, with the sources clipped, the symmetric pair.
-        z_lo, z_hi = (-1.5, -np.inf) if it == 0 else (_Z1, 1.0)
-        p1 = np.maximum(_ndtr(z_lo), f_lo + 0.02)
-        z1 = _ndtri(np.minimum(p1, 0.999))
-        p2 = np.minimum(_ndtr(np.maximum(z1 + 1.0, z_hi)), 1.0 - f_hi - 0.02)
-        usable = (n >= _MIN_PIX) & (p2 - p1 >= 0.1)
-        p2 = np.where(usable, p2, np.minimum(p1 + 0.1, 0.999))
-        z2 = _ndtri(p2)
-        q1 = _quantiles(sd, n, p1, start)
-        q2 = _quantiles(sd, n, p2, start)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            sg = (q2 - q1) / (z2 - z1)
-            lv = q1 - sg * z1
-            # Fallback: clipped on both sides, or a degenerate quantile pair.
-            fb = ~usable | (usable & ~(sg > 0))
-            # Sub-step noise (σ < 2q, unclipped): the bin interpolation is off by
-            # ±13 % there; the clipped standard deviation of the quantised values
-            # is σ² + q²/12 (Sheppard) and is used instead.
-            small = ~fb & (q > 0) & (sg < 2 * q) & (f_lo < 0.02) & (f_hi < 0.02)
-            for rows, tight in ((fb, False), (small, True)):
-                if not rows.any():
-                    continue
-                c = s[rows]
-                win = (idx >= start[rows, None]) & (idx < stop[rows, None])
-                if tight:
-                    half = np.maximum(3 * sg[rows], 1.5 * q)[:, None]
-                    win &= np.abs(c - lv[rows][:, None]) <= half
-                cnt = win.sum(axis=1)
-                kk = np.maximum(cnt, 2)
-                mu = np.where(win, c, 0.0).sum(axis=1) / np.maximum(cnt, 1)
-                var = np.where(win, (c - mu[:, None]) ** 2, 0.0).sum(axis=1) / (kk - 1)
-                if tight:
-                    sg[rows] = np.sqrt(var)
-                else:
-                    lv[rows] = np.where(cnt >= 2, mu, np.nan)
-                    sg[rows] = np.where(cnt >= 2, np.hypot(np.sqrt(var), q / np.sqrt(12.0)), np.nan)
-        level, sig = lv, sg
-    if q > 0:
-        sig = np.where(np.isfinite(sig), np.maximum(sig, q / np.sqrt(12.0)), sig)
-    return level, sig
+    s = np.ascontiguousarray(s) if presorted else np.sort(s, axis=1)  # NaN last
+    return _kernels().stats_rows(s, float(q), float(clip_lo), float(clip_hi), _tab())
+
+
+def _runs_stats(u, c, q, lo, hi) -> tuple[float, float]:
+    """robust_stats of one sample given as its distinct values and their counts."""
+    cum = np.cumsum(c)
+    return _kernels().stats_runs(u, c, cum, u.size, int(cum[-1]) - 1, float(q), lo, hi, _tab())
 
 
 def clipped_stats(
@@ -271,32 +217,57 @@ def clipped_stats(
     return float(level[0]), float(sig[0])
 
 
-def _subsample(img: np.ndarray, bad: np.ndarray | None) -> np.ndarray:
-    step = max(1, int(np.ceil(np.sqrt(img.size / MAX_SAMPLES))))
+#: integer-valued samples spanning at most this many values are histogrammed, not sorted
+_MAX_BINS = 1 << 18
+
+
+def _strided(img: np.ndarray, bad: np.ndarray | None, step: int, key: str):
+    """``img[::step, ::step]`` as float64 in a reusable work array, and the mask's
+    strided copy (bool) or None."""
+    from spotcli.detect.components import scratch
+
     sub = img[::step, ::step]
-    ok = np.isfinite(sub)
-    if bad is not None:
-        ok &= ~bad[::step, ::step]
-    return sub[ok].astype(np.float64)
+    buf = scratch(key, sub.shape, np.float64)
+    np.copyto(buf, sub, casting="unsafe")
+    sb = None if bad is None else np.ascontiguousarray(bad[::step, ::step], dtype=bool)
+    return buf, sb
+
+
+_NO_MASK = np.zeros((1, 1), bool)
+
+
+def _subsample(img: np.ndarray, bad: np.ndarray | None):
+    """The finite, good pixels of an evenly strided subsample of at most about
+    MAX_SAMPLES (row-major) and their min and max. The values live in a reusable
+    work array: use them before the next call."""
+    step = max(1, int(np.ceil(np.sqrt(img.size / MAX_SAMPLES))))
+    buf, sb = _strided(img, bad, step, "bg_sample")
+    flat = buf.reshape(-1)
+    n = _kernels().compact(flat, _NO_MASK[0] if sb is None else sb.reshape(-1), sb is not None)
+    vals = flat[:n]
+    if n == 0:
+        return vals, np.inf, -np.inf
+    return vals, float(vals.min()), float(vals.max())
 
 
 def _box_cells(
     img: np.ndarray, bad: np.ndarray | None, box: int, step: int | None = None
 ) -> tuple[np.ndarray, int, int]:
     """(ny·nx, b²) samples of every box (NaN = invalid or outside the frame), every
-    ``step``-th pixel (default 2 for even boxes >= 32 px, else 1)."""
+    ``step``-th pixel (default 2 for even boxes >= 32 px, else 1). The array is a
+    reusable work array (sort it in place, use it before the next call)."""
+    from spotcli.detect.components import scratch
+
     h, w = img.shape
     ny, nx = -(-h // box), -(-w // box)
     if step is None:
         step = 2 if box >= 32 and box % 2 == 0 else 1
     b = box // step
-    sub = img[::step, ::step]
-    valid = np.isfinite(sub) if bad is None else np.isfinite(sub) & ~bad[::step, ::step]
-    pad = np.full((ny * b, nx * b), np.nan)
-    sh, sw = sub.shape
-    pad[:sh, :sw] = np.where(valid, sub, np.nan)
-    cells = pad.reshape(ny, b, nx, b).transpose(0, 2, 1, 3).reshape(ny * nx, b * b)
-    return cells, ny, nx
+    sub, sb = _strided(img, bad, step, "bg_cells_sub")
+    out = scratch("bg_cells", (ny * nx, b * b), np.float64)
+    has = sb is not None
+    _kernels().box_cells(sub, sb if has else _NO_MASK, has, b, ny, nx, out)
+    return out, ny, nx
 
 
 def _fill(mesh: np.ndarray, ok: np.ndarray, fallback: float) -> np.ndarray:
@@ -334,18 +305,21 @@ def estimate_background(
     a frame with no usable pixels. ``global_rms == 0`` only for a constant frame."""
     if mode not in ("global", "mesh", "auto"):
         raise ValueError(f"background mode must be 'global', 'mesh' or 'auto', got '{mode}'")
-    vals = _subsample(img, bad)
+    vals, vmin, vmax = _subsample(img, bad)
     if vals.size == 0:
         raise ValueError("frame has no finite pixels")
-    if vals.min() == vals.max():
+    if vmin == vmax:
         v = float(vals[0])
         return Background(v, 0.0, mode, v, 0.0)
-    svals = np.sort(vals)  # one sort for the step, the clip points and the quantiles
-    uc = _unique(svals, counts=True, presorted=True)
-    q = quant_step(vals, uc[0])
-    lo, hi = clip_points(vals, uc)
-    glev, gsig = robust_stats(svals[None, :], q, lo, hi, presorted=True)
-    gmed, grms = float(glev[0]), float(gsig[0])
+    ok = False
+    if vmax - vmin < _MAX_BINS and max(-vmin, vmax) < 2.0**52:
+        # integer data (camera frames): the runs of the sorted sample from a histogram
+        u, c, ok = _kernels().int_runs(vals, vmin, int(vmax - vmin) + 1)
+    if not ok:  # one sort for the step, the clip points and the quantiles
+        u, c = _unique(np.sort(vals), counts=True, presorted=True)
+    q = quant_step(vals, u)
+    lo, hi = clip_points(vals, (u, c))
+    gmed, grms = _runs_stats(u, c, q, lo, hi)
     if not np.isfinite(grms) or grms <= 0:
         grms = float(np.hypot(np.std(vals), q / np.sqrt(12.0)))
         gmed = float(np.mean(vals)) if not np.isfinite(gmed) else gmed
@@ -353,21 +327,19 @@ def estimate_background(
         return Background(gmed, grms, "global", gmed, grms, q)
     if mode == "auto" and box > max(img.shape):
         return Background(gmed, grms, "global", gmed, grms, q)
-    from scipy.ndimage import median_filter
-
     if box < 4:
         raise ValueError(f"background box size must be at least 4 px, got {box}")
 
     def mesh(step=None):
         cells, ny, nx = _box_cells(img, bad, box, step)
-        med, sig = robust_stats(cells, q, lo, hi)
+        cells.sort(axis=1)  # NaN last
+        med, sig = robust_stats(cells, q, lo, hi, presorted=True)
         med, sig = med.reshape(ny, nx), sig.reshape(ny, nx)
         ok = np.isfinite(med) & np.isfinite(sig) & (sig > 0)
         med = _fill(med, ok, gmed)
         sig = _fill(sig, ok, grms)
         if filter_size > 1:
-            med = median_filter(med, size=filter_size, mode="nearest")
-            sig = median_filter(sig, size=filter_size, mode="nearest")
+            med, sig = _median(med, filter_size), _median(sig, filter_size)
         return med, sig
 
     if mode == "auto" and box >= 64 and box % 4 == 0:
@@ -396,9 +368,30 @@ AUTO_MIN_DEV = 0.25
 AUTO_MAX_DEV = 10.0
 
 
+def _median(mesh: np.ndarray, size: int) -> np.ndarray:
+    """scipy.ndimage.median_filter(mesh, size, mode="nearest") (numba for small
+    windows of a finite mesh, the same order statistic)."""
+    if size <= 7 and np.isfinite(mesh).all():
+        return _kernels().median_nearest(np.ascontiguousarray(mesh, dtype=np.float64), int(size))
+    from scipy.ndimage import median_filter
+
+    return median_filter(mesh, size=size, mode="nearest")
+
+
 def _smooth_gradient(med: np.ndarray, sig: np.ndarray, gmed: float) -> bool:
     """``auto`` mode's choice: a smooth sky gradient / vignetting (mesh) rather than
     a flat background (global) or objects larger than a box (global)."""
+    if np.isfinite(sig).all():
+        return bool(
+            _kernels().smooth_gradient(
+                np.ascontiguousarray(med, dtype=np.float64),
+                np.ascontiguousarray(sig, dtype=np.float64),
+                float(gmed),
+                AUTO_MIN_DEV,
+                AUTO_FRACTION,
+                AUTO_MAX_DEV,
+            )
+        )
     with np.errstate(invalid="ignore", divide="ignore"):
         dev = np.abs(med - gmed) / np.nanmedian(sig)
     dev = dev[np.isfinite(dev)]

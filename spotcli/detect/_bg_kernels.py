@@ -1,0 +1,381 @@
+"""numba kernels of the background estimator (spotcli.detect.background): the
+strided subsample and the box samples gathered in one pass, the histogram of an
+integer-valued sample (no sort), and the whole estimator of the module docstring
+(4 clipping rounds, fallbacks, floors) run on the *runs* of a sorted sample:
+distinct values ``u`` with their counts ``c`` and cumulative counts ``cum``.
+
+A sorted sample is a sequence of runs of equal values, and everything the
+estimator reads is a function of the runs: the dequantised value at sorted index
+``t`` in run ``j`` is ``u[j] + q·((t - start_j + 0.5)/c[j] - 0.5)`` (the same
+arithmetic as the former row-wise dequantisation), the clipping windows
+``[#(s < lo), #(s <= hi))`` always begin and end on run boundaries, and the
+fallback mean and variance are count-weighted sums over whole runs. So a
+histogram of integer data gives the same estimate as the sort, up to float
+rounding (the quantile arithmetic is the same; only the fallback sums are in a
+different order).
+
+Import through :func:`spotcli.jit.kernels` (cache set-up)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_SQRT1_2 = 0.7071067811865476
+_INV_SQRT_2PI = 0.3989422804014327
+_MIN_PIX = 16
+
+
+@njit(cache=True)
+def compact(flat, bad, has_bad):
+    """Move the finite (and, with ``has_bad``, not ``bad``) values of ``flat`` to its
+    front, in order; returns their number. Only counts when all of them are kept."""
+    n = 0
+    for i in range(flat.size):
+        n += np.isfinite(flat[i]) and not (has_bad and bad[i])
+    if n == flat.size:
+        return n
+    n = 0
+    for i in range(flat.size):
+        v = flat[i]
+        flat[n] = v
+        n += np.isfinite(v) and not (has_bad and bad[i])
+    return n
+
+
+@njit(cache=True)
+def int_runs(vals, vmin, nbins):
+    """Runs (distinct values, counts) of ``vals`` (min ``vmin``, ``nbins`` = max - min
+    + 1) by a counting pass, no sort; ``ok`` False (and no runs) if a value is not an
+    integer."""
+    counts = np.zeros(nbins, np.int32)
+    for i in range(vals.size):
+        v = vals[i]
+        k = np.int64(v - vmin)
+        if vmin + k != v:
+            return np.empty(0), np.empty(0, np.int64), False
+        counts[k] += 1
+    nu = 0
+    for b in range(nbins):
+        if counts[b]:
+            nu += 1
+    u = np.empty(nu, np.float64)
+    c = np.empty(nu, np.int64)
+    j = 0
+    for b in range(nbins):
+        if counts[b]:
+            u[j] = vmin + b
+            c[j] = counts[b]
+            j += 1
+    return u, c, True
+
+
+@njit(cache=True)
+def box_cells(sub, bad, has_bad, b, ny, nx, out):
+    """background._box_cells into ``out`` (ny·nx, b²) from the strided frame ``sub``
+    (and its mask): the samples of every b×b box (NaN = invalid or outside)."""
+    sh, sw = sub.shape
+    for j in range(ny):
+        for i in range(nx):
+            row = out[j * nx + i]
+            k = 0
+            for rr in range(b):
+                sr = j * b + rr
+                for cc in range(b):
+                    sc = i * b + cc
+                    v = np.nan
+                    if sr < sh and sc < sw:
+                        x = sub[sr, sc]
+                        if np.isfinite(x) and not (has_bad and bad[sr, sc]):
+                            v = x
+                    row[k] = v
+                    k += 1
+    return out
+
+
+@njit(cache=True)
+def median_nearest(a, size):
+    """scipy.ndimage.median_filter(a, size, mode="nearest") of a finite 2-D mesh (the
+    same order statistic: element (size²)//2 of the sorted window)."""
+    h, w = a.shape
+    out = np.empty_like(a)
+    win = np.empty(size * size)
+    lo = size // 2
+    rank = (size * size) // 2
+    for r in range(h):
+        for c in range(w):
+            k = 0
+            for dr in range(-lo, size - lo):
+                rr = min(max(r + dr, 0), h - 1)
+                for dc in range(-lo, size - lo):
+                    win[k] = a[rr, min(max(c + dc, 0), w - 1)]
+                    k += 1
+            for x in range(1, k):  # insertion sort of the small window
+                v = win[x]
+                y = x - 1
+                while y >= 0 and win[y] > v:
+                    win[y + 1] = win[y]
+                    y -= 1
+                win[y + 1] = v
+            out[r, c] = win[rank]
+    return out
+
+
+@njit(cache=True)
+def ndtr(z):
+    """Standard normal CDF (scipy.special.ndtr's formula)."""
+    x = z * _SQRT1_2
+    a = abs(x)
+    if a < _SQRT1_2:
+        return 0.5 + 0.5 * math.erf(x)
+    y = 0.5 * math.erfc(a)
+    return 1.0 - y if x > 0 else y
+
+
+@njit(cache=True, error_model="numpy")
+def ndtri(p):
+    """Inverse of :func:`ndtr` (Newton from 0: monotone convergence, the CDF being
+    convex below 0 and concave above)."""
+    if not p > 0.0:
+        return -np.inf if p == 0.0 else np.nan
+    if not p < 1.0:
+        return np.inf if p == 1.0 else np.nan
+    z = 0.0
+    for _ in range(200):
+        d = (ndtr(z) - p) / (_INV_SQRT_2PI * math.exp(-0.5 * z * z))
+        z -= d
+        if abs(d) <= 1e-16 * max(1.0, abs(z)):
+            break
+    return z
+
+
+@njit(cache=True)
+def _first_run(u, nu, x, strict):
+    """Index of the first run whose value is >= x (``strict``) or > x (branch-free
+    binary search: the clipping rounds run it for every box)."""
+    if nu == 0:
+        return 0
+    base = 0
+    n = nu
+    while n > 1:
+        half = n >> 1
+        v = u[base + half - 1]
+        base = base + half if ((v < x) if strict else (v <= x)) else base
+        n -= half
+    v = u[base]
+    return base + (1 if ((v < x) if strict else (v <= x)) else 0)
+
+
+@njit(cache=True)
+def _count_below(u, cum, nu, x, strict):
+    """Number of sample values < x (``strict``) or <= x, from the runs."""
+    a = _first_run(u, nu, x, strict)
+    return cum[a - 1] if a > 0 else 0
+
+
+@njit(cache=True)
+def _run_of(cum, nu, t):
+    """Index of the run holding sorted index ``t`` (first run with cum > t; nu if none)."""
+    if nu == 0:
+        return 0
+    base = 0
+    n = nu
+    while n > 1:
+        half = n >> 1
+        base = base + half if cum[base + half - 1] <= t else base
+        n -= half
+    return base + (1 if cum[base] <= t else 0)
+
+
+@njit(cache=True)
+def _deq_at(u, c, cum, nu, a, t, q):
+    """Dequantised sorted value at index ``t`` of run ``a``."""
+    if a >= nu:
+        return np.nan
+    if q <= 0:
+        return u[a]
+    j = cum[a - 1] if a > 0 else 0
+    return u[a] + q * ((t - j + 0.5) / c[a] - 0.5)
+
+
+@njit(cache=True)
+def _quantile(u, c, cum, nu, q, n, p, start, kmax):
+    pos = p * (n - 1)
+    top = max(n - 1, 0)
+    if pos < 0:
+        pos = 0.0
+    if pos > top:
+        pos = float(top)
+    i0 = np.int64(math.floor(pos))
+    i1 = min(i0 + 1, top)
+    t = pos - i0
+    t0 = min(start + i0, kmax)
+    t1 = min(start + i1, kmax)
+    a0 = _run_of(cum, nu, t0)
+    a1 = a0 if (a0 >= nu or cum[a0] > t1) else _run_of(cum, nu, t1)
+    a = _deq_at(u, c, cum, nu, a0, t0, q)
+    b = _deq_at(u, c, cum, nu, a1, t1, q)
+    return a * (1 - t) + b * t
+
+
+@njit(cache=True)
+def _window_moments(u, c, cum, nu, start, stop, centre, half, tight):
+    """Count, mean and (n-1) variance of the sample values at sorted indices
+    [start, stop) (whole runs), with ``tight`` only those within ``half`` of ``centre``."""
+    cnt = 0
+    s = 0.0
+    for j in range(nu):
+        j0 = cum[j] - c[j]
+        if j0 < start or cum[j] > stop:
+            continue
+        if tight and not (abs(u[j] - centre) <= half):
+            continue
+        cnt += c[j]
+        s += c[j] * u[j]
+    mu = s / max(cnt, 1)
+    v = 0.0
+    for j in range(nu):
+        j0 = cum[j] - c[j]
+        if j0 < start or cum[j] > stop:
+            continue
+        if tight and not (abs(u[j] - centre) <= half):
+            continue
+        d = u[j] - mu
+        v += c[j] * (d * d)
+    return cnt, mu, v / (max(cnt, 2) - 1)
+
+
+@njit(cache=True)
+def _pz(z_lo, z_hi, f_lo, f_hi, n, tab, r):
+    """(p1, z1, p2, z2, usable) of one round: ``tab[r]`` holds scipy's ndtr(z_lo),
+    ndtri of it, ndtr(max(z1 + 1, z_hi)) and ndtri of that, used whenever the
+    clipped fractions leave those values unchanged (unclipped data)."""
+    nd_lo = tab[r, 0]
+    p1 = max(nd_lo, f_lo + 0.02)
+    if p1 == nd_lo and p1 <= 0.999:
+        z1 = tab[r, 1]
+        nd2 = tab[r, 2]
+    else:
+        z1 = ndtri(min(p1, 0.999))
+        nd2 = ndtr(max(z1 + 1.0, z_hi))
+    p2 = min(nd2, 1.0 - f_hi - 0.02)
+    usable = n >= _MIN_PIX and p2 - p1 >= 0.1
+    if not usable:
+        p2 = min(p1 + 0.1, 0.999)
+        z2 = ndtri(p2)
+    elif p2 == tab[r, 2] and z1 == tab[r, 1]:
+        z2 = tab[r, 3]
+    else:
+        z2 = ndtri(p2)
+    return p1, z1, p2, z2, usable
+
+
+@njit(cache=True)
+def stats_runs(u, c, cum, nu, kmax, q, clip_lo, clip_hi, tab):
+    """Level and σ of one sample given as runs (background.robust_stats for one row;
+    ``kmax``: the row length - 1, where the former quantile index was capped)."""
+    n_fin = cum[nu - 1] if nu > 0 else 0
+    below_clip = _count_below(u, cum, nu, clip_lo, False)
+    below_sat = _count_below(u, cum, nu, clip_hi, True)
+    start = 0
+    stop = n_fin
+    level = np.nan
+    sig = np.nan
+    qfloor = q / math.sqrt(12.0)
+    prev = (-1, -1)
+    for it in range(4):
+        if it:
+            ok = np.isfinite(level) and sig > 0
+            lo = level - 3 * sig if ok else -np.inf
+            hi = level + 3 * sig if ok else np.inf
+            start = _count_below(u, cum, nu, lo, True)
+            stop = _count_below(u, cum, nu, hi, False)
+            if it >= 2 and (start, stop) == prev:
+                break  # rounds >= 1 are a function of the window alone: converged
+            prev = (start, stop)
+        n = max(stop - start, 0)
+        nn = max(n, 1)
+        f_lo = max(below_clip - start, 0) / nn
+        f_hi = max(stop - below_sat, 0) / nn
+        if it == 0:
+            p1, z1, p2, z2, usable = _pz(-1.5, -np.inf, f_lo, f_hi, n, tab, 0)
+        else:
+            p1, z1, p2, z2, usable = _pz(-1.0, 1.0, f_lo, f_hi, n, tab, 1)
+        sg = np.nan
+        lv = np.nan
+        if usable:
+            q1 = _quantile(u, c, cum, nu, q, n, p1, start, kmax)
+            q2 = _quantile(u, c, cum, nu, q, n, p2, start, kmax)
+            sg = (q2 - q1) / (z2 - z1)
+            lv = q1 - sg * z1
+        fb = not usable or not (sg > 0)
+        if fb:
+            cnt, mu, var = _window_moments(u, c, cum, nu, start, stop, 0.0, 0.0, False)
+            if cnt >= 2:
+                lv = mu
+                sg = math.hypot(math.sqrt(var), qfloor)
+            else:
+                lv = np.nan
+                sg = np.nan
+        elif q > 0 and sg < 2 * q and f_lo < 0.02 and f_hi < 0.02:
+            half = max(3 * sg, 1.5 * q)
+            cnt, mu, var = _window_moments(u, c, cum, nu, start, stop, lv, half, True)
+            sg = math.sqrt(var)
+        level, sig = lv, sg
+    if q > 0 and np.isfinite(sig):
+        sig = max(sig, qfloor)
+    return level, sig
+
+
+@njit(cache=True)
+def stats_rows(s, q, clip_lo, clip_hi, tab):
+    """background.robust_stats of every row of the row-sorted ``s`` (finite values
+    first, NaN last)."""
+    m, k = s.shape
+    level = np.empty(m)
+    sig = np.empty(m)
+    u = np.empty(k)
+    c = np.empty(k, np.int64)
+    cum = np.empty(k, np.int64)
+    for i in range(m):
+        row = s[i]
+        nu = 0
+        t = 0
+        while t < k and np.isfinite(row[t]):
+            v = row[t]
+            e = t + 1
+            while e < k and row[e] == v:
+                e += 1
+            u[nu] = v
+            c[nu] = e - t
+            cum[nu] = e
+            nu += 1
+            t = e
+        level[i], sig[i] = stats_runs(u, c, cum, nu, k - 1, q, clip_lo, clip_hi, tab)
+    return level, sig
+
+
+@njit(cache=True, error_model="numpy")
+def smooth_gradient(med, sig, gmed, min_dev, fraction, max_dev):
+    """background._smooth_gradient of a finite mesh: more than ``fraction`` of the
+    boxes off ``gmed`` by > ``min_dev`` median box σ and none by >= ``max_dev``."""
+    s = np.sort(sig.ravel())
+    n = s.size
+    if n == 0:
+        return False
+    ms = s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
+    cnt = 0
+    big = 0
+    dmax = -np.inf
+    for i in range(n):
+        d = abs(med.ravel()[i] - gmed) / ms
+        if not np.isfinite(d):
+            continue
+        cnt += 1
+        big += d > min_dev
+        dmax = max(dmax, d)
+    if cnt < 4:
+        return False
+    return big / cnt > fraction and dmax < max_dev
