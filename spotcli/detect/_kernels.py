@@ -189,3 +189,341 @@ def smooth_subtract(img, lvl, out):
             + k1 * (d[c] - lvl)
             + k0 * (d[c] - lvl)
         )
+
+
+_ABS = np.uint64(0x7FFFFFFFFFFFFFFF)
+
+
+@njit(cache=True)
+def smooth_threshold(img, lvl, t, idx, val, raw):
+    """:func:`smooth_subtract` and ``> t`` in one pass, without the filtered frame:
+    the flat indices (raster order), filtered values and raw values of the pixels
+    above ``t`` go to ``idx``, ``val``, ``raw`` (as many as fit). Returns their
+    number (all of them, also those that did not fit) and the largest ``|value|``
+    bit pattern of ``img`` (>= 0x7FF0... when a pixel is not finite). Same
+    arithmetic as :func:`smooth_subtract`."""
+    h, w = img.shape
+    k0, k1, k2 = 1.0 / 16.0, 2.0 / 16.0, 4.0 / 16.0
+    cap = idx.size
+    row = np.empty(w, np.float64)
+    n = 0
+    mx = np.uint64(0)
+    for r in range(h):
+        a = img[r - 1 if r > 0 else 0]
+        b = img[r]
+        d = img[r + 1 if r < h - 1 else h - 1]
+        bu = b.view(np.uint64)
+        for c in range(w):
+            x = bu[c] & _ABS
+            mx = max(x, mx)
+        cb = 1 if w > 1 else 0
+        row[0] = (
+            k0 * (a[0] - lvl)
+            + k1 * (a[0] - lvl)
+            + k0 * (a[cb] - lvl)
+            + k1 * (b[0] - lvl)
+            + k2 * (b[0] - lvl)
+            + k1 * (b[cb] - lvl)
+            + k0 * (d[0] - lvl)
+            + k1 * (d[0] - lvl)
+            + k0 * (d[cb] - lvl)
+        )
+        for c in range(1, w - 1):
+            row[c] = (
+                k0 * (a[c - 1] - lvl)
+                + k1 * (a[c] - lvl)
+                + k0 * (a[c + 1] - lvl)
+                + k1 * (b[c - 1] - lvl)
+                + k2 * (b[c] - lvl)
+                + k1 * (b[c + 1] - lvl)
+                + k0 * (d[c - 1] - lvl)
+                + k1 * (d[c] - lvl)
+                + k0 * (d[c + 1] - lvl)
+            )
+        c = w - 1
+        ca = c - 1 if c > 0 else 0
+        row[c] = (
+            k0 * (a[ca] - lvl)
+            + k1 * (a[c] - lvl)
+            + k0 * (a[c] - lvl)
+            + k1 * (b[ca] - lvl)
+            + k2 * (b[c] - lvl)
+            + k1 * (b[c] - lvl)
+            + k0 * (d[ca] - lvl)
+            + k1 * (d[c] - lvl)
+            + k0 * (d[c] - lvl)
+        )
+        for c in range(w):
+            if row[c] > t:
+                if n < cap:
+                    idx[n] = r * w + c
+                    val[n] = row[c]
+                    raw[n] = b[c]
+                n += 1
+    return n, mx
+
+
+@njit(cache=True)
+def _find(parent, i):
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+@njit(cache=True)
+def _cmp_row(v32, vi, rstart, rc0, rc1, k0, k1, c):
+    """``vi`` >= the float32 values of the pixels in columns c-1..c+1 of the runs
+    ``k0:k1`` (one row, sorted by column)?"""
+    lo, hi = k0, k1
+    while lo < hi:  # first run ending at or after column c - 1
+        mid = (lo + hi) // 2
+        if rc1[mid] < c - 1:
+            lo = mid + 1
+        else:
+            hi = mid
+    k = lo
+    while k < k1 and rc0[k] <= c + 1:
+        for cc in range(max(c - 1, rc0[k]), min(c + 1, rc1[k]) + 1):
+            if not vi >= v32[rstart[k] + cc - rc0[k]]:
+                return False
+        k += 1
+    return True
+
+
+@njit(cache=True)
+def label_list(idx, val, h, w, tlm):
+    """8-connected components of the pixels ``idx`` (flat indices, raster order, of
+    an (h, w) frame): runs of consecutive pixels, union-find over the runs. Labels
+    1..nlab-1 are numbered as cv2.connectedComponents numbers them (by each
+    component's first 2×2 block in raster order of the blocks). Returns
+    ``(rows, cols, lab, nlab, lm)``: ``lm`` tells the pixels with ``val >= tlm``
+    whose float32 value is >= every 8-neighbour's in the list (a pixel not in the
+    list is below the threshold, hence below every listed one); no pixel with
+    ``tlm`` = +inf."""
+    n = idx.size
+    rows = np.empty(n, np.int64)
+    cols = np.empty(n, np.int64)
+    rid = np.empty(n, np.int64)
+    rrow = np.empty(n, np.int64)  # per run: row, first and last column, first pixel
+    rc0 = np.empty(n, np.int64)
+    rc1 = np.empty(n, np.int64)
+    rstart = np.empty(n, np.int64)
+    rowbase = 0
+    nextrow = 0
+    cur_r = 0
+    nrun = 0
+    last = -2
+    for i in range(n):
+        f = idx[i]
+        newrow = f >= nextrow
+        if newrow:
+            cur_r = f // w
+            rowbase = cur_r * w
+            nextrow = rowbase + w
+        c = f - rowbase
+        rows[i] = cur_r
+        cols[i] = c
+        if f != last + 1 or newrow:  # a new run
+            rrow[nrun] = cur_r
+            rc0[nrun] = c
+            rstart[nrun] = i
+            nrun += 1
+        rc1[nrun - 1] = c
+        rid[i] = nrun - 1
+        last = f
+    # union-find over the runs: a run touches the runs of the row above that overlap
+    # it widened by one column (8-connectivity); parents point to smaller run ids
+    parent = np.arange(nrun)
+    q = 0  # first run of the row above that may touch
+    for k in range(nrun):
+        r = rrow[k]
+        while q < k and (rrow[q] < r - 1 or (rrow[q] == r - 1 and rc1[q] < rc0[k] - 1)):
+            q += 1
+        j = q
+        while j < k and rrow[j] == r - 1 and rc0[j] <= rc1[k] + 1:
+            a = _find(parent, j)
+            b = _find(parent, k)
+            if a < b:
+                parent[b] = a
+            elif b < a:
+                parent[a] = b
+            j += 1
+    nroot = 0
+    for k in range(nrun):  # parent[k] < k for every non-root: one pass flattens
+        if parent[k] == k:
+            nroot += 1
+        else:
+            parent[k] = parent[parent[k]]
+    big = np.int64(1) << 62
+    key = np.full(nrun, big, np.int64)
+    w2 = (w + 1) // 2
+    for k in range(nrun):  # a run's first block is its first pixel's
+        kk = (rrow[k] // 2) * w2 + rc0[k] // 2
+        p = parent[k]
+        if kk < key[p]:
+            key[p] = kk
+    roots = np.empty(nroot, np.int64)
+    rk = np.empty(nroot, np.int64)
+    m = 0
+    for k in range(nrun):
+        if parent[k] == k:
+            roots[m] = k
+            rk[m] = key[k]
+            m += 1
+    order = np.argsort(rk)
+    newid = np.zeros(nrun, np.int64)
+    for t in range(nroot):
+        newid[roots[order[t]]] = t + 1
+    lab = np.empty(n, np.int64)
+    for i in range(n):
+        lab[i] = newid[parent[rid[i]]]
+    # local maxima: left/right in the run, then the runs of the rows above and below
+    lm = np.zeros(n, np.bool_)
+    if tlm == np.inf:
+        return rows, cols, lab, nroot + 1, lm
+    rfirst = np.zeros(h + 3, np.int64)  # runs of row r: rfirst[r + 1] .. rfirst[r + 2]
+    for k in range(nrun):
+        rfirst[rrow[k] + 2] += 1
+    for r in range(1, h + 3):
+        rfirst[r] += rfirst[r - 1]
+    v32 = val.astype(np.float32)
+    for i in range(n):
+        if not val[i] >= tlm:
+            continue
+        vi = v32[i]
+        k = rid[i]
+        c = cols[i]
+        if c > rc0[k] and not vi >= v32[i - 1]:
+            continue
+        if c < rc1[k] and not vi >= v32[i + 1]:
+            continue
+        r = rows[i]
+        if not _cmp_row(v32, vi, rstart, rc0, rc1, rfirst[r], rfirst[r + 1], c):
+            continue
+        if not _cmp_row(v32, vi, rstart, rc0, rc1, rfirst[r + 2], rfirst[r + 3], c):
+            continue
+        lm[i] = True
+    return rows, cols, lab, nroot + 1, lm
+
+
+@njit(cache=True)
+def local_max_image(det, rows, cols):
+    """Per listed pixel: its float32 detection value is >= each 8-neighbour's
+    (coordinates clipped to the frame, as cv2.dilate's replicated border)."""
+    h, w = det.shape
+    n = rows.size
+    lm = np.ones(n, np.bool_)
+    for i in range(n):
+        r, c = rows[i], cols[i]
+        v = np.float32(det[r, c])
+        for dr in range(-1, 2):
+            rr = min(max(r + dr, 0), h - 1)
+            for dc in range(-1, 2):
+                if dr == 0 and dc == 0:
+                    continue
+                cc = min(max(c + dc, 0), w - 1)
+                if not v >= np.float32(det[rr, cc]):
+                    lm[i] = False
+    return lm
+
+
+@njit(cache=True)
+def clean_moments(rows, cols, lab, v, nlab):
+    """_clean's per-label weighted centre and second moments (weights max(v, 0)),
+    summed in list order as np.bincount does; and each label's brightest pixel."""
+    m0 = np.zeros(nlab)
+    sx = np.zeros(nlab)
+    sy = np.zeros(nlab)
+    n = lab.size
+    for i in range(n):
+        lb = lab[i]
+        wv = max(v[i], 0.0)
+        m0[lb] += wv
+        sx[lb] += wv * cols[i]
+        sy[lb] += wv * rows[i]
+    mx = np.empty(nlab)
+    my = np.empty(nlab)
+    for lb in range(nlab):
+        den = max(m0[lb], 1e-300)
+        mx[lb] = sx[lb] / den
+        my[lb] = sy[lb] / den
+    sxx = np.zeros(nlab)
+    syy = np.zeros(nlab)
+    sxy = np.zeros(nlab)
+    for i in range(n):
+        lb = lab[i]
+        wv = max(v[i], 0.0)
+        dx = cols[i] - mx[lb]
+        dy = rows[i] - my[lb]
+        sxx[lb] += wv * dx * dx
+        syy[lb] += wv * dy * dy
+        sxy[lb] += wv * dx * dy
+    for lb in range(nlab):
+        den = max(m0[lb], 1e-300)
+        sxx[lb] /= den
+        syy[lb] /= den
+        sxy[lb] /= den
+    return mx, my, sxx, syy, sxy
+
+
+@njit(cache=True)
+def ball_pairs(cx, cy, reach, px, py):
+    """(i, j) pairs with point j (px, py) within ``reach[i]`` of centre i."""
+    nb, ns = cx.size, px.size
+    cnt = 0
+    for i in range(nb):
+        r2 = reach[i] * reach[i]
+        for j in range(ns):
+            dx = px[j] - cx[i]
+            dy = py[j] - cy[i]
+            if dx * dx + dy * dy <= r2:
+                cnt += 1
+    bi = np.empty(cnt, np.int64)
+    sj = np.empty(cnt, np.int64)
+    k = 0
+    for i in range(nb):
+        r2 = reach[i] * reach[i]
+        for j in range(ns):
+            dx = px[j] - cx[i]
+            dy = py[j] - cy[i]
+            if dx * dx + dy * dy <= r2:
+                bi[k] = i
+                sj[k] = j
+                k += 1
+    return bi, sj
+
+
+@njit(cache=True)
+def object_stats(rows, cols, lab, v, ok, nlab):
+    """_objects in one pass: area, bbox, brightest valid pixel (first in list order;
+    index into the list), flux (valid pixels) per label, and whether any label has a
+    tied brightest value."""
+    area = np.zeros(nlab, np.int64)
+    flux = np.zeros(nlab)
+    best = np.zeros(nlab, np.int64)
+    bkey = np.full(nlab, -np.inf)
+    seen = np.zeros(nlab, np.bool_)
+    n = lab.size
+    for i in range(n):
+        lb = lab[i]
+        area[lb] += 1
+        key = v[i] if ok[i] else -np.inf
+        flux[lb] += v[i] if ok[i] else 0.0
+        if not seen[lb]:
+            seen[lb] = True
+            best[lb] = i
+            bkey[lb] = key
+        elif key > bkey[lb]:
+            best[lb] = i
+            bkey[lb] = key
+    cnt = np.zeros(nlab, np.int64)
+    tie = False
+    for i in range(n):
+        lb = lab[i]
+        key = v[i] if ok[i] else -np.inf
+        if key == bkey[lb] and np.isfinite(key):
+            cnt[lb] += 1
+            if cnt[lb] > 1:
+                tie = True
+    return area, list_bbox(rows, cols, lab, nlab), best, flux, tie

@@ -181,29 +181,48 @@ def detection_image(img, level, bad=None, smooth=True, out=None) -> np.ndarray:
 def _objects(pix, nlab: int, v: np.ndarray, ok: np.ndarray):
     """Per-label (0..nlab-1) area, bbox, brightest valid pixel (row, col) and flux of the
     labelled pixels ``pix = (rows, cols, label)`` (raster order) with values ``v``."""
-    K = kernels()
     rows, cols, lab = pix
-    area = np.bincount(lab, minlength=nlab)
-    bbox = K.list_bbox(rows, cols, lab, nlab)
-    key = np.where(ok, v, -np.inf)
-    first = K.label_argmax(lab, key, nlab)  # brightest pixel, ties: first in raster order
-    if lab.size:
+    area, bbox, first, flux, tie = kernels().object_stats(rows, cols, lab, v, ok, nlab)
+    if not lab.size:  # np.bincount's dtype for an empty list, as before
+        flux = np.bincount(lab, weights=np.where(ok, v, 0.0), minlength=nlab)
+    if tie:
         # Ties (a saturated plateau): the tied pixel nearest the plateau's centroid,
         # not the first in raster order (2+ px off on a saturated star).
+        key = np.where(ok, v, -np.inf)
         top = key[first][lab]
         tied = (key == top) & np.isfinite(key)
         cnt = np.bincount(lab[tied], minlength=nlab)
-        if (cnt > 1).any():
-            cr = np.bincount(lab[tied], weights=rows[tied], minlength=nlab) / np.maximum(cnt, 1)
-            cc = np.bincount(lab[tied], weights=cols[tied], minlength=nlab) / np.maximum(cnt, 1)
-            ti = np.flatnonzero(tied)
-            d2 = (rows[ti] - cr[lab[ti]]) ** 2 + (cols[ti] - cc[lab[ti]]) ** 2
-            o2 = ti[np.argsort(d2, kind="stable")]
-            first[lab[o2][::-1]] = o2[::-1]
+        cr = np.bincount(lab[tied], weights=rows[tied], minlength=nlab) / np.maximum(cnt, 1)
+        cc = np.bincount(lab[tied], weights=cols[tied], minlength=nlab) / np.maximum(cnt, 1)
+        ti = np.flatnonzero(tied)
+        d2 = (rows[ti] - cr[lab[ti]]) ** 2 + (cols[ti] - cc[lab[ti]]) ** 2
+        o2 = ti[np.argsort(d2, kind="stable")]
+        first[lab[o2][::-1]] = o2[::-1]
     pr = rows[first] if lab.size else np.zeros(nlab, np.int64)
     pc = cols[first] if lab.size else np.zeros(nlab, np.int64)
-    flux = np.bincount(lab, weights=np.where(ok, v, 0.0), minlength=nlab)
     return area, bbox, pr, pc, flux
+
+
+def _pixel_lists(labels: np.ndarray):
+    """(rows, cols, label) of the labelled pixels of a label image, raster order."""
+    flat = np.flatnonzero(labels)
+    rows, cols = np.divmod(flat, labels.shape[1])
+    return rows, cols, labels.ravel()[flat].astype(np.int64)
+
+
+def _candidates(dv, lm, plab, nlab, keep, thresh, noise, prow, pcol, smooth):
+    """Components to deblend: >= 2 local maxima rising PROMINENCE filtered-noise σ
+    above the threshold (``lm``: the listed pixels that are local maxima)."""
+    # A branch must rise PROMINENCE filtered-noise σ above a level >= the threshold:
+    # local maxima below that (noise bumps in a star's wings) cannot start one.
+    knoise = KERNEL_NOISE if smooth else 1.0
+    tl = thresh if np.ndim(thresh) == 0 else thresh[prow, pcol]
+    nl = noise if np.ndim(noise) == 0 else noise[prow, pcol]
+    lm = lm & (dv >= tl + PROMINENCE * knoise * nl)
+    nmax = np.bincount(plab[lm], minlength=nlab)
+    cand = keep & (nmax >= 2)
+    cand[0] = False
+    return cand
 
 
 def deblend_components(
@@ -225,35 +244,31 @@ def deblend_components(
     ``labels`` of the component it came from; only components in ``ids`` are kept.
     ``pix``: the labelled pixels (rows, cols, label) in raster order, if known;
     ``inplace``: overwrite ``labels`` (int32) with the result."""
+    nlab = int(labels.max()) + 1 if labels.size else 1
+    if pix is None:
+        pix = _pixel_lists(labels)
+    prow, pcol, plab = pix
+    dv = det[prow, pcol]
+    lm = kernels().local_max_image(det, prow, pcol)
+    newl, root = _deblend_lists(
+        labels.shape, pix, nlab, dv, lm, ids, thresh, noise, nthresh, cont, gain, smooth
+    )
+    out = labels if inplace and labels.dtype == np.int32 else np.zeros(labels.shape, np.int32)
+    out[prow, pcol] = newl
+    return out, root
+
+
+def _deblend_lists(shape, pix, nlab, dv, lm, ids, thresh, noise, nthresh, cont, gain, smooth):
+    """:func:`deblend_components` on the pixel lists: the new id of every listed pixel
+    (0: dropped) and ``root``. ``dv``: detection-image values of the listed pixels,
+    ``lm``: which of them are local maxima (float32, 8-neighbours)."""
     import cv2
 
-    h, w = det.shape
-    nlab = int(labels.max()) + 1 if labels.size else 1
     keep = np.zeros(nlab, bool)
     keep[ids] = True
-    if pix is None:
-        rows, cols = np.nonzero(labels)
-        pix = (rows, cols, labels[rows, cols].astype(np.int64))
     prow, pcol, plab = pix
-    # Candidates: components with >= 2 local maxima of the detection image (compared
-    # in float32 with a replicated border, as cv2.dilate on the float32 image), only
-    # at the labelled pixels.
-    v32 = det[prow, pcol].astype(np.float32)
-    lm = np.ones(prow.size, bool)
-    for dr in (-1, 0, 1):
-        rr = np.clip(prow + dr, 0, h - 1)
-        for dc in (-1, 0, 1):
-            if dr or dc:
-                lm &= v32 >= det[rr, np.clip(pcol + dc, 0, w - 1)].astype(np.float32)
-    # A branch must rise PROMINENCE filtered-noise σ above a level >= the threshold:
-    # local maxima below that (noise bumps in a star's wings) cannot start one.
+    cand = _candidates(dv, lm, plab, nlab, keep, thresh, noise, prow, pcol, smooth)
     knoise = KERNEL_NOISE if smooth else 1.0
-    tl = thresh if np.ndim(thresh) == 0 else thresh[prow, pcol]
-    nl = noise if np.ndim(noise) == 0 else noise[prow, pcol]
-    lm &= det[prow, pcol] >= tl + PROMINENCE * knoise * nl
-    nmax = np.bincount(plab[lm], minlength=nlab)
-    cand = keep & (nmax >= 2)
-    cand[0] = False
     leaf_c = None
     root_of = [0]  # leaf id -> component id
     if cand.any() and nthresh > 1:
@@ -262,20 +277,21 @@ def deblend_components(
         r0, r1, c0, c1 = rr.min(), rr.max() + 1, cc.min(), cc.max() + 1
         reg_c = np.zeros((r1 - r0, c1 - c0), bool)
         reg_c[rr - r0, cc - c0] = True
-        lab_c = labels[r0:r1, c0:c1]
-        det_c = det[r0:r1, c0:c1]
-        t_c = thresh if np.ndim(thresh) == 0 else thresh[r0:r1, c0:c1]
-        n_c = noise if np.ndim(noise) == 0 else noise[r0:r1, c0:c1]
-        sig_c = knoise * np.sqrt(n_c**2 + np.maximum(det_c, 0.0) / max(gain, 1e-12))
+        # the component labels inside the region (every listed pixel there)
+        inreg = (prow >= r0) & (prow < r1) & (pcol >= c0) & (pcol < c1)
+        lab_c = np.zeros(reg_c.shape, np.int64)
+        lab_c[prow[inreg] - r0, pcol[inreg] - c0] = plab[inreg]
         # Per-component peak, threshold at the peak and total flux.
-        lr, lc = rr - r0, cc - c0  # raster order inside the crop, as np.nonzero(reg_c)
-        ll = lab_c[lr, lc]
-        dv = det_c[lr, lc]
+        lr, lc = rr - r0, cc - c0  # raster order inside the crop
+        ll = plab[insel]
+        dv_c = dv[insel]
+        n_c = noise if np.ndim(noise) == 0 else noise[rr, cc]
+        sig_l = knoise * np.sqrt(n_c**2 + np.maximum(dv_c, 0.0) / max(gain, 1e-12))
         peak = np.full(nlab, -np.inf)
-        np.maximum.at(peak, ll, dv)
-        total = np.bincount(ll, weights=dv, minlength=nlab)
+        np.maximum.at(peak, ll, dv_c)
+        total = np.bincount(ll, weights=dv_c, minlength=nlab)
         tt = np.full(nlab, np.inf)
-        tpix = np.broadcast_to(t_c, det_c.shape)[lr, lc]
+        tpix = np.broadcast_to(thresh, (ll.size,)) if np.ndim(thresh) == 0 else thresh[rr, cc]
         np.minimum.at(tt, ll, tpix)
         tt = np.where(np.isfinite(tt), np.maximum(tt, 1e-12), 1.0)
         logr = np.log(np.maximum(peak, tt) / tt)
@@ -286,16 +302,16 @@ def deblend_components(
         lut = np.zeros(nlab, np.int64)
         lut[cid] = np.arange(1, cid.size + 1)
         root_of = [0, *cid.tolist()]
-        o = np.argsort(-dv, kind="stable")
-        lr, lc, ll, dv = lr[o], lc[o], ll[o], dv[o]
+        o = np.argsort(-dv_c, kind="stable")
+        lr, lc, ll, dvs = lr[o], lc[o], ll[o], dv_c[o]
         levtab = tt[:, None] * np.exp(logr[:, None] * (np.arange(int(nthresh)) / nthresh))
-        sig1 = sig_c[lr, lc]
+        sig1 = np.broadcast_to(sig_l, (o.size,))[o]
         leaf_all = lut[ll]
         act = np.arange(lr.size)  # pixels above the previous level (levels only rise)
         above = np.zeros(reg_c.shape, np.uint8)
         for i in range(1, int(nthresh)):
             lev_a = levtab[ll[act], i]
-            keep_a = dv[act] > lev_a
+            keep_a = dvs[act] > lev_a
             above[lr[act], lc[act]] = keep_a
             act, lev_a = act[keep_a], lev_a[keep_a]
             if act.size < 2:
@@ -305,7 +321,7 @@ def deblend_components(
                 continue
             s1 = sub[lr[act], lc[act]]
             area = np.bincount(s1, minlength=ns)
-            flux = np.bincount(s1, weights=dv[act], minlength=ns)
+            flux = np.bincount(s1, weights=dvs[act], minlength=ns)
             first = np.zeros(ns, np.int64)
             pos = np.arange(act.size)
             first[s1[::-1]] = pos[::-1]  # last write wins: the brightest pixel of each branch
@@ -315,7 +331,7 @@ def deblend_components(
             signif = (
                 (area[1:] >= BRANCH_AREA)
                 & (flux[1:] >= cont * total[comp])
-                & (dv[act[pk]] - lev_a[pk] >= PROMINENCE * sig1[act[pk]])
+                & (dvs[act[pk]] - lev_a[pk] >= PROMINENCE * sig1[act[pk]])
                 & (parent_leaf > 0)
             )
             cnt = np.bincount(parent_leaf[signif], minlength=len(root_of))
@@ -365,49 +381,38 @@ def deblend_components(
     newid = np.arange(1, m + 1, dtype=np.int32)
     leaf_lut[kind[kind > 0]] = newid[kind > 0]
     comp_lut[-kind[kind < 0]] = newid[kind < 0]
-    # ``inplace``: relabel the caller's int32 label image itself (every labelled pixel
-    # is in the list, so this equals a fresh image; a fresh one costs its page faults)
-    out = labels if inplace and labels.dtype == np.int32 else np.zeros(labels.shape, np.int32)
-    out[prow, pcol] = comp_lut[plab]  # split components map to 0 here ...
+    newl = comp_lut[plab]  # split components map to 0 here ...
     if used.size:  # ... and their pixels take their leaf's id
-        sub = out[r0:r1, c0:c1]
-        sub[leaf_c > 0] = leaf_lut[leaf_c[leaf_c > 0]]
-    return out, np.concatenate([[0], roots])
+        lv = leaf_c[rr - r0, cc - c0]
+        newl[insel] = np.where(lv > 0, leaf_lut[lv], newl[insel])
+    return newl, np.concatenate([[0], roots])
 
 
-def _clean(det, labels, nlab, ids, area, t, pix) -> np.ndarray:
-    """Drop faint components explained by the wing of a large one (module docstring)."""
+def _clean(dv, nlab, ids, area, t, pix) -> np.ndarray:
+    """Drop faint components explained by the wing of a large one (module docstring).
+    ``dv``: detection-image values of the labelled pixels ``pix``."""
     big = ids[area[ids - 1] >= CLEAN_AREA]
     small = ids  # any component 10x smaller and fainter than a big one nearby
     if big.size == 0 or ids.size < 2:
         return ids
     K = kernels()
     rows, cols, lab = pix
-    v = det[rows, cols]
-    wv = np.maximum(v, 0.0)
-    m0 = np.bincount(lab, weights=wv, minlength=nlab)
-    mx = np.bincount(lab, weights=wv * cols, minlength=nlab) / np.maximum(m0, 1e-300)
-    my = np.bincount(lab, weights=wv * rows, minlength=nlab) / np.maximum(m0, 1e-300)
-    dx, dy = cols - mx[lab], rows - my[lab]
-    sxx = np.bincount(lab, weights=wv * dx * dx, minlength=nlab) / np.maximum(m0, 1e-300)
-    syy = np.bincount(lab, weights=wv * dy * dy, minlength=nlab) / np.maximum(m0, 1e-300)
-    sxy = np.bincount(lab, weights=wv * dx * dy, minlength=nlab) / np.maximum(m0, 1e-300)
+    v = dv
+    mx, my, sxx, syy, sxy = K.clean_moments(rows, cols, lab, v, nlab)
     first = K.label_argmax(lab, v, nlab)[1:]  # each label's brightest pixel
     pr, pc = rows[first], cols[first]
     pk = np.concatenate([[-np.inf], v[first]])
     tp = t if np.ndim(t) == 0 else t[pr, pc]
     tp = np.broadcast_to(tp, pr.shape)
     drop = np.zeros(nlab, bool)
-    from scipy.spatial import cKDTree
-
     # (big, small) pairs within 6 wing σ of the big component's centre
     reach = 6.0 * np.sqrt(CLEAN_INFLATE * np.maximum(sxx[big], syy[big]))
-    tree = cKDTree(np.c_[pc[small - 1], pr[small - 1]].astype(np.float64))
-    hits = tree.query_ball_point(np.c_[mx[big], my[big]], reach)
-    bi = np.repeat(big, [len(h) for h in hits])
-    if bi.size == 0:
+    px = pc[small - 1].astype(np.float64)
+    py = pr[small - 1].astype(np.float64)
+    bj, sj = K.ball_pairs(mx[big], my[big], reach, px, py)
+    if bj.size == 0:
         return ids
-    si = small[np.concatenate([np.asarray(h, dtype=np.int64) for h in hits])]
+    bi, si = big[bj], small[sj]
     a, b, d = (CLEAN_INFLATE * q[bi] for q in (sxx, sxy, syy))
     det2 = a * d - b * b
     ex = pc[si - 1] - mx[bi]
@@ -419,6 +424,43 @@ def _clean(det, labels, nlab, ids, area, t, pix) -> np.ndarray:
     hit &= pk[si] - wing < tp[si - 1]
     drop[si[hit]] = True
     return ids[~drop[ids]]
+
+
+#: initial length of the fused pass's pixel lists, as a fraction of the frame
+_LIST_FRACTION = 32
+
+
+def _fast_list(img, level, t):
+    """The pixels above ``t`` of the smoothed ``img - level`` (scalar level and
+    threshold, no bad pixels) without a full-frame detection image: flat indices,
+    detection and raw values (views of per-thread scratch() lists: they must not
+    leave :func:`detect`); None when a pixel is not finite or the frame's sum is
+    (then detection_image's general path, as before)."""
+    img = np.ascontiguousarray(img)
+    cap = max(1024, img.size // _LIST_FRACTION)
+    K = kernels()
+    while True:
+        bufs = [
+            scratch(f"list_{k}", (cap,), dt)
+            for k, dt in (("i", np.int64), ("d", float), ("r", float))
+        ]
+        n, mx = K.smooth_threshold(img, float(level), float(t), *bufs)
+        if n <= cap:
+            break
+        cap = n
+    if mx >= np.uint64(0x7FF0000000000000):  # a NaN or inf pixel: the sum is not finite
+        return None
+    amax = float(np.array([mx], np.uint64).view(np.float64)[0])
+    if amax * img.size > 1e307 and not np.isfinite(img.sum()):  # the sum overflows
+        return None
+    return tuple(b[:n] for b in bufs)
+
+
+def _gather(a: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """``a`` at the flat indices ``flat`` (C order)."""
+    if a.flags.c_contiguous:
+        return a.reshape(-1)[flat]
+    return a[np.divmod(flat, a.shape[1])]
 
 
 def detect(
@@ -437,23 +479,38 @@ def detect(
     gain: float = 1.0,
 ) -> Detection:
     """Pixels of the detection image above ``threshold·rms`` (or ``threshold_adu``),
-    grouped by ``cv2.connectedComponentsWithStats`` (8-connected), filtered by area
-    and deblended (module docstring). ``bad`` pixels never set a peak or a flux."""
-    import cv2
+    grouped in 8-connected components (numbered as ``cv2.connectedComponents``
+    numbers them), filtered by area and deblended (module docstring). ``bad``
+    pixels never set a peak or a flux.
 
+    Everything after the threshold works on the list of pixels above it (raster
+    order). In the common case (smoothing, no bad pixels, scalar level and
+    threshold, finite frame) one numba pass filters and thresholds the frame
+    without writing a full-frame detection image; components are a union-find over
+    the list."""
+    K = kernels()
     h, w = img.shape
     img = np.asarray(img, dtype=np.float64)
     level, rms = background.level, background.rms
     t = threshold_adu if threshold_adu is not None else threshold * rms
-    det = detection_image(img, level, bad, smooth, out=scratch("det", img.shape, np.float64))
-    above = np.greater(det, t, out=scratch("above", img.shape, bool))
-    binary = above.view(np.uint8)
-    # Labels without OpenCV's stats pass (6 ms of 1 Mpx): area and pixel lists from
-    # the labelled pixels only; every later step works on these lists.
-    nlab, labels = cv2.connectedComponents(binary, connectivity=8, ltype=cv2.CV_32S)
-    flat = flat_nonzero(binary)
-    prow, pcol = np.divmod(flat, w)
-    plab = labels.ravel()[flat].astype(np.int64)
+    fast = None
+    if smooth and bad is None and np.ndim(level) == 0 and np.ndim(t) == 0 and img.size:
+        fast = _fast_list(img, level, t)
+    if fast is not None:
+        flat, dv, iv = fast
+        det = None
+    else:
+        det = detection_image(img, level, bad, smooth, out=scratch("det", img.shape, np.float64))
+        above = np.greater(det, t, out=scratch("above", img.shape, bool))
+        flat = flat_nonzero(above.view(np.uint8))
+        dv = _gather(det, flat)
+        iv = _gather(img, flat)
+    # Components, and for the fused pass the local maxima among the listed pixels
+    # that may start a branch (_candidates; without a detection image: scalars only).
+    tlm = np.inf
+    if det is None and deblend and np.ndim(rms) == 0:
+        tlm = t + PROMINENCE * (KERNEL_NOISE if smooth else 1.0) * rms
+    prow, pcol, plab, nlab, lm = K.label_list(flat, dv, h, w, float(tlm))
     area = np.bincount(plab, minlength=nlab)[1:]
     pix = (prow, pcol, plab)
     keep = area >= min_area
@@ -470,33 +527,39 @@ def detect(
             " uneven; try a higher --threshold, --threshold-adu or --background mesh"
         )
     if ids.size > 1:
-        ids = _clean(det, labels, nlab, ids, area, t, pix)
+        ids = _clean(dv, nlab, ids, area, t, pix)
     if deblend and ids.size:
-        labels, root = deblend_components(
-            det,
-            labels,
+        if det is None and tlm == np.inf:  # the fused pass with a noise map
+            det = detection_image(img, level, bad, smooth)
+        if det is not None:
+            lm = K.local_max_image(det, prow, pcol)
+        keepl, root = _deblend_lists(
+            (h, w),
+            pix,
+            nlab,
+            dv,
+            lm,
             ids,
             t,
             rms,
             deblend_nthresh,
             deblend_cont,
-            min_area,
             gain,
             smooth,
-            pix,
-            inplace=True,
         )
         nobj = root.size
         obj = np.arange(1, nobj)
     else:
+        keepl = plab.astype(np.int32)  # every component, as the label image had them
         root = np.arange(nlab)
         nobj = nlab
         obj = ids
-    keepl = labels[prow, pcol]
+    labels = np.zeros((h, w), np.int32)
+    labels.reshape(-1)[flat] = keepl
     sel = keepl > 0
     rows, cols, lab = prow[sel], pcol[sel], keepl[sel].astype(np.int64)
     lv = level if np.ndim(level) == 0 else level[rows, cols]
-    iv = img[rows, cols]
+    iv = iv[sel]
     okv = np.isfinite(iv) if bad is None else np.isfinite(iv) & ~bad[rows, cols]
     oarea, bbox, pr, pc, flux = _objects((rows, cols, lab), nobj, iv - lv, okv)
     bbox = bbox[obj].astype(np.int64)
