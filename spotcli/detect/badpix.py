@@ -36,12 +36,46 @@ which the median test leaves to detection's area and shape cuts).
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 #: neighbour/centre ratio of a pixel-integrated Gaussian, σ = 0.25 px, centred
 RHO_MIN = 0.024
 #: a dead pixel's signal above the background is below this fraction of its 3×3 median's
 DEAD_RATIO = 0.5
+
+
+_MARK = threading.local()
+
+
+def _kernels():
+    """spotcli.detect._badpix_kernels, imported once through spotcli.jit."""
+    global _K
+    if _K is None:
+        from spotcli import jit
+
+        kk = jit.kernels("spotcli.detect._badpix_kernels")
+        jit.announce("hot-pixel detection", kk.run)
+        _K = kk
+    return _K
+
+
+_K = None
+
+
+def _mark(shape) -> np.ndarray:
+    """A per-thread (H, W) uint8 array that is all zero between calls (the kernels
+    clear what they set before they return)."""
+    cache = getattr(_MARK, "arrays", None)
+    if cache is None:
+        cache = _MARK.arrays = {}
+    a = cache.get(shape)
+    if a is None:
+        if len(cache) > 4:
+            cache.clear()
+        a = cache[shape] = np.zeros(shape, np.uint8)
+    return a
 
 
 def find_bad_pixels(
@@ -54,7 +88,66 @@ def find_bad_pixels(
 ) -> np.ndarray:
     """(H, W) bool: hot/dead single-pixel outliers (see module docstring).
     ``level``/``rms``: background scalar or map; ``bad``: pixels already known bad
-    (``--mask``, NaN), which are neither tested nor used as neighbours."""
+    (``--mask``, NaN), which are neither tested nor used as neighbours.
+
+    Only pixels with a value outside ``level ± k·σ/2`` in their 3×3 can fail the
+    3×3 median test (spotcli.detect._badpix_kernels): those few % of the frame are
+    tested, in the float32 arithmetic of :func:`reference_bad_pixels` (same mask)."""
+    from spotcli.detect.components import scratch
+
+    img = np.asarray(img, dtype=np.float64)
+    h, w = img.shape
+    lvl = np.asarray(level, dtype=np.float32)
+    rms2 = np.asarray(rms, dtype=np.float32) ** 2
+    floor = k * np.sqrt(rms2)
+    g = max(float(gain), 1e-12)
+
+    def usable(a):
+        return a.ndim == 0 or a.shape == (h, w)
+
+    if (
+        h < 2
+        or w < 2
+        or not (usable(lvl) and usable(rms2))
+        or floor.dtype != np.float32
+        or (bad is not None and (bad.dtype != np.bool_ or bad.shape != (h, w)))
+        or (lvl.ndim == 0 and not np.isfinite(lvl))
+        or (floor.ndim == 0 and not np.isfinite(floor))
+    ):
+        return reference_bad_pixels(img, level, rms, bad, k, gain)
+    K = _kernels()
+    img = np.ascontiguousarray(img)
+    lvl2 = np.ascontiguousarray(lvl.reshape(1, 1) if lvl.ndim == 0 else lvl)
+    rms22 = np.ascontiguousarray(rms2.reshape(1, 1) if rms2.ndim == 0 else rms2)
+    floor2 = np.ascontiguousarray(floor.reshape(1, 1) if floor.ndim == 0 else floor)
+    bad2 = np.ascontiguousarray(bad) if bad is not None else np.zeros((1, 1), bool)
+    if h * w >= 1 << 30:  # flat indices (×2) in int32
+        return reference_bad_pixels(img, level, rms, bad, k, gain)
+    mark = _mark((h, w))
+    f4 = np.float32
+    out = np.zeros((h, w), bool)
+    nf = K.run(
+        img, lvl2, rms22, floor2, bad2, f4(k), f4(g), f4(RHO_MIN), f4(DEAD_RATIO), mark,
+        scratch("bp_refv", (h, w), f4), scratch("bp_l1", (h * w,), np.int32),
+        scratch("bp_c2", (h * w,), np.int32), out,
+    )  # fmt: skip
+    if nf < 0:
+        return reference_bad_pixels(img, level, rms, bad, k, gain)
+    return out
+
+
+def reference_bad_pixels(
+    img: np.ndarray,
+    level,
+    rms,
+    bad: np.ndarray | None = None,
+    k: float = 6.0,
+    gain: float = 1.0,
+) -> np.ndarray:
+    """:func:`find_bad_pixels` with OpenCV and numpy on the whole frame (the
+    implementation before issue 10's speed work; the same mask). Used for the inputs
+    the sparse kernels leave out: a non-finite level or noise, values beyond float32,
+    frames narrower than 2 pixels, a non-float32 ``k``."""
     import cv2
 
     from spotcli.detect.components import flat_nonzero, kernels, scratch

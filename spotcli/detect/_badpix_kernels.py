@@ -1,0 +1,331 @@
+"""numba kernels of the hot/dead pixel test (spotcli.detect.badpix): the 3×3 median
+test on the few pixels whose neighbourhood leaves the background band, in the
+float32 arithmetic of the OpenCV/numpy implementation it replaces (bit-identical
+mask; issue 10 speed).
+
+Why only those pixels: a pixel is a candidate when ``|v - m| > F`` (``m`` its 3×3
+median, centre included; ``F = k·σ`` at the pixel, a float32). If all 9 values of
+its neighbourhood lie within ``F/2`` of the pixel's level ``b``, then ``v`` and
+``m`` (one of the 9) do too, ``|v - m| <= F`` exactly, and the float32 rounding of
+``v - m`` cannot exceed the float32 ``F``: never a candidate. The band test below
+uses a slightly smaller half-width (covering the float64 -> float32 rounding of
+the pixel values), so it only ever sends extra pixels to the exact test.
+
+Import through :func:`spotcli.jit.kernels` (cache set-up)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+#: relative slack of the band half-width (float32 rounding of values and level)
+_SLACK = 1e-6
+#: bits of the (H, W) uint8 mark array (all zero between calls)
+OUTLIER = 1  #: a first-pass outlier: the second pass sees its median (refv)
+LISTED2 = 2  #: in the second pass's candidate list
+
+
+@njit(cache=True)
+def _med9(p0, p1, p2, p3, p4, p5, p6, p7, p8):
+    """Median of 9 values (no NaN): the 19-exchange network of Paeth/Devillard."""
+    p1, p2 = min(p1, p2), max(p1, p2)
+    p4, p5 = min(p4, p5), max(p4, p5)
+    p7, p8 = min(p7, p8), max(p7, p8)
+    p0, p1 = min(p0, p1), max(p0, p1)
+    p3, p4 = min(p3, p4), max(p3, p4)
+    p6, p7 = min(p6, p7), max(p6, p7)
+    p1, p2 = min(p1, p2), max(p1, p2)
+    p4, p5 = min(p4, p5), max(p4, p5)
+    p7, p8 = min(p7, p8), max(p7, p8)
+    p3 = max(p0, p3)
+    p5 = min(p5, p8)
+    p4, p7 = min(p4, p7), max(p4, p7)
+    p6 = max(p3, p6)
+    p4 = max(p1, p4)
+    p2 = min(p2, p5)
+    p4 = min(p4, p7)
+    p4, p2 = min(p4, p2), max(p4, p2)
+    p4 = max(p6, p4)
+    return min(p4, p2)
+
+
+@njit(cache=True)
+def _test(v, a0, a1, a2, a3, a4, a5, a6, a7, a8, fl, lv, s2, k, g, rho, dr):
+    """(state, median) of one pixel: state 0 when ``|v - m| <= floor``, 1 a
+    candidate that passes, 2 hot or dead (float32, as numpy/OpenCV computed it)."""
+    zero = np.float32(0.0)
+    half = np.float32(0.5)
+    m = _med9(a0, a1, a2, a3, a4, a5, a6, a7, a8)
+    if not abs(v - m) > fl:
+        return 0, m
+    ex_v = v - lv
+    sig_v = np.sqrt(s2 + max(ex_v, zero) / g)
+    sig_m = np.sqrt(s2 + max(m - lv, zero) / g)
+    mean2 = min(half * (a3 + a5), half * (a1 + a7)) - lv
+    nbmax = max(max(max(a0, a1), max(a2, a3)), max(max(a5, a6), max(a7, a8)))
+    hot = v - m > k * sig_v and mean2 < rho * ex_v - half * np.sqrt(s2) and v >= nbmax
+    dead = m - v > k * sig_m and v - lv < dr * (m - lv)
+    return (2 if (hot or dead) else 1), m
+
+
+@njit(cache=True)
+def _second(img, lvl, rms2, floor, bad, refv, mark, c2, n2, k, g, rho, dr, out):
+    """The second pass on ``c2[:n2]``: neighbours from the first pass's cleaned frame
+    (OUTLIER pixels replaced by ``refv``), the value tested from the filled frame;
+    sets ``out`` where hot or dead. The loads are written out (a helper taking
+    arrays costs more than the test)."""
+    h, w = img.shape
+    hasbad = bad.shape[0] > 1
+    lmap = lvl.shape[0] > 1
+    lv0 = lvl[0, 0]
+    for i in range(n2):
+        q = c2[i]
+        r = q // w
+        c = q - r * w
+        rm = r - 1 if r > 0 else 1  # numpy 'reflect' = OpenCV BORDER_REFLECT_101
+        rp = r + 1 if r < h - 1 else h - 2
+        cm = c - 1 if c > 0 else 1
+        cp = c + 1 if c < w - 1 else w - 2
+        x = img[rm, cm]
+        if not np.isfinite(x) or (hasbad and bad[rm, cm]):
+            a0 = lvl[rm, cm] if lmap else lv0
+        else:
+            a0 = np.float32(x)
+        if mark[rm, cm] & OUTLIER:
+            a0 = refv[rm, cm]
+        x = img[rm, c]
+        if not np.isfinite(x) or (hasbad and bad[rm, c]):
+            a1 = lvl[rm, c] if lmap else lv0
+        else:
+            a1 = np.float32(x)
+        if mark[rm, c] & OUTLIER:
+            a1 = refv[rm, c]
+        x = img[rm, cp]
+        if not np.isfinite(x) or (hasbad and bad[rm, cp]):
+            a2 = lvl[rm, cp] if lmap else lv0
+        else:
+            a2 = np.float32(x)
+        if mark[rm, cp] & OUTLIER:
+            a2 = refv[rm, cp]
+        x = img[r, cm]
+        if not np.isfinite(x) or (hasbad and bad[r, cm]):
+            a3 = lvl[r, cm] if lmap else lv0
+        else:
+            a3 = np.float32(x)
+        if mark[r, cm] & OUTLIER:
+            a3 = refv[r, cm]
+        x = img[r, c]
+        if not np.isfinite(x) or (hasbad and bad[r, c]):
+            a4 = lvl[r, c] if lmap else lv0
+        else:
+            a4 = np.float32(x)
+        if mark[r, c] & OUTLIER:
+            a4 = refv[r, c]
+        x = img[r, cp]
+        if not np.isfinite(x) or (hasbad and bad[r, cp]):
+            a5 = lvl[r, cp] if lmap else lv0
+        else:
+            a5 = np.float32(x)
+        if mark[r, cp] & OUTLIER:
+            a5 = refv[r, cp]
+        x = img[rp, cm]
+        if not np.isfinite(x) or (hasbad and bad[rp, cm]):
+            a6 = lvl[rp, cm] if lmap else lv0
+        else:
+            a6 = np.float32(x)
+        if mark[rp, cm] & OUTLIER:
+            a6 = refv[rp, cm]
+        x = img[rp, c]
+        if not np.isfinite(x) or (hasbad and bad[rp, c]):
+            a7 = lvl[rp, c] if lmap else lv0
+        else:
+            a7 = np.float32(x)
+        if mark[rp, c] & OUTLIER:
+            a7 = refv[rp, c]
+        x = img[rp, cp]
+        if not np.isfinite(x) or (hasbad and bad[rp, cp]):
+            a8 = lvl[rp, cp] if lmap else lv0
+        else:
+            a8 = np.float32(x)
+        if mark[rp, cp] & OUTLIER:
+            a8 = refv[rp, cp]
+        v = a4
+        x = img[r, c]
+        ok = np.isfinite(x) and not (hasbad and bad[r, c])
+        if mark[r, c] & OUTLIER:
+            v = np.float32(x) if ok else (lvl[r, c] if lmap else lv0)
+        fl = floor[r, c] if floor.shape[0] > 1 else floor[0, 0]
+        lv = lvl[r, c] if lmap else lv0
+        s2 = rms2[r, c] if rms2.shape[0] > 1 else rms2[0, 0]
+        st, _ = _test(v, a0, a1, a2, a3, a4, a5, a6, a7, a8, fl, lv, s2, k, g, rho, dr)
+        # NaN/--mask pixels are not tested (nor values beyond float32)
+        if st == 2 and ok and np.isfinite(np.float32(x)):
+            out[r, c] = True
+
+
+@njit(cache=True)
+def _prep(img, lvl, floor, bad, j, F, HI, LO, t, lv):
+    """Row ``j`` of the filled frame into ``F`` (float32) and, with a scalar level,
+    its excursions above/below the band ``|filled - lv| <= t`` into ``HI``/``LO``.
+    Returns False when a value is not finite in float32 (or a level/floor map
+    value is not finite): the caller falls back."""
+    w = img.shape[1]
+    hasbad = bad.shape[0] > 1
+    lmap = lvl.shape[0] > 1
+    fmap = floor.shape[0] > 1
+    lv0 = lvl[0, 0]
+    nf = 0
+    if not lmap and not fmap:
+        for c in range(w):  # branch-free: vectorises
+            x = img[j, c]
+            f = np.float32(x)
+            okx = x - x == 0.0
+            if hasbad:
+                okx = okx and not bad[j, c]
+            fv = f if okx else lv0
+            nf += not fv - fv == 0.0
+            d = np.float64(fv) - lv
+            F[c] = fv
+            HI[c] = d > t
+            LO[c] = d < -t
+    else:
+        for c in range(w):
+            x = img[j, c]
+            lq = lvl[j, c] if lmap else lv0
+            fq = floor[j, c] if fmap else floor[0, 0]
+            okx = x - x == 0.0
+            if hasbad:
+                okx = okx and not bad[j, c]
+            fv = np.float32(x) if okx else lq
+            nf += not (fv - fv == 0.0 and lq - lq == 0.0 and fq - fq == 0.0)
+            F[c] = fv
+    return nf == 0
+
+
+@njit(cache=True)
+def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, c2, out):
+    """Both passes of the reference test; sets ``out``. Rows are streamed: the
+    filled rows and their band excursions live in 3-row rings, the first pass
+    judges, row by row, only the pixels that can fail (see the module docstring:
+    scalar level/floor: a value outside the band or >= 5 of the 9 values of the
+    3×3, with reflect-101 repeats, above the band, or >= 5 below; maps: any of
+    the 9 outside the pixel's own band). ``mark``: (H, W) uint8, all zero, left
+    so; ``refv``: (H, W) float32, ``l1``/``c2``: (H·W,) int32 work space. Returns
+    -1 for the inputs left to the reference code, else the number of first-pass
+    outliers."""
+    h, w = img.shape
+    lmap = lvl.shape[0] > 1
+    fmap = floor.shape[0] > 1
+    smap = rms2.shape[0] > 1
+    scal = not lmap and not fmap
+    lv = np.float64(lvl[0, 0])
+    big = 0.5 * np.float64(floor[0, 0])
+    t = big - _SLACK * (abs(lv) + big)
+    wp = ((w + 7) // 8) * 8
+    F = np.empty((3, w), np.float32)
+    HI = np.zeros((3, w), np.uint8)
+    LO = np.zeros((3, w), np.uint8)
+    MX = np.empty((3, w), np.float32)
+    MN = np.empty((3, w), np.float32)
+    vh = np.empty(w, np.uint8)
+    vl = np.empty(w, np.uint8)
+    cand = np.zeros(wp, np.uint8)
+    cw = cand.view(np.uint64)
+    n1 = 0
+    nf = 0
+    for r in range(h):
+        for j in range(0 if r == 0 else r + 1, min(r + 2, h)):
+            s = j % 3
+            if not _prep(img, lvl, floor, bad, j, F[s], HI[s], LO[s], t, lv):
+                for i in range(n1):  # leave mark all zero
+                    q = l1[i] >> 1
+                    mark[q // w, q % w] = 0
+                return -1
+            if not scal:
+                fr = F[s]
+                mx = MX[s]
+                mn = MN[s]
+                for c in range(w):
+                    a = fr[c - 1 if c > 0 else 1]
+                    b = fr[c]
+                    d = fr[c + 1 if c < w - 1 else w - 2]
+                    mx[c] = max(max(a, b), d)
+                    mn[c] = min(min(a, b), d)
+        sm = (r - 1 if r > 0 else 1) % 3
+        s0 = r % 3
+        sp = (r + 1 if r < h - 1 else h - 2) % 3
+        if scal:
+            hm, h0, hp = HI[sm], HI[s0], HI[sp]
+            lm, l0, lp = LO[sm], LO[s0], LO[sp]
+            for c in range(w):  # vertical counts (reflected rows repeat)
+                vh[c] = hm[c] + h0[c] + hp[c]
+                vl[c] = lm[c] + l0[c] + lp[c]
+            for c in range(1, w - 1):
+                nh = vh[c - 1] + vh[c] + vh[c + 1]
+                nl = vl[c - 1] + vl[c] + vl[c + 1]
+                cand[c] = h0[c] | l0[c] | (nh >= 5) | (nl >= 5)
+            for c in (0, w - 1):
+                o = 1 if c == 0 else w - 2
+                nh = vh[o] + vh[c] + vh[o]
+                nl = vl[o] + vl[c] + vl[o]
+                cand[c] = h0[c] | l0[c] | (nh >= 5) | (nl >= 5)
+        else:
+            for c in range(w):
+                hi = np.float64(max(max(MX[sm, c], MX[s0, c]), MX[sp, c]))
+                lo = np.float64(min(min(MN[sm, c], MN[s0, c]), MN[sp, c]))
+                lq = np.float64(lvl[r, c] if lmap else lvl[0, 0])
+                bq = 0.5 * np.float64(floor[r, c] if fmap else floor[0, 0])
+                tq = bq - _SLACK * (abs(lq) + bq)
+                cand[c] = (hi - lq > tq) | (lq - lo > tq)
+        fm, f0, fp = F[sm], F[s0], F[sp]
+        for jw in range(wp // 8):
+            if not cw[jw]:
+                continue
+            for c in range(8 * jw, min(8 * jw + 8, w)):
+                if not cand[c]:
+                    continue
+                cm = c - 1 if c > 0 else 1
+                cp = c + 1 if c < w - 1 else w - 2
+                fl = floor[r, c] if fmap else floor[0, 0]
+                lq = lvl[r, c] if lmap else lvl[0, 0]
+                s2 = rms2[r, c] if smap else rms2[0, 0]
+                st, m = _test(
+                    f0[c], fm[cm], fm[c], fm[cp], f0[cm], f0[c], f0[cp], fp[cm], fp[c], fp[cp],
+                    fl, lq, s2, k, g, rho, dr,
+                )  # fmt: skip
+                if st:
+                    q = r * w + c
+                    l1[n1] = 2 * q + (st == 2)
+                    n1 += 1
+                    if st == 2:
+                        mark[r, c] = OUTLIER
+                        refv[r, c] = m
+                        nf += 1
+    if nf == 0:
+        return 0
+    # second pass: a pixel without a first-pass outlier in its 3×3 sees the same
+    # neighbourhood as in the first: only the first pass's candidates (|v - m| >
+    # floor) and the outliers' 3×3 can be outliers now
+    n2 = 0
+    for i in range(n1):
+        e = l1[i]
+        q = e >> 1
+        r = q // w
+        c = q - r * w
+        if not mark[r, c] & LISTED2:
+            mark[r, c] |= LISTED2
+            c2[n2] = q
+            n2 += 1
+        if e & 1:
+            for rr in range(max(r - 1, 0), min(r + 2, h)):
+                for cc in range(max(c - 1, 0), min(c + 2, w)):
+                    if not mark[rr, cc] & LISTED2:
+                        mark[rr, cc] |= LISTED2
+                        c2[n2] = rr * w + cc
+                        n2 += 1
+    _second(img, lvl, rms2, floor, bad, refv, mark, c2, n2, k, g, rho, dr, out)
+    for i in range(n2):
+        q = c2[i]
+        r = q // w
+        mark[r, q - r * w] = 0
+    return nf
