@@ -53,10 +53,37 @@ def frame_wcs(meta: dict):
     ``astropy.wcs.WCS`` of ``meta["header"]`` or ``None``; ``warning`` is one
     line when the header declares a celestial WCS that cannot be used (then
     ``wcs`` is ``None`` and the run goes on without ``ra, dec``). A header with
-    no celestial axes (or no header) gives ``(None, None)``."""
+    no celestial axes (or no header) gives ``(None, None)``.
+
+    A header whose only WCS-related keywords are NAXISn, DATE-OBS and MJD-OBS has no
+    WCS at all: ``(None, None)`` without importing astropy. For spotcli's raw FITS
+    header (:class:`spotcli.io.formats.fits.RawHeader`) the cards' images are the
+    cache key, so a run of frames with one WCS builds it once."""
     hdr = _header(meta)
     if hdr is None:
         return None, None
+    images = getattr(hdr, "images", None)
+    if images is not None:
+        cards = images(_WCS_KEY)
+        if all(_NO_WCS.match(c) for c in cards):
+            return None, None
+        got = _RAW_CACHE.get(cards)
+        if got is None:
+            got = _wcs_of(hdr.astropy())
+            if len(_RAW_CACHE) >= 16:
+                _RAW_CACHE.pop(next(iter(_RAW_CACHE)))
+            _RAW_CACHE[cards] = got
+        return got
+    return _wcs_of(hdr)
+
+
+#: card images of the keywords _WCS_KEY matches that define no WCS by themselves
+_NO_WCS = re.compile(r"(NAXIS\d*|DATE-OBS|MJD-OBS) *= ")
+_NO_WCS_KEY = re.compile(r"NAXIS\d*|DATE-OBS|MJD-OBS")
+_RAW_CACHE: dict = {}
+
+
+def _wcs_of(hdr):
     try:
         cards = tuple(
             (k, str(hdr[k])) for k in hdr.keys() if _WCS_KEY.match(k) and k not in ("", "COMMENT")
@@ -64,6 +91,8 @@ def frame_wcs(meta: dict):
     except Exception:  # an unreadable card: let astropy say what is wrong below
         cards = None
     if cards is not None:
+        if all(_NO_WCS_KEY.fullmatch(k) for k, _ in cards):
+            return None, None
         return _wcs_from_cards(cards)
     return _build_wcs(hdr)
 
@@ -310,6 +339,11 @@ def _mid_mjd(k: dict) -> float | None:
 
 
 def _mid_mjd_quiet(k: dict) -> float | None:
+    if not any(
+        isinstance(k[d], str) and k[d].strip() for d in ("DATE-AVG", "DATE-OBS", "DATE-BEG")
+    ):
+        if all(_num(k[m]) is None for m in ("MJD-AVG", "MJD-OBS", "MJD-BEG")):
+            return None  # no time keyword (astropy.time is not imported for nothing)
     from astropy.time import Time, TimeDelta
 
     sys_ = str(k["TIMESYS"] or "UTC").strip().upper()

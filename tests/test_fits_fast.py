@@ -134,6 +134,132 @@ def test_raw_header_card_values(tmp_path):
     (plane,) = _planes(fast)
     assert plane.meta["DATE-OBS"] == "2024-01-02T03:04:05" and plane.meta["MJD-OBS"] == 60311.5
     assert plane.meta["dtype"] == "uint16" and plane.full_scale == 65535.0
-    assert isinstance(plane.meta["header"], astropy_fits.Header)
+    hdr = plane.meta["header"]  # the raw cards; astropy's Header on demand
+    assert isinstance(hdr, ff.RawHeader) and isinstance(hdr.astropy(), astropy_fits.Header)
     with astropy_fits.open(p) as hl:  # astropy's own scaled read as the oracle
         np.testing.assert_array_equal(plane.data, hl[0].data.astype(np.float64))
+
+
+# ---------------------------------------------------------------- RawHeader
+
+
+def _cards(*cards):
+    body = "".join(c.ljust(80)[:80] for c in ("SIMPLE  =                    T", *cards, "END"))
+    return (body + " " * (-len(body) % 2880)).encode("ascii")
+
+
+VALUE_CARDS = [
+    "BITPIX  =                   16 / array data type",
+    "NAXIS   =                    2",
+    "INTA    =                 +007/no space before the slash",
+    "INTB    =                   -0",
+    "BIGINT  = 123456789012345678901234567890",
+    "FLTA    =                  1.5",
+    "FLTB    =               1.5D-3 / Fortran exponent",
+    "FLTC    =                 1E20",
+    "FLTD    =                 -.25",
+    "FLTE    =                   1.",
+    "FLTF    =                 -0.0",
+    "FLTG    =           2.5e+00   ",
+    "FLTH    =     1.0000000000000002",
+    "FLTI    =               1.5d10",
+    "LOGA    =                    F / false",
+    "LOGB    =  T",
+    "STRA    = 'RA---TAN'",
+    "STRB    = 'it''s  '           / quote doubled, trailing blanks",
+    "STRC    = ''",
+    "DATE-OBS= '2024-01-02T03:04:05.25'",
+    "CPLX    = (1.5, -2)",
+    "UNDEF   =",
+    "SPACED  = - 5",
+    "JUNK    = 5 x",
+    "COMMENT a comment",
+    "HISTORY a history card",
+    "",
+]
+
+
+@pytest.mark.filterwarnings("ignore")  # astropy's VerifyWarning for the junk cards
+def test_raw_header_values_are_astropys():
+    raw = _cards(*VALUE_CARDS)
+    ours = ff.RawHeader.parse(raw)
+    assert ours is not None
+    ref = astropy_fits.Header.fromstring(raw)
+    assert ours.keys() == list(ref.keys()) and len(ours) == len(ref)
+    for key in ref:
+        if key in ("", "COMMENT", "HISTORY"):
+            assert key in ours
+            continue
+        try:
+            want = ref[key]
+        except Exception as exc:  # an unparsable value: the same error class
+            with pytest.raises(type(exc)):
+                ours[key]  # noqa: B018
+            continue
+        got = ours[key]
+        assert type(got) is type(want) and (got == want or (got != got and want != want)), key
+        if isinstance(got, float):
+            assert np.signbit(got) == np.signbit(want)
+        assert ours.get(key.lower()) == want or isinstance(want, type(ref["UNDEF"]))
+    assert "NOPE" not in ours and ours.get("NOPE", 3) == 3
+    with pytest.raises(KeyError):
+        ours["NOPE"]  # noqa: B018
+    assert ours.tostring() == ref.tostring()
+
+
+@pytest.mark.parametrize(
+    "card",
+    [
+        "HIERARCH ESO DET DIT = 1.5",
+        "LONGSTR = 'abc&'",
+        "naxis3  =                    1",
+        "NAXIS1  =                   10",  # a duplicate keyword
+        "DP1     = 'AXIS.1: 1'",  # a record-valued keyword card
+        "BAD KEY =                    1",
+        "NOEQUAL                      1",
+        "END     garbage",
+    ],
+)
+def test_raw_header_leaves_odd_headers_to_astropy(tmp_path, card):
+    extra = ["CONTINUE  'def'"] if card.startswith("LONGSTR") else []
+    raw = _cards(
+        "BITPIX  =                   16",
+        "NAXIS   =                    2",
+        "NAXIS1  =                   10",
+        "NAXIS2  =                    4",
+        card,
+        *extra,
+    )
+    assert ff.RawHeader.parse(raw) is None
+    p = tmp_path / "odd.fits"
+    p.write_bytes(raw + b"\0" * 2880)
+    got = ff._fast_header(str(p), None)
+    if got is not None:  # astropy's own Header then
+        assert isinstance(got[0], astropy_fits.Header)
+
+
+def test_raw_header_non_ascii_goes_to_astropy():
+    raw = bytearray(
+        _cards(
+            "BITPIX  =                   16", "NAXIS   =                    0", "OBJECT  = 'M31'"
+        )
+    )
+    raw[80 * 3 + 12] = 0xE9
+    assert ff.RawHeader.parse(bytes(raw)) is None
+
+
+def test_fast_read_imports_no_astropy(tmp_path):
+    import subprocess
+    import sys
+
+    p = tmp_path / "a.fits"
+    _write(p, 16, (6, 7), 1, 32768, extra={"EXPTIME": 2.5, "SATURATE": 60000})
+    code = (
+        "import sys; from spotcli.io.formats import fits as ff; o = ff.load(sys.argv[1]); "
+        "pl = list(o.planes(0)); o.close(); "
+        "assert pl[0].meta['EXPTIME'] == 2.5 and pl[0].full_scale == 60000.0; "
+        "print('astropy' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"

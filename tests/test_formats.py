@@ -228,7 +228,8 @@ def test_fits_header_in_meta(tmp_path):
     hdu.header["CTYPE1"], hdu.header["CTYPE2"] = "RA---TAN", "DEC--TAN"
     hdu.writeto(tmp_path / "w.fits")
     out = items_of([tmp_path / "w.fits"])
-    assert all(isinstance(f.meta["header"], fits.Header) for f in out)
+    # a plain primary image: the fast reader's RawHeader, astropy's Header on demand
+    assert all(isinstance(f.meta["header"].astropy(), fits.Header) for f in out)
     assert out[0].meta["header"]["CTYPE1"] == "RA---TAN"
     assert out[0].meta["header"] is out[1].meta["header"]  # one header per file, not a copy
 

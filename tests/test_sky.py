@@ -274,3 +274,71 @@ def test_extension_takes_time_keywords_from_the_primary_header():
     assert frame_time({"header": ext, "primary_header": primary}, None, 0)["mjd"] == pytest.approx(
         _mjd("2022-02-02T02:02:02", plus_s=5), abs=1e-11
     )
+
+
+# ------------------------------------------------- spotcli's raw FITS header (RawHeader)
+
+
+def _plain_tan():
+    """``_tan_header``'s WCS on a plain header (no non-standard cards)."""
+    h, cd = _tan_header()
+    keep = ("NAXIS", "CTYPE", "CRPIX", "CRVAL", "CD", "CUNIT")
+    return fits.Header([c for c in h.cards if c.keyword.startswith(keep)]), cd
+
+
+def _raw(h):
+    """``h`` as the fast FITS reader's RawHeader (the same cards)."""
+    from spotcli.io.formats.fits import RawHeader
+
+    raw = fits.Header(h).tostring().encode("ascii")
+    out = RawHeader.parse(raw)
+    assert out is not None
+    return out
+
+
+def test_raw_header_wcs_equals_astropy_header():
+    h, _ = _plain_tan()
+    raw = _raw(h)
+    w, warn = frame_wcs({"header": raw})
+    ref, ref_warn = frame_wcs({"header": h})
+    assert warn is None and ref_warn is None
+    x = np.array([0.0, 100.5, 255.0])
+    y = np.array([3.0, 77.25, np.nan])
+    np.testing.assert_array_equal(np.array(radec(w, x, y)), np.array(radec(ref, x, y)))
+    assert wcs_summary(w) == wcs_summary(ref)
+    assert frame_wcs({"header": raw})[0] is w  # cached on the cards
+    singular, _ = _plain_tan()
+    for k in ("CD1_1", "CD1_2", "CD2_1", "CD2_2"):
+        singular[k] = 1e-4
+    assert frame_wcs({"header": _raw(singular)}) == frame_wcs({"header": singular})
+
+
+@pytest.mark.parametrize(
+    "cards",
+    [
+        {},
+        {"NAXIS3": 5},
+        {"DATE-OBS": "2020-01-01T00:00:00"},
+        {"DATE-OBS": "garbage", "MJD-OBS": 60000.5},
+        {"DATE-OBS": "2020-13-45T99:99:99", "MJD-OBS": -1e30},
+        {"DATE-OBS": ""},
+    ],
+)
+def test_no_wcs_keywords_no_wcs(cards):
+    # what the short cut answers without astropy is what astropy.wcs says
+    from spotcli.sky import _build_wcs
+
+    h = fits.Header({"NAXIS": 2, "NAXIS1": 10, "NAXIS2": 12})
+    h.update(cards)
+    if "NAXIS3" in cards:
+        h["NAXIS"] = 3
+    assert _build_wcs(h) == (None, None)
+    assert frame_wcs({"header": h}) == (None, None)
+    assert frame_wcs({"header": _raw(h)}) == (None, None)
+
+
+def test_raw_header_times_equal_astropy_header():
+    h = fits.Header({"NAXIS": 0})
+    h.update({"DATE-OBS": "2021-03-04T05:06:07.25", "EXPTIME": 30.0, "TIMESYS": "TT"})
+    assert frame_time({"header": _raw(h)}, 2.0, 3) == frame_time({"header": h}, 2.0, 3)
+    assert frame_time({"header": _raw(fits.Header({"NAXIS": 0}))}, None, 0) == {}

@@ -334,3 +334,69 @@ def test_symlinked_output_replaces_the_target_and_keeps_the_link(tmp_path, fmt):
         write(tmp_path / name)
         assert (tmp_path / name).is_symlink()
         assert (tmp_path / "data" / name).read_text() != "old\n"
+
+
+# ---------------------------------------------------- columns to arrow without pandas
+
+
+def _arrow_col_reference(v):
+    """The previous implementation (pa.array per column, text via a list), as the oracle."""
+    import pyarrow as pa
+
+    v = np.asarray(v)
+    if v.dtype == object or v.dtype.kind in "UST":
+        return pa.array(
+            [None if x is None or (isinstance(x, float) and x != x) else str(x) for x in v],
+            type=pa.string(),
+        )
+    return pa.array(v, from_pandas=False)
+
+
+@pytest.mark.parametrize(
+    "col",
+    [
+        np.array(["a.fits"] * 5 + ["b.fits"] * 3 + ["a.fits"] * 2, dtype=object),
+        np.array(["x", None, None, "y", "x", "é/ü.fits"], dtype=object),
+        np.array([1, 1.0, True, np.nan, np.nan, None, "s", b"b"], dtype=object),  # mixed: as before
+        np.array([], dtype=object),
+        np.array(["u", "u", "v"]),
+        np.array([b"s", b"s"]),
+        np.array([0.1, -0.0, np.nan, np.inf, 1e-300]),
+        np.arange(12.0)[::3],
+        np.array([1.5, np.nan], dtype=np.float32),
+        np.array([-(2**62), 3], dtype=np.int64),
+        np.array([7, 9], dtype=np.uint8),
+        np.array([True, False, True] * 5),
+    ],
+)
+def test_arrow_columns_equal_the_reference(col):
+    from spotcli.io.tables import _arrow_col
+
+    got, want = _arrow_col(col), _arrow_col_reference(col)
+    assert got.type == want.type and len(got) == len(want)
+    assert got.null_count == want.null_count
+    g, w = got.to_pylist(), want.to_pylist()
+    assert all(a == b or (a != a and b != b) for a, b in zip(g, w, strict=True))
+    assert format_csv({"c": col}) == format_csv({"c": want})
+
+
+def test_byte_swapped_columns_are_written():
+    t = {"x": np.array([1.5, -2.25], dtype=">f8"), "n": np.array([3, 4], dtype=">i4")}
+    assert format_csv(t) == b"x,n\n1.5,3\n-2.25,4\n"
+
+
+def test_csv_output_does_not_import_pandas(tmp_path):
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np; from spotcli.io.tables import open_table; "
+        "w = open_table(sys.argv[1]); "
+        "w.write({'frame': np.arange(3), 'file': np.array(['a'] * 3, dtype=object), "
+        "'x': np.array([0.1, np.nan, 2.0])}); w.close(); print('pandas' in sys.modules)"
+    )
+    p = tmp_path / "o.csv"
+    out = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+    assert p.read_bytes() == b"frame,file,x\n0,a,0.1\n1,a,nan\n2,a,2\n"

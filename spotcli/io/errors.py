@@ -19,8 +19,9 @@ class Frame:
     #: 0-based position in the whole input sequence: a skipped file leaves a gap
     #: (it consumes its header frame count, or 1 when its header is unreadable)
     index: int
-    #: "dtype", "bit_depth"; FITS: "header" (astropy Header), "hdu", DATE-OBS, EXPTIME,
-    #: BSCALE/BZERO; video: "fps"; ImageJ: "label"
+    #: "dtype", "bit_depth"; FITS: "header" (astropy Header, or for a plain primary image
+    #: spotcli.io.formats.fits.RawHeader: the same keyword -> value lookups, ``.astropy()``
+    #: gives the Header), "hdu", DATE-OBS, EXPTIME, BSCALE/BZERO; video: "fps"; ImageJ: "label"
     meta: dict = field(default_factory=dict)
     saturation: float = np.inf  #: default saturation level (inf for float data)
 

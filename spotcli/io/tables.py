@@ -136,15 +136,68 @@ def _arrow_table(df):
 
 
 def _arrow_col(v):
+    """One column as a pyarrow array, built from the numpy buffers (``pa.array`` on a
+    numpy array imports pandas, 0.4 s). NaN stays NaN; in text columns ``None`` and
+    a float NaN become null and anything else ``str(x)``. Constant runs (the
+    ``file``/``method`` columns of a chunk) are converted once per run."""
     import pyarrow as pa
 
+    if isinstance(v, pa.Array | pa.ChunkedArray):
+        return v
     v = np.asarray(v)
-    if v.dtype == object or v.dtype.kind in "UST":
-        return pa.array(
-            [None if x is None or (isinstance(x, float) and x != x) else str(x) for x in v],
-            type=pa.string(),
-        )
+    kind = v.dtype.kind
+    if v.ndim == 1 and (kind in "iu" or (kind == "f" and v.dtype.itemsize in (4, 8))):
+        v = np.ascontiguousarray(v, dtype=v.dtype.newbyteorder("="))
+        return pa.Array.from_buffers(pa.from_numpy_dtype(v.dtype), len(v), [None, pa.py_buffer(v)])
+    if v.ndim == 1 and kind == "b":
+        bits = np.packbits(v, bitorder="little")
+        return pa.Array.from_buffers(pa.bool_(), len(v), [None, pa.py_buffer(bits)])
+    if v.dtype == object or kind in "UST":
+        if v.ndim == 1 and (kind in "US" or set(map(type, v)) <= {str, type(None)}):
+            with contextlib.suppress(UnicodeError):  # (lone surrogates: pyarrow says why)
+                return _text_runs(v)
+        return pa.array([_text(x) for x in v.ravel()], type=pa.string())
     return pa.array(v, from_pandas=False)
+
+
+def _text(x):
+    return None if x is None or (isinstance(x, float) and x != x) else str(x)
+
+
+def _text_runs(v: np.ndarray):
+    """A column of str / None (or a numpy text array) as a plain pyarrow string array,
+    converted once per run of equal values."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    n = len(v)
+    if n == 0:
+        return _strings([])
+    change = np.empty(n, dtype=bool)
+    change[0] = True
+    np.not_equal(v[1:], v[:-1], out=change[1:], dtype=bool)
+    starts = np.flatnonzero(change)
+    values = [_text(v[i]) for i in starts]
+    lengths = np.diff(np.append(starts, n))
+    index = np.repeat(np.arange(len(starts), dtype=np.int32), lengths)
+    idx = pa.Array.from_buffers(pa.int32(), n, [None, pa.py_buffer(index)])
+    return pc.take(_strings(values), idx)
+
+
+def _strings(values: list):
+    """A pyarrow string array of a few Python strings (or None), from buffers."""
+    import pyarrow as pa
+
+    data = [b"" if x is None else x.encode("utf-8") for x in values]
+    offsets = np.zeros(len(data) + 1, dtype=np.int32)
+    np.cumsum([len(b) for b in data], out=offsets[1:])
+    valid = None
+    if any(x is None for x in values):
+        bits = np.packbits(np.array([x is not None for x in values]), bitorder="little")
+        valid = pa.py_buffer(bits)
+    return pa.Array.from_buffers(
+        pa.string(), len(data), [valid, pa.py_buffer(offsets), pa.py_buffer(b"".join(data))]
+    )
 
 
 def _needs_quotes(s: str) -> bool:

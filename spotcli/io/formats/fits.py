@@ -8,13 +8,17 @@ precision for ``BZERO = 1e8`` (issue 9). ``BLANK`` pixels of integer data become
 NaN. ``SATURATE`` sets the full scale. Tile-compressed images (``.fz``,
 ``CompImageHDU``) are decompressed by astropy; their header is the image header.
 ``meta["header"]`` is the HDU's astropy ``Header`` (shared by its planes). A plain
-uncompressed primary image skips astropy's HDU machinery: the header blocks go to
-``Header.fromstring`` and each plane is one ``np.fromfile`` (bit-identical).
+uncompressed primary image skips astropy altogether: its header is a
+:class:`RawHeader` (the cards as read; the same values as astropy's ``Header``,
+which ``.astropy()`` builds on demand) and each plane is one ``np.fromfile``
+(bit-identical). astropy is then imported only for a header that needs it (a
+string value read, a celestial WCS), not on the hot path.
 """
 
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Iterator
 
 import numpy as np
@@ -230,9 +234,10 @@ _BITPIX = (8, 16, 32, 64, -32, -64)
 
 
 def _fast_header(path: str, hdu):
-    """(astropy Header, data offset) of a plain uncompressed primary image, read
-    from the raw header blocks; ``None`` when the file needs astropy (gzip,
-    ``--hdu`` other than 0, an empty primary, random groups, odd headers)."""
+    """(header, data offset) of a plain uncompressed primary image, read from the raw
+    header blocks; ``None`` when the file needs astropy (gzip, ``--hdu`` other than 0,
+    an empty primary, random groups, odd headers). The header is a :class:`RawHeader`
+    (no astropy import) when every card is plain, else astropy's ``Header``."""
     if hdu not in (None, 0, "0"):
         return None
     try:
@@ -249,11 +254,13 @@ def _fast_header(path: str, hdu):
                 return None
     except OSError:
         return None
-    from astropy.io import fits
-
     try:
         with quiet_warnings():
-            hdr = fits.Header.fromstring(raw)
+            hdr = RawHeader.parse(raw)
+            if hdr is None:
+                from astropy.io import fits
+
+                hdr = fits.Header.fromstring(raw)
             if hdr.get("SIMPLE") is not True or hdr.get("GROUPS") is True:
                 return None
             if int(hdr.get("NAXIS", 0)) == 0 or int(hdr["BITPIX"]) not in _BITPIX:
@@ -263,6 +270,125 @@ def _fast_header(path: str, hdu):
     except Exception:
         return None
     return hdr, n * 2880
+
+
+_COMMENTARY = ("", "COMMENT", "HISTORY")
+_KEYWORD = re.compile(rb"[A-Z0-9_-]*")
+_INT = re.compile(r" *([+-]?\d+) *(?:/.*)?")
+_FLOAT = re.compile(r" *([+-]?(?:\.\d+|\d+\.\d*|\d+(?=[eEdD]))(?:[eEdD][+-]?\d+)?) *(?:/.*)?")
+_BOOL = re.compile(r" *([FT]) *(?:/.*)?")
+#: a string value that might be a record-valued keyword card (astropy renames the keyword)
+_RVKC = re.compile(r" *' *[a-zA-Z_]\w*(?:\.\w+)* *:")
+_END = b"END" + b" " * 77
+
+
+class RawHeader:
+    """A plain FITS header read from its cards without astropy: keyword -> value,
+    read-only, with astropy ``Header``'s values (``int``/``float``/``bool`` parsed
+    here by astropy's rules; strings, comments and anything unusual by astropy's
+    own ``Header``, built on first need by :meth:`astropy`). :meth:`parse` gives
+    ``None`` for a header astropy should read (non-ASCII, HIERARCH, CONTINUE,
+    duplicate or malformed keywords, record-valued cards)."""
+
+    __slots__ = ("_raw", "_cards", "_index", "_values", "_astropy")
+
+    def __init__(self, raw: bytes, cards: list, index: dict):
+        self._raw = raw
+        self._cards = cards  #: (keyword, 80-character card image) in order, END excluded
+        self._index = index  #: keyword -> position of its card (value cards only)
+        self._values: dict = {}
+        self._astropy = None
+
+    @classmethod
+    def parse(cls, raw: bytes):
+        if not raw.isascii():
+            return None
+        cards: list = []
+        index: dict = {}
+        for i in range(0, len(raw), 80):
+            card = raw[i : i + 80]
+            if card == _END:
+                return cls(raw, cards, index)
+            if card.startswith(b"END "):
+                return None
+            field = card[:8]
+            key = field.rstrip()
+            if (
+                not _KEYWORD.fullmatch(key)
+                or b" " in key
+                or key in (b"HIERARCH", b"CONTINUE")
+                or min(card) < 0x20
+                or max(card) > 0x7E
+            ):
+                return None
+            k = key.decode()
+            text = card.decode()
+            if k in _COMMENTARY:
+                cards.append((k, text))
+                continue
+            if card[8:10] != b"= " or k in index or _RVKC.match(text, 10):
+                return None
+            index[k] = len(cards)
+            cards.append((k, text))
+        return None
+
+    def astropy(self):
+        """The same header as an astropy ``Header`` (built once)."""
+        if self._astropy is None:
+            from astropy.io import fits
+
+            with quiet_warnings():
+                self._astropy = fits.Header.fromstring(self._raw)
+        return self._astropy
+
+    def keys(self):
+        return [k for k, _ in self._cards]
+
+    def __iter__(self):
+        return iter(self.keys())
+
+    def __len__(self) -> int:
+        return len(self._cards)
+
+    def __contains__(self, key) -> bool:
+        key = str(key).upper()
+        return key in self._index or (key in _COMMENTARY and key in self.keys())
+
+    def __getitem__(self, key):
+        key = str(key).upper()
+        if key in self._values:
+            return self._values[key]
+        pos = self._index.get(key)
+        if pos is None:
+            return self.astropy()[key]  # commentary cards, or astropy's KeyError
+        text = self._cards[pos][1][10:]
+        m = _INT.fullmatch(text)
+        if m:
+            v = int(m.group(1))
+        elif (m := _FLOAT.fullmatch(text)) is not None:
+            v = float(m.group(1).translate(_FIX_FP))
+        elif (m := _BOOL.fullmatch(text)) is not None:
+            v = m.group(1) == "T"
+        else:
+            v = self.astropy()[key]  # strings, complex, undefined, or astropy's error
+        self._values[key] = v
+        return v
+
+    def get(self, key, default=None):
+        return self[key] if key in self else default
+
+    def images(self, keyword: re.Pattern) -> tuple:
+        """The card images whose keyword matches ``keyword`` (in order)."""
+        return tuple(c for k, c in self._cards if k and keyword.match(k))
+
+    def tostring(self) -> str:
+        return self.astropy().tostring()
+
+    def __repr__(self) -> str:
+        return "\n".join(c for _, c in self._cards)
+
+
+_FIX_FP = str.maketrans("dD", "eE")
 
 
 def _fast_load(path: str, hdu) -> Opened | None:
