@@ -203,6 +203,105 @@ def _eval(d, m, wt, p, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, H, g):
     return cost
 
 
+@numba.njit(cache=True)
+def _eval_ls(d, m, p, integrated, Ex, dEx, dSx, Ey, dEy, dSy, H, g):
+    """:func:`_eval` of unweighted least squares (``q = 1``): the multiplications
+    by ``q`` are left out, which changes no bit (``1.0 * x == x``)."""
+    h, w = d.shape
+    A = p[0]
+    b = p[5]
+    _axis(w, p[1], p[3], integrated, Ex, dEx, dSx)
+    _axis(h, p[2], p[4], integrated, Ey, dEy, dSy)
+    cost = 0.0
+    g0 = g1 = g2 = g3 = g4 = g5 = 0.0
+    h00 = h01 = h02 = h03 = h04 = h05 = 0.0
+    h11 = h12 = h13 = h14 = h15 = 0.0
+    h22 = h23 = h24 = h25 = 0.0
+    h33 = h34 = h35 = 0.0
+    h44 = h45 = 0.0
+    h55 = 0.0
+    for r in range(h):
+        ey = Ey[r]
+        aey = A * ey
+        ady = A * dEy[r]
+        ads = A * dSy[r]
+        for c in range(w):
+            if not m[r, c]:
+                continue
+            ex = Ex[c]
+            j0 = ex * ey
+            mu = A * j0 + b
+            j1 = aey * dEx[c]
+            j2 = ady * ex
+            j3 = aey * dSx[c]
+            j4 = ads * ex
+            res = d[r, c] - mu
+            cost += res * res
+            g0 += res * j0
+            g1 += res * j1
+            g2 += res * j2
+            g3 += res * j3
+            g4 += res * j4
+            g5 += res
+            h00 += j0 * j0
+            h01 += j0 * j1
+            h02 += j0 * j2
+            h03 += j0 * j3
+            h04 += j0 * j4
+            h05 += j0
+            h11 += j1 * j1
+            h12 += j1 * j2
+            h13 += j1 * j3
+            h14 += j1 * j4
+            h15 += j1
+            h22 += j2 * j2
+            h23 += j2 * j3
+            h24 += j2 * j4
+            h25 += j2
+            h33 += j3 * j3
+            h34 += j3 * j4
+            h35 += j3
+            h44 += j4 * j4
+            h45 += j4
+            h55 += 1.0
+    g[0] = g0
+    g[1] = g1
+    g[2] = g2
+    g[3] = g3
+    g[4] = g4
+    g[5] = g5
+    H[0, 0] = h00
+    H[0, 1] = h01
+    H[0, 2] = h02
+    H[0, 3] = h03
+    H[0, 4] = h04
+    H[0, 5] = h05
+    H[1, 1] = h11
+    H[1, 2] = h12
+    H[1, 3] = h13
+    H[1, 4] = h14
+    H[1, 5] = h15
+    H[2, 2] = h22
+    H[2, 3] = h23
+    H[2, 4] = h24
+    H[2, 5] = h25
+    H[3, 3] = h33
+    H[3, 4] = h34
+    H[3, 5] = h35
+    H[4, 4] = h44
+    H[4, 5] = h45
+    H[5, 5] = h55
+    return cost
+
+
+@numba.njit(cache=True)
+def _eval_any(d, m, wt, p, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, H, g):
+    """:func:`_eval_ls` for unweighted least squares, else :func:`_eval`."""
+    if mode == LS:
+        return _eval_ls(d, m, p, integrated, Ex, dEx, dSx, Ey, dEy, dSy, H, g)
+    return _eval(d, m, wt, p, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, H, g)
+
+
 @numba.njit(cache=True, inline="always")
 def _chol_factor(M, act, na, L):
     """Cholesky factor ``L Lᵀ = M[act][:, act]`` (upper triangle of M used); False if not PD."""
@@ -343,6 +442,179 @@ def _sandwich(d, m, p, integrated, act, na, H, L, Ex, dEx, dSx, Ey, dEy, dSy, vb
                 r2 = res * res / max(1.0 - lev, 1e-3)
             _add_outer(B, Ja, na, r2)
     _sandwich_diag(Hi, B, act, na, out)
+    return True
+
+
+@numba.njit(cache=True)
+def _sandwich6(d, m, p, integrated, H, L, Ex, dEx, dSx, Ey, dEy, dSy, fresh, vb, ig, out):
+    """:func:`_sandwich` for all six parameters free, unrolled into scalars:
+    the same floating-point operations in the same order (bit-identical), but
+    no per-pixel calls, no index indirection and the 21 sums of ``B`` in
+    registers."""
+    h, w = d.shape
+    Hi = np.zeros((6, 6))
+    act = np.arange(6)
+    if not _chol_inverse(H, act, 6, L, Hi):
+        return False
+    if not fresh:  # the profiles in Ex ... dSy are not those of p
+        _axis(w, p[1], p[3], integrated, Ex, dEx, dSx)
+        _axis(h, p[2], p[4], integrated, Ey, dEy, dSy)
+    A = p[0]
+    b = p[5]
+    for c in range(w):  # A·dEx etc. per column: the products the per-pixel J uses
+        dEx[c] = A * dEx[c]
+        dSx[c] = A * dSx[c]
+    i00 = Hi[0, 0]
+    i01 = Hi[0, 1]
+    i02 = Hi[0, 2]
+    i03 = Hi[0, 3]
+    i04 = Hi[0, 4]
+    i05 = Hi[0, 5]
+    i10 = Hi[1, 0]
+    i11 = Hi[1, 1]
+    i12 = Hi[1, 2]
+    i13 = Hi[1, 3]
+    i14 = Hi[1, 4]
+    i15 = Hi[1, 5]
+    i20 = Hi[2, 0]
+    i21 = Hi[2, 1]
+    i22 = Hi[2, 2]
+    i23 = Hi[2, 3]
+    i24 = Hi[2, 4]
+    i25 = Hi[2, 5]
+    i30 = Hi[3, 0]
+    i31 = Hi[3, 1]
+    i32 = Hi[3, 2]
+    i33 = Hi[3, 3]
+    i34 = Hi[3, 4]
+    i35 = Hi[3, 5]
+    i40 = Hi[4, 0]
+    i41 = Hi[4, 1]
+    i42 = Hi[4, 2]
+    i43 = Hi[4, 3]
+    i44 = Hi[4, 4]
+    i45 = Hi[4, 5]
+    i50 = Hi[5, 0]
+    i51 = Hi[5, 1]
+    i52 = Hi[5, 2]
+    i53 = Hi[5, 3]
+    i54 = Hi[5, 4]
+    i55 = Hi[5, 5]
+    b00 = b10 = b11 = b20 = b21 = b22 = 0.0
+    b30 = b31 = b32 = b33 = 0.0
+    b40 = b41 = b42 = b43 = b44 = 0.0
+    b50 = b51 = b52 = b53 = b54 = b55 = 0.0
+    model = ig >= 0.0
+    for r in range(h):
+        ey = Ey[r]
+        dy = dEy[r]
+        sy = dSy[r]
+        for c in range(w):
+            if not m[r, c]:
+                continue
+            ex = Ex[c]
+            j0 = ex * ey
+            j1 = dEx[c] * ey
+            aex = A * ex
+            j2 = aex * dy
+            j3 = dSx[c] * ey
+            j4 = aex * sy
+            if model:
+                v = vb + max(A * j0, 0.0) * ig
+            else:
+                res = d[r, c] - (A * j0 + b)
+                t0 = 0.0 + i00 * j0
+                t0 += i01 * j1
+                t0 += i02 * j2
+                t0 += i03 * j3
+                t0 += i04 * j4
+                t0 += i05
+                t1 = 0.0 + i10 * j0
+                t1 += i11 * j1
+                t1 += i12 * j2
+                t1 += i13 * j3
+                t1 += i14 * j4
+                t1 += i15
+                t2 = 0.0 + i20 * j0
+                t2 += i21 * j1
+                t2 += i22 * j2
+                t2 += i23 * j3
+                t2 += i24 * j4
+                t2 += i25
+                t3 = 0.0 + i30 * j0
+                t3 += i31 * j1
+                t3 += i32 * j2
+                t3 += i33 * j3
+                t3 += i34 * j4
+                t3 += i35
+                t4 = 0.0 + i40 * j0
+                t4 += i41 * j1
+                t4 += i42 * j2
+                t4 += i43 * j3
+                t4 += i44 * j4
+                t4 += i45
+                t5 = 0.0 + i50 * j0
+                t5 += i51 * j1
+                t5 += i52 * j2
+                t5 += i53 * j3
+                t5 += i54 * j4
+                t5 += i55
+                lev = 0.0 + j0 * t0
+                lev += j1 * t1
+                lev += j2 * t2
+                lev += j3 * t3
+                lev += j4 * t4
+                lev += t5
+                v = res * res / max(1.0 - lev, 1e-3)
+            v0 = v * j0
+            v1 = v * j1
+            v2 = v * j2
+            v3 = v * j3
+            v4 = v * j4
+            b00 += v0 * j0
+            b10 += v1 * j0
+            b11 += v1 * j1
+            b20 += v2 * j0
+            b21 += v2 * j1
+            b22 += v2 * j2
+            b30 += v3 * j0
+            b31 += v3 * j1
+            b32 += v3 * j2
+            b33 += v3 * j3
+            b40 += v4 * j0
+            b41 += v4 * j1
+            b42 += v4 * j2
+            b43 += v4 * j3
+            b44 += v4 * j4
+            b50 += v * j0
+            b51 += v * j1
+            b52 += v * j2
+            b53 += v * j3
+            b54 += v * j4
+            b55 += v
+    B = np.zeros((6, 6))
+    B[0, 0] = b00
+    B[1, 0] = b10
+    B[1, 1] = b11
+    B[2, 0] = b20
+    B[2, 1] = b21
+    B[2, 2] = b22
+    B[3, 0] = b30
+    B[3, 1] = b31
+    B[3, 2] = b32
+    B[3, 3] = b33
+    B[4, 0] = b40
+    B[4, 1] = b41
+    B[4, 2] = b42
+    B[4, 3] = b43
+    B[4, 4] = b44
+    B[5, 0] = b50
+    B[5, 1] = b51
+    B[5, 2] = b52
+    B[5, 3] = b53
+    B[5, 4] = b54
+    B[5, 5] = b55
+    _sandwich_diag(Hi, B, act, 6, out)
     return True
 
 
@@ -611,7 +883,8 @@ def lm_batch(
         hi[5] = np.inf
         for i in range(6):
             p[i] = min(max(p[i], lo[i]), hi[i])
-        cost = _eval(d, m, wt, p, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, H, g)
+        cost = _eval_any(d, m, wt, p, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, H, g)
+        fresh = True  # Ex ... dSy hold the profiles of p
         lam = 1e-3
         status = MAXITER
         it = 0
@@ -629,8 +902,9 @@ def lm_batch(
                     break
                 continue
             _trial(p, dp, lo, hi, act2, nb, 6, pn)
-            cn = _eval(d, m, wt, pn, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, Hn, gn)
-            if cn <= cost:
+            cn = _eval_any(d, m, wt, pn, integrated, mode, Ex, dEx, dSx, Ey, dEy, dSy, Hn, gn)
+            fresh = cn <= cost
+            if fresh:
                 step = max(
                     max(abs(pn[1] - p[1]), abs(pn[2] - p[2])),
                     max(abs(pn[3] - p[3]), abs(pn[4] - p[4])),
@@ -652,18 +926,27 @@ def lm_batch(
         for i in range(6):
             out_p[k, i] = p[i]
         out_cost[k] = cost
-        if not _inv_diag(H, act, na, L, var):
-            out_status[k] = FAILED
-            continue
-        for i in range(na):
-            out_var[k, act[i]] = var[act[i]]
+        # LS: the sandwich below inverts the same H by the same Cholesky (it fails
+        # exactly when this would) and overwrites out_var, so this is skipped
+        if mode != LS or na != 6:
+            if not _inv_diag(H, act, na, L, var):
+                out_status[k] = FAILED
+                continue
+            for i in range(na):
+                out_var[k, act[i]] = var[act[i]]
         if mode == POISSON:
             out_cost[k] = _pearson(d, m, p, integrated, Ex, dEx, dSx, Ey, dEy, dSy)
         elif mode == LS:
             vb, ig = noise_model[k, 0], noise_model[k, 1]
-            if not _sandwich(
-                d, m, p, integrated, act, na, H, L, Ex, dEx, dSx, Ey, dEy, dSy, vb, ig, var
-            ):
+            if na == 6:
+                ok = _sandwich6(
+                    d, m, p, integrated, H, L, Ex, dEx, dSx, Ey, dEy, dSy, fresh, vb, ig, var
+                )
+            else:
+                ok = _sandwich(
+                    d, m, p, integrated, act, na, H, L, Ex, dEx, dSx, Ey, dEy, dSy, vb, ig, var
+                )
+            if not ok:
                 out_status[k] = FAILED
                 continue
             for i in range(na):

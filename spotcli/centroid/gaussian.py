@@ -122,10 +122,18 @@ _FIT_PARAMS = (
 )
 
 
-def _kernel():
-    from spotcli import jit
+_KERNELS = None
 
-    return jit.kernels("spotcli.centroid._lm_kernel")
+
+def _kernel():
+    """The kernel module, imported once (``jit.kernels`` checks the cache
+    directory on the file system: ~0.3 ms, once per batch before)."""
+    global _KERNELS
+    if _KERNELS is None:
+        from spotcli import jit
+
+        _KERNELS = jit.kernels("spotcli.centroid._lm_kernel")
+    return _KERNELS
 
 
 def _kernel_outputs(m: int, width: int) -> tuple:
@@ -435,6 +443,8 @@ def _groups(batch, joint: bool, max_group: int, kmax: int):
     if not joint or nb is None or nb.shape[1] == 0 or max_group < 2:
         return nbr, ncomp
     ok = np.all(np.isfinite(nb), axis=2)
+    if not ok.any():  # no neighbour in any window (the common case)
+        return nbr, ncomp
     with np.errstate(invalid="ignore"):
         d2 = (nb[..., 0] - 0.5 * (w - 1)) ** 2 + (nb[..., 1] - 0.5 * (h - 1)) ** 2
     ok &= d2 >= 1.5**2
