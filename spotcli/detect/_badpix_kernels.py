@@ -164,45 +164,6 @@ def _second(img, lvl, rms2, floor, bad, refv, mark, c2, n2, k, g, rho, dr, out):
 
 
 @njit(cache=True)
-def _prep(img, lvl, floor, bad, j, F, HI, LO, t, lv):
-    """Row ``j`` of the filled frame into ``F`` (float32) and, with a scalar level,
-    its excursions above/below the band ``|filled - lv| <= t`` into ``HI``/``LO``.
-    Returns False when a value is not finite in float32 (or a level/floor map
-    value is not finite): the caller falls back."""
-    w = img.shape[1]
-    hasbad = bad.shape[0] > 1
-    lmap = lvl.shape[0] > 1
-    fmap = floor.shape[0] > 1
-    lv0 = lvl[0, 0]
-    nf = 0
-    if not lmap and not fmap:
-        for c in range(w):  # branch-free: vectorises
-            x = img[j, c]
-            f = np.float32(x)
-            okx = x - x == 0.0
-            if hasbad:
-                okx = okx and not bad[j, c]
-            fv = f if okx else lv0
-            nf += not fv - fv == 0.0
-            d = np.float64(fv) - lv
-            F[c] = fv
-            HI[c] = d > t
-            LO[c] = d < -t
-    else:
-        for c in range(w):
-            x = img[j, c]
-            lq = lvl[j, c] if lmap else lv0
-            fq = floor[j, c] if fmap else floor[0, 0]
-            okx = x - x == 0.0
-            if hasbad:
-                okx = okx and not bad[j, c]
-            fv = np.float32(x) if okx else lq
-            nf += not (fv - fv == 0.0 and lq - lq == 0.0 and fq - fq == 0.0)
-            F[c] = fv
-    return nf == 0
-
-
-@njit(cache=True)
 def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, c2, out):
     """Both passes of the reference test; sets ``out``. Rows are streamed: the
     filled rows and their band excursions live in 3-row rings, the first pass
@@ -223,62 +184,101 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, c2, out):
     t = big - _SLACK * (abs(lv) + big)
     wp = ((w + 7) // 8) * 8
     F = np.empty((3, w), np.float32)
-    HI = np.zeros((3, w), np.uint8)
-    LO = np.zeros((3, w), np.uint8)
+    # E: 1 above the band, 16 below, per byte; column w mirrors w - 2 (reflect-101)
+    nw = wp // 8 + 1
+    E = np.zeros((3, 8 * nw), np.uint8)
+    EW = E.view(np.uint64)
     MX = np.empty((3, w), np.float32)
     MN = np.empty((3, w), np.float32)
-    vh = np.empty(w, np.uint8)
-    vl = np.empty(w, np.uint8)
-    cand = np.zeros(wp, np.uint8)
+    cand = np.zeros(8 * nw, np.uint8)
     cw = cand.view(np.uint64)
+    b1 = np.uint64(0x0101010101010101)
+    n03 = b1 * np.uint64(3)
+    n08 = b1 * np.uint64(8)
+    n0f = b1 * np.uint64(15)
+    u8 = np.uint64(8)
+    u4 = np.uint64(4)
+    u56 = np.uint64(56)
+    uff = np.uint64(255)
+    z64 = np.uint64(0)
     n1 = 0
     nf = 0
+    hasbad = bad.shape[0] > 1
+    lv0 = lvl[0, 0]
     for r in range(h):
         for j in range(0 if r == 0 else r + 1, min(r + 2, h)):
             s = j % 3
-            if not _prep(img, lvl, floor, bad, j, F[s], HI[s], LO[s], t, lv):
+            nbadv = 0
+            if scal and not hasbad:
+                for c in range(w):  # branch-free: vectorises
+                    x = img[j, c]
+                    fv = np.float32(x) if x - x == 0.0 else lv0
+                    nbadv += not fv - fv == 0.0
+                    d = np.float64(fv) - lv
+                    F[s, c] = fv
+                    E[s, c] = (d > t) + 16 * (d < -t)
+            elif scal:
+                for c in range(w):
+                    x = img[j, c]
+                    fv = np.float32(x) if (x - x == 0.0) & (not bad[j, c]) else lv0
+                    nbadv += not fv - fv == 0.0
+                    d = np.float64(fv) - lv
+                    F[s, c] = fv
+                    E[s, c] = (d > t) + 16 * (d < -t)
+            else:
+                for c in range(w):
+                    x = img[j, c]
+                    lq = lvl[j, c] if lmap else lv0
+                    fq = floor[j, c] if fmap else floor[0, 0]
+                    okx = x - x == 0.0
+                    if hasbad:
+                        okx = okx and not bad[j, c]
+                    fv = np.float32(x) if okx else lq
+                    nbadv += not (fv - fv == 0.0 and lq - lq == 0.0 and fq - fq == 0.0)
+                    F[s, c] = fv
+                for c in range(w):
+                    a = F[s, c - 1 if c > 0 else 1]
+                    b = F[s, c]
+                    d = F[s, c + 1 if c < w - 1 else w - 2]
+                    MX[s, c] = max(max(a, b), d)
+                    MN[s, c] = min(min(a, b), d)
+            E[s, w] = E[s, w - 2]
+            if nbadv:
                 for i in range(n1):  # leave mark all zero
                     q = l1[i] >> 1
                     mark[q // w, q % w] = 0
                 return -1
-            if not scal:
-                fr = F[s]
-                mx = MX[s]
-                mn = MN[s]
-                for c in range(w):
-                    a = fr[c - 1 if c > 0 else 1]
-                    b = fr[c]
-                    d = fr[c + 1 if c < w - 1 else w - 2]
-                    mx[c] = max(max(a, b), d)
-                    mn[c] = min(min(a, b), d)
         sm = (r - 1 if r > 0 else 1) % 3
         s0 = r % 3
         sp = (r + 1 if r < h - 1 else h - 2) % 3
         if scal:
-            hm, h0, hp = HI[sm], HI[s0], HI[sp]
-            lm, l0, lp = LO[sm], LO[s0], LO[sp]
-            for c in range(w):  # vertical counts (reflected rows repeat)
-                vh[c] = hm[c] + h0[c] + hp[c]
-                vl[c] = lm[c] + l0[c] + lp[c]
-            for c in range(1, w - 1):
-                nh = vh[c - 1] + vh[c] + vh[c + 1]
-                nl = vl[c - 1] + vl[c] + vl[c + 1]
-                cand[c] = h0[c] | l0[c] | (nh >= 5) | (nl >= 5)
-            for c in (0, w - 1):
-                o = 1 if c == 0 else w - 2
-                nh = vh[o] + vh[c] + vh[o]
-                nl = vl[o] + vl[c] + vl[o]
-                cand[c] = h0[c] | l0[c] | (nh >= 5) | (nl >= 5)
+            # SWAR over 8 columns: vertical then horizontal sums of the codes (a
+            # nibble each: <= 9), candidates where a nibble reaches 5 or E != 0
+            vprev = (EW[sm, 0] + EW[s0, 0] + EW[sp, 0]) >> u8 & uff  # column 1
+            vprev = vprev << u56
+            vcur = EW[sm, 0] + EW[s0, 0] + EW[sp, 0]
+            for jw in range(nw):
+                vnext = z64
+                if jw + 1 < nw:
+                    vnext = EW[sm, jw + 1] + EW[s0, jw + 1] + EW[sp, jw + 1]
+                if vprev | vcur | vnext:
+                    nn = vcur + ((vcur << u8) | (vprev >> u56)) + ((vcur >> u8) | (vnext << u56))
+                    lo4 = nn & n0f
+                    hi4 = (nn >> u4) & n0f
+                    cw[jw] = EW[s0, jw] | ((lo4 + n03) & n08) | ((hi4 + n03) & n08)
+                else:
+                    cw[jw] = z64
+                vprev = vcur
+                vcur = vnext
         else:
             for c in range(w):
                 hi = np.float64(max(max(MX[sm, c], MX[s0, c]), MX[sp, c]))
                 lo = np.float64(min(min(MN[sm, c], MN[s0, c]), MN[sp, c]))
-                lq = np.float64(lvl[r, c] if lmap else lvl[0, 0])
+                lq = np.float64(lvl[r, c] if lmap else lv0)
                 bq = 0.5 * np.float64(floor[r, c] if fmap else floor[0, 0])
                 tq = bq - _SLACK * (abs(lq) + bq)
                 cand[c] = (hi - lq > tq) | (lq - lo > tq)
-        fm, f0, fp = F[sm], F[s0], F[sp]
-        for jw in range(wp // 8):
+        for jw in range(nw):
             if not cw[jw]:
                 continue
             for c in range(8 * jw, min(8 * jw + 8, w)):
@@ -287,11 +287,11 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, c2, out):
                 cm = c - 1 if c > 0 else 1
                 cp = c + 1 if c < w - 1 else w - 2
                 fl = floor[r, c] if fmap else floor[0, 0]
-                lq = lvl[r, c] if lmap else lvl[0, 0]
+                lq = lvl[r, c] if lmap else lv0
                 s2 = rms2[r, c] if smap else rms2[0, 0]
                 st, m = _test(
-                    f0[c], fm[cm], fm[c], fm[cp], f0[cm], f0[c], f0[cp], fp[cm], fp[c], fp[cp],
-                    fl, lq, s2, k, g, rho, dr,
+                    F[s0, c], F[sm, cm], F[sm, c], F[sm, cp], F[s0, cm], F[s0, c], F[s0, cp],
+                    F[sp, cm], F[sp, c], F[sp, cp], fl, lq, s2, k, g, rho, dr,
                 )  # fmt: skip
                 if st:
                     q = r * w + c
