@@ -437,6 +437,9 @@ def _frames():
     )
     strided = expose(np.full((384, 640), 80.0), Camera(1.0, 4.0, 100.0), rng, bit_depth=16)[:, ::2]
     out.append(("non_contiguous", strided, None))
+    big = expose(np.full((512, 512), 60.0), Camera(1.0, 3.0, 100.0), rng, bit_depth=16)
+    big[1::2, 1::2][rng.random((256, 256)) < 0.01] += 0.5  # off the sample's grid (step 2)
+    out.append(("int_sample_fraction_elsewhere", big, None))
     out.append(("tiny_3x3", np.array([[1.0, 2, 3], [4, 5, 6], [7, 8, 10]]), None))
     out.append(("tiny_5x7", np.round(rng.normal(10, 2, (5, 7))), None))
     out.append(("tiny_20x24_float", rng.normal(10, 2, (20, 24)), None))

@@ -48,26 +48,37 @@ def compact(flat, bad, has_bad):
 @njit(cache=True)
 def int_runs(vals, vmin, nbins):
     """Runs (distinct values, counts) of ``vals`` (min ``vmin``, ``nbins`` = max - min
-    + 1) by a counting pass, no sort; ``ok`` False (and no runs) if a value is not an
-    integer."""
-    counts = np.zeros(nbins, np.int32)
-    for i in range(vals.size):
+    + 1) by a counting pass, no sort; ``ok`` False (and no runs) unless every value
+    is ``vmin`` plus an integer."""
+    n = vals.size
+    bad = 0
+    for i in range(n):  # a separate pass: vectorised
         v = vals[i]
-        k = np.int64(v - vmin)
-        if vmin + k != v:
-            return np.empty(0), np.empty(0, np.int64), False
-        counts[k] += 1
+        bad += vmin + np.int64(v - vmin) != v
+    if bad:
+        return np.empty(0), np.empty(0, np.int64), False
+    # four interleaved histograms: repeated values do not serialise on one counter
+    h = np.zeros((4, nbins), np.int32)
+    h0, h1, h2, h3 = h[0], h[1], h[2], h[3]
+    n4 = n - n % 4
+    for i in range(0, n4, 4):
+        h0[np.int64(vals[i] - vmin)] += 1
+        h1[np.int64(vals[i + 1] - vmin)] += 1
+        h2[np.int64(vals[i + 2] - vmin)] += 1
+        h3[np.int64(vals[i + 3] - vmin)] += 1
+    for i in range(n4, n):
+        h0[np.int64(vals[i] - vmin)] += 1
     nu = 0
     for b in range(nbins):
-        if counts[b]:
-            nu += 1
+        h0[b] += h1[b] + h2[b] + h3[b]
+        nu += h0[b] > 0
     u = np.empty(nu, np.float64)
     c = np.empty(nu, np.int64)
     j = 0
     for b in range(nbins):
-        if counts[b]:
+        if h0[b]:
             u[j] = vmin + b
-            c[j] = counts[b]
+            c[j] = h0[b]
             j += 1
     return u, c, True
 
@@ -80,18 +91,27 @@ def box_cells(sub, bad, has_bad, b, ny, nx, out):
     for j in range(ny):
         for i in range(nx):
             row = out[j * nx + i]
-            k = 0
+            c0 = i * b
+            m = max(min(c0 + b, sw) - c0, 0)
             for rr in range(b):
                 sr = j * b + rr
-                for cc in range(b):
-                    sc = i * b + cc
-                    v = np.nan
-                    if sr < sh and sc < sw:
-                        x = sub[sr, sc]
-                        if np.isfinite(x) and not (has_bad and bad[sr, sc]):
-                            v = x
-                    row[k] = v
-                    k += 1
+                o = rr * b
+                if sr >= sh:
+                    for cc in range(b):
+                        row[o + cc] = np.nan
+                    continue
+                src = sub[sr]
+                if has_bad:
+                    bm = bad[sr]
+                    for cc in range(m):
+                        x = src[c0 + cc]
+                        row[o + cc] = x if (np.isfinite(x) and not bm[c0 + cc]) else np.nan
+                else:
+                    for cc in range(m):
+                        x = src[c0 + cc]
+                        row[o + cc] = x if np.isfinite(x) else np.nan
+                for cc in range(m, b):
+                    row[o + cc] = np.nan
     return out
 
 
@@ -349,6 +369,73 @@ def stats_rows(s, q, clip_lo, clip_hi, tab):
             while e < k and row[e] == v:
                 e += 1
             u[nu] = v
+            c[nu] = e - t
+            cum[nu] = e
+            nu += 1
+            t = e
+        level[i], sig[i] = stats_runs(u, c, cum, nu, k - 1, q, clip_lo, clip_hi, tab)
+    return level, sig
+
+
+#: key of an invalid sample in the int32 box cells (sorts last)
+INVALID = np.int32(2**31 - 1)
+
+
+@njit(cache=True)
+def box_keys(sub, bad, has_bad, b, ny, nx, base, out):
+    """:func:`box_cells` as int32 keys ``value - base`` (INVALID for invalid or outside
+    pixels), for integer data: int32 rows sort 2.5x faster than float64. Returns False
+    (``out`` unusable) if a valid value is not ``base`` plus an int32."""
+    sh, sw = sub.shape
+    lim = 2.0**31 - 2
+    for j in range(ny):
+        for i in range(nx):
+            row = out[j * nx + i]
+            c0 = i * b
+            m = max(min(c0 + b, sw) - c0, 0)
+            for rr in range(b):
+                sr = j * b + rr
+                o = rr * b
+                if sr >= sh:
+                    for cc in range(b):
+                        row[o + cc] = INVALID
+                    continue
+                src = sub[sr]
+                bm = bad[sr] if has_bad else bad[0]
+                nonint = 0
+                for cc in range(m):
+                    x = src[c0 + cc]
+                    ok = np.isfinite(x) and not (has_bad and bm[c0 + cc])
+                    d = x - base if ok else 0.0
+                    kk = np.int64(d) if abs(d) <= lim else np.int64(0)
+                    nonint += ok and (abs(d) > lim or base + kk != x)
+                    row[o + cc] = np.int32(kk) if ok else INVALID
+                if nonint:
+                    return False
+                for cc in range(m, b):
+                    row[o + cc] = INVALID
+    return True
+
+
+@njit(cache=True)
+def stats_rows_keys(s, base, q, clip_lo, clip_hi, tab):
+    """:func:`stats_rows` of row-sorted int32 keys (values ``base + key``, INVALID last)."""
+    m, k = s.shape
+    level = np.empty(m)
+    sig = np.empty(m)
+    u = np.empty(k)
+    c = np.empty(k, np.int64)
+    cum = np.empty(k, np.int64)
+    for i in range(m):
+        row = s[i]
+        nu = 0
+        t = 0
+        while t < k and row[t] != INVALID:
+            v = row[t]
+            e = t + 1
+            while e < k and row[e] == v:
+                e += 1
+            u[nu] = base + v
             c[nu] = e - t
             cum[nu] = e
             nu += 1

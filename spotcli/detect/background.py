@@ -156,7 +156,7 @@ def _kernels():
 
         k = jit.kernels("spotcli.detect._bg_kernels")
         names = ("compact", "int_runs", "box_cells", "median_nearest", "smooth_gradient")
-        names += ("stats_runs", "stats_rows")
+        names += ("box_keys", "stats_runs", "stats_rows", "stats_rows_keys")
         jit.announce("background", *(getattr(k, n) for n in names))
         _KERNELS = k
     return _KERNELS
@@ -270,6 +270,25 @@ def _box_cells(
     return out, ny, nx
 
 
+def _box_keys(img, bad, box, step, base):
+    """:func:`_box_cells` as int32 keys ``value - base`` in a reusable work array
+    (``_bg_kernels.INVALID`` for invalid pixels), or None if a valid value is not
+    ``base`` plus an int32 (then the float cells are used)."""
+    from spotcli.detect.components import scratch
+
+    h, w = img.shape
+    ny, nx = -(-h // box), -(-w // box)
+    if step is None:
+        step = 2 if box >= 32 and box % 2 == 0 else 1
+    b = box // step
+    sub, sb = _strided(img, bad, step, "bg_cells_sub")
+    out = scratch("bg_keys", (ny * nx, b * b), np.int32)
+    has = sb is not None
+    if not _kernels().box_keys(sub, sb if has else _NO_MASK, has, b, ny, nx, float(base), out):
+        return None
+    return out, ny, nx
+
+
 def _fill(mesh: np.ndarray, ok: np.ndarray, fallback: float) -> np.ndarray:
     """Replace invalid mesh nodes by the mean of their valid 8-neighbours, growing
     inward until every node is filled (``fallback`` if none is valid)."""
@@ -311,10 +330,11 @@ def estimate_background(
     if vmin == vmax:
         v = float(vals[0])
         return Background(v, 0.0, mode, v, 0.0)
-    ok = False
+    ok = int_grid = False
     if vmax - vmin < _MAX_BINS and max(-vmin, vmax) < 2.0**52:
         # integer data (camera frames): the runs of the sorted sample from a histogram
         u, c, ok = _kernels().int_runs(vals, vmin, int(vmax - vmin) + 1)
+        int_grid = ok
     if not ok:  # one sort for the step, the clip points and the quantiles
         u, c = _unique(np.sort(vals), counts=True, presorted=True)
     q = quant_step(vals, u)
@@ -331,9 +351,15 @@ def estimate_background(
         raise ValueError(f"background box size must be at least 4 px, got {box}")
 
     def mesh(step=None):
-        cells, ny, nx = _box_cells(img, bad, box, step)
-        cells.sort(axis=1)  # NaN last
-        med, sig = robust_stats(cells, q, lo, hi, presorted=True)
+        keys = _box_keys(img, bad, box, step, vmin) if int_grid else None
+        if keys is not None:  # integer data: int32 keys sort faster than float64
+            keys, ny, nx = keys
+            keys.sort(axis=1)  # invalid last
+            med, sig = _kernels().stats_rows_keys(keys, vmin, q, lo, hi, _tab())
+        else:
+            cells, ny, nx = _box_cells(img, bad, box, step)
+            cells.sort(axis=1)  # NaN last
+            med, sig = robust_stats(cells, q, lo, hi, presorted=True)
         med, sig = med.reshape(ny, nx), sig.reshape(ny, nx)
         ok = np.isfinite(med) & np.isfinite(sig) & (sig > 0)
         med = _fill(med, ok, gmed)
