@@ -44,6 +44,9 @@ def _same(path, hdu=None, fast_expected=True):
         np.testing.assert_array_equal(p.data, q.data)  # NaN at the same places
         assert np.array_equal(np.signbit(p.data), np.signbit(q.data))
         assert p.full_scale == q.full_scale or (np.isnan(p.full_scale) and np.isnan(q.full_scale))
+        assert p.finite == q.finite  # "every pixel finite" is claimed only when true
+        if p.finite:
+            assert np.isfinite(p.data).all()
         hp, hq = p.meta.pop("header"), q.meta.pop("header")
         assert hp.tostring() == hq.tostring()
         assert p.meta == q.meta
@@ -263,3 +266,32 @@ def test_fast_read_imports_no_astropy(tmp_path):
     out = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize(
+    "bitpix,bscale,bzero,blank,finite",
+    [
+        (16, 1, 32768, None, True),
+        (16, None, None, None, True),
+        (16, 1, 32768, 7, False),  # BLANK pixels become NaN
+        (-32, None, None, None, False),  # float data may hold NaN
+        (16, 1e300, 0, None, True),
+    ],
+)
+def test_finite_frames_skip_the_finite_check(tmp_path, bitpix, bscale, bzero, blank, finite):
+    from spotcli import io
+
+    p = tmp_path / "f.fits"
+    _write(p, bitpix, (9, 13), bscale, bzero, blank)
+    (frame,) = list(io.iter_frames([str(p)]))
+    assert frame.finite is finite
+    data, bad = io.DarkFlat.load().apply(frame)
+    assert data is frame.data
+    want = ~np.isfinite(frame.data)
+    assert (bad is None and not want.any()) or np.array_equal(bad, want)
+
+
+def test_finite_bound():
+    assert ff._finite(16, None, 1.0, 32768.0) and ff._finite(64, None, 1.0, 0.0)
+    assert not ff._finite(32, None, 1e300, 0.0)  # 2**31 * 1e300 overflows float64
+    assert not ff._finite(16, 7, 1.0, 0.0) and not ff._finite(-64, None, 1.0, 0.0)

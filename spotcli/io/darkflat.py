@@ -107,7 +107,9 @@ class DarkFlat:
                 data = data - self.dark
             if self.flat is not None:
                 data = data / self.flat
-        if self.bad is None and np.isfinite(data.sum()):
+        if self.bad is None and (
+            (frame.finite and self.dark is None and self.flat is None) or np.isfinite(data.sum())
+        ):
             return data, None  # every pixel finite, no mask: detection's fast paths
         bad = ~np.isfinite(data)
         if self.bad is not None:

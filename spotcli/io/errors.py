@@ -24,6 +24,9 @@ class Frame:
     #: gives the Header), "hdu", DATE-OBS, EXPTIME, BSCALE/BZERO; video: "fps"; ImageJ: "label"
     meta: dict = field(default_factory=dict)
     saturation: float = np.inf  #: default saturation level (inf for float data)
+    #: every pixel is known finite from the stored type (integers without BLANK or an
+    #: overflowing scale), so no pass over the pixels needs to check
+    finite: bool = False
 
 
 @dataclass

@@ -67,13 +67,14 @@ def _frame(plane: Plane, name: str, index: int, invert: bool, tell) -> Frame:
             f"image is {w}x{h} pixels: too small for spot detection "
             f"(needs at least {MIN_SIDE}x{MIN_SIDE})"
         )
+    finite = bool(plane.finite) or np.asarray(plane.data).dtype.kind in "iub"
     data = _to_float(plane.data)
     tell(plane.notice)
     if invert:
         if not np.isfinite(plane.full_scale):
             tell(INVERT_FLOAT_NOTICE)
         data = _invert(data, plane.full_scale)
-    return Frame(data, name, plane.index, index, plane.meta, float(plane.full_scale))
+    return Frame(data, name, plane.index, index, plane.meta, float(plane.full_scale), finite)
 
 
 def iter_frames(

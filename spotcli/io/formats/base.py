@@ -47,6 +47,7 @@ class Plane:
     full_scale: float  #: saturation / invert full scale; inf for float data
     meta: dict = field(default_factory=dict)
     notice: str | None = None  #: one-time notice (e.g. colour converted)
+    finite: bool = False  #: every value is finite by construction (see Frame.finite)
 
 
 @dataclass

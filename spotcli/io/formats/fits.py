@@ -417,6 +417,7 @@ def _fast_load(path: str, hdu) -> Opened | None:
         return None  # truncated: astropy's path raises the message
     meta.update(extras, hdu=0, dtype=dtype, bit_depth=bits, header=hdr)
     scaled = bscale != 1.0 or bzero != 0.0
+    finite = _finite(bitpix, blank, bscale, bzero)
     fh = open(path, "rb")
 
     def planes(first: int = 0) -> Iterator[Plane]:
@@ -426,7 +427,7 @@ def _fast_load(path: str, hdu) -> Opened | None:
             if raw.size < plane:
                 raise ReadError(f"truncated or corrupt FITS data in plane {i}")
             data = _physical(raw.reshape(shape[-2:]), blank, scaled, bscale, bzero)
-            yield Plane(i, data, full, dict(meta))
+            yield Plane(i, data, full, dict(meta), finite=finite)
 
     return Opened(count, planes, fh.close)
 
@@ -446,6 +447,15 @@ def _physical(raw: np.ndarray, blank, scaled: bool, bscale: float, bzero: float)
     if scaled:  # BSCALE = 1: float64(stored) + BZERO in one pass
         return np.add(raw, bzero, dtype=np.float64)
     return raw
+
+
+def _finite(bitpix: int, blank, bscale: float, bzero: float) -> bool:
+    """Integer data without BLANK whose physical values cannot overflow float64:
+    ``|BSCALE| * 2**bits + |BZERO|`` bounds every ``BZERO + BSCALE * stored``."""
+    if bitpix <= 0 or blank is not None:
+        return False
+    with np.errstate(over="ignore", invalid="ignore"):
+        return bool(np.isfinite(abs(bscale) * 2.0**bitpix + abs(bzero)))
 
 
 def load(path: str, hdu=None) -> Opened:
@@ -479,6 +489,7 @@ def load(path: str, hdu=None) -> Opened:
         hdul.close()
         raise
     scaled = bscale != 1.0 or bzero != 0.0
+    finite = _finite(int(hdr["BITPIX"]), blank, bscale, bzero)
     frame_axis = None if len(sq) == 2 else next(k for k, s in enumerate(shape) if s != 1)
 
     def planes(start: int = 0) -> Iterator[Plane]:
@@ -496,6 +507,7 @@ def load(path: str, hdu=None) -> Opened:
                     f"({type(exc).__name__}: {one_line(exc, 160)})"
                 ) from None
             check_dtype(raw.dtype)
-            yield Plane(i, _physical(raw, blank, scaled, bscale, bzero), full, dict(meta))
+            data = _physical(raw, blank, scaled, bscale, bzero)
+            yield Plane(i, data, full, dict(meta), finite=finite)
 
     return Opened(count, planes, hdul.close)
