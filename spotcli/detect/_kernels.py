@@ -431,7 +431,8 @@ def local_max_image(det, rows, cols):
 @njit(cache=True)
 def clean_moments(rows, cols, lab, v, nlab):
     """_clean's per-label weighted centre and second moments (weights max(v, 0)),
-    summed in list order as np.bincount does; and each label's brightest pixel."""
+    summed in list order as np.bincount does; and each label's brightest pixel
+    (:func:`label_argmax`)."""
     m0 = np.zeros(nlab)
     sx = np.zeros(nlab)
     sy = np.zeros(nlab)
@@ -464,7 +465,7 @@ def clean_moments(rows, cols, lab, v, nlab):
         sxx[lb] /= den
         syy[lb] /= den
         sxy[lb] /= den
-    return mx, my, sxx, syy, sxy
+    return mx, my, sxx, syy, sxy, label_argmax(lab, v, nlab)
 
 
 @njit(cache=True)
@@ -496,9 +497,11 @@ def ball_pairs(cx, cy, reach, px, py):
 
 @njit(cache=True)
 def object_stats(rows, cols, lab, v, ok, nlab):
-    """_objects in one pass: area, bbox, brightest valid pixel (first in list order;
-    index into the list), flux (valid pixels) per label, and whether any label has a
-    tied brightest value."""
+    """components._objects in one kernel: per label area, bbox, brightest valid pixel
+    (index into the list) and flux (valid pixels, list order). The brightest pixel:
+    the first in list order, or where several tie (a saturated plateau) the tied
+    pixel nearest their mean position (ties again: the first), as the numpy code
+    before (bincount means, a stable argsort of the squared distances)."""
     area = np.zeros(nlab, np.int64)
     flux = np.zeros(nlab)
     best = np.zeros(nlab, np.int64)
@@ -518,12 +521,32 @@ def object_stats(rows, cols, lab, v, ok, nlab):
             best[lb] = i
             bkey[lb] = key
     cnt = np.zeros(nlab, np.int64)
+    sr = np.zeros(nlab)
+    sc = np.zeros(nlab)
     tie = False
     for i in range(n):
         lb = lab[i]
         key = v[i] if ok[i] else -np.inf
         if key == bkey[lb] and np.isfinite(key):
             cnt[lb] += 1
+            sr[lb] += rows[i]
+            sc[lb] += cols[i]
             if cnt[lb] > 1:
                 tie = True
-    return area, list_bbox(rows, cols, lab, nlab), best, flux, tie
+    if tie:
+        for lb in range(nlab):
+            m = max(cnt[lb], 1)
+            sr[lb] = sr[lb] / m
+            sc[lb] = sc[lb] / m
+        d2best = np.full(nlab, np.inf)
+        for i in range(n):
+            lb = lab[i]
+            key = v[i] if ok[i] else -np.inf
+            if key == bkey[lb] and np.isfinite(key):
+                dr = rows[i] - sr[lb]
+                dc = cols[i] - sc[lb]
+                d2 = dr * dr + dc * dc
+                if d2 < d2best[lb]:
+                    d2best[lb] = d2
+                    best[lb] = i
+    return area, list_bbox(rows, cols, lab, nlab), best, flux

@@ -182,22 +182,9 @@ def _objects(pix, nlab: int, v: np.ndarray, ok: np.ndarray):
     """Per-label (0..nlab-1) area, bbox, brightest valid pixel (row, col) and flux of the
     labelled pixels ``pix = (rows, cols, label)`` (raster order) with values ``v``."""
     rows, cols, lab = pix
-    area, bbox, first, flux, tie = kernels().object_stats(rows, cols, lab, v, ok, nlab)
+    area, bbox, first, flux = kernels().object_stats(rows, cols, lab, v, ok, nlab)
     if not lab.size:  # np.bincount's dtype for an empty list, as before
         flux = np.bincount(lab, weights=np.where(ok, v, 0.0), minlength=nlab)
-    if tie:
-        # Ties (a saturated plateau): the tied pixel nearest the plateau's centroid,
-        # not the first in raster order (2+ px off on a saturated star).
-        key = np.where(ok, v, -np.inf)
-        top = key[first][lab]
-        tied = (key == top) & np.isfinite(key)
-        cnt = np.bincount(lab[tied], minlength=nlab)
-        cr = np.bincount(lab[tied], weights=rows[tied], minlength=nlab) / np.maximum(cnt, 1)
-        cc = np.bincount(lab[tied], weights=cols[tied], minlength=nlab) / np.maximum(cnt, 1)
-        ti = np.flatnonzero(tied)
-        d2 = (rows[ti] - cr[lab[ti]]) ** 2 + (cols[ti] - cc[lab[ti]]) ** 2
-        o2 = ti[np.argsort(d2, kind="stable")]
-        first[lab[o2][::-1]] = o2[::-1]
     pr = rows[first] if lab.size else np.zeros(nlab, np.int64)
     pc = cols[first] if lab.size else np.zeros(nlab, np.int64)
     return area, bbox, pr, pc, flux
@@ -268,6 +255,11 @@ def _deblend_lists(shape, pix, nlab, dv, lm, ids, thresh, noise, nthresh, cont, 
     keep[ids] = True
     prow, pcol, plab = pix
     cand = _candidates(dv, lm, plab, nlab, keep, thresh, noise, prow, pcol, smooth)
+    if not cand.any() or nthresh <= 1:  # nothing to split: kept components renumbered
+        plain = np.flatnonzero(keep)
+        comp_lut = np.zeros(nlab, np.int32)
+        comp_lut[plain] = np.arange(1, plain.size + 1, dtype=np.int32)
+        return comp_lut[plab], np.concatenate([[0], plain])
     knoise = KERNEL_NOISE if smooth else 1.0
     leaf_c = None
     root_of = [0]  # leaf id -> component id
@@ -398,8 +390,8 @@ def _clean(dv, nlab, ids, area, t, pix) -> np.ndarray:
     K = kernels()
     rows, cols, lab = pix
     v = dv
-    mx, my, sxx, syy, sxy = K.clean_moments(rows, cols, lab, v, nlab)
-    first = K.label_argmax(lab, v, nlab)[1:]  # each label's brightest pixel
+    mx, my, sxx, syy, sxy, first = K.clean_moments(rows, cols, lab, v, nlab)
+    first = first[1:]  # each label's brightest pixel
     pr, pc = rows[first], cols[first]
     pk = np.concatenate([[-np.inf], v[first]])
     tp = t if np.ndim(t) == 0 else t[pr, pc]
