@@ -595,3 +595,17 @@ def test_benchmark_frame_against_truth():
         assert b.mode == "global"
         assert abs(b.global_rms / truth_sig - 1) < 0.02
         assert abs(b.global_level - 200.0) < 0.1
+
+
+@pytest.mark.parametrize(
+    "ny,nx,box,h,w",
+    [(16, 16, 64, 1024, 1024), (6, 5, 64, 384, 320), (13, 11, 30, 384, 320), (3, 3, 7, 20, 19)]
+    + [(1, 1, 64, 40, 50), (2, 1, 64, 100, 40), (96, 80, 4, 384, 320)],
+)
+def test_upsample_equals_cv2(ny, nx, box, h, w):
+    """The numba bicubic upsampling gives cv2.resize's values (the previous code)."""
+    mesh = 200 + np.random.default_rng(ny * nx).normal(0, 5, (ny, nx))
+    ref = _upsample(mesh, (h, w), box)
+    _close(bgmod._upsample(mesh, (h, w), box), ref, 1e-13)
+    floor = float(np.median(ref))
+    _close(bgmod._upsample(mesh, (h, w), box, floor), np.maximum(ref, floor), 1e-13)

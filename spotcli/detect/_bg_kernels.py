@@ -466,3 +466,64 @@ def smooth_gradient(med, sig, gmed, min_dev, fraction, max_dev):
     if cnt < 4:
         return False
     return big / cnt > fraction and dmax < max_dev
+
+
+@njit(cache=True)
+def _cubic_coeffs(box, n_src, n_dst, idx, w):
+    """cv2.resize INTER_CUBIC taps along one axis for an integer factor ``box``:
+    source index of the first of 4 taps (clamped at the edges, as cv2 replicates
+    them) and the weights, computed in float32 as cv2 does (A = -0.75)."""
+    A = np.float32(-0.75)
+    one = np.float32(1.0)
+    scale = 1.0 / box
+    for d in range(n_dst):
+        fx = np.float32((d + 0.5) * scale - 0.5)
+        sx = np.int64(math.floor(fx))
+        x = np.float32(fx - np.float32(sx))
+        x1 = x + one
+        c0 = ((A * x1 - np.float32(5.0) * A) * x1 + np.float32(8.0) * A) * x1 - np.float32(4.0) * A
+        c1 = ((A + np.float32(2.0)) * x - (A + np.float32(3.0))) * x * x + one
+        y = one - x
+        c2 = ((A + np.float32(2.0)) * y - (A + np.float32(3.0))) * y * y + one
+        c3 = one - c0 - c1 - c2
+        w[d, 0], w[d, 1], w[d, 2], w[d, 3] = c0, c1, c2, c3
+        for k in range(4):
+            idx[d, k] = min(max(sx - 1 + k, 0), n_src - 1)
+
+
+@njit(cache=True)
+def upsample(mesh, box, floor, out):
+    """background._upsample (bicubic, node (j, i) at the centre of box (j, i)) as
+    two separable passes into ``out`` (h, w), floored at ``floor``: cv2.resize's
+    float32 taps and edge replication, the same values (measured bitwise equal),
+    without the full-size crop copy and the separate floor pass."""
+    ny, nx = mesh.shape
+    h, w = out.shape
+    xi = np.empty((w, 4), np.int64)
+    xw = np.empty((w, 4))
+    yi = np.empty((h, 4), np.int64)
+    yw = np.empty((h, 4))
+    _cubic_coeffs(box, nx, w, xi, xw)
+    _cubic_coeffs(box, ny, h, yi, yw)
+    rows = np.empty((ny, w))
+    for j in range(ny):
+        m = mesh[j]
+        r = rows[j]
+        for x in range(w):
+            r[x] = (
+                m[xi[x, 0]] * xw[x, 0]
+                + m[xi[x, 1]] * xw[x, 1]
+                + m[xi[x, 2]] * xw[x, 2]
+                + m[xi[x, 3]] * xw[x, 3]
+            )
+    for y in range(h):
+        r0 = rows[yi[y, 0]]
+        r1 = rows[yi[y, 1]]
+        r2 = rows[yi[y, 2]]
+        r3 = rows[yi[y, 3]]
+        b0, b1, b2, b3 = yw[y, 0], yw[y, 1], yw[y, 2], yw[y, 3]
+        o = out[y]
+        for x in range(w):
+            v = r0[x] * b0 + r1[x] * b1 + r2[x] * b2 + r3[x] * b3
+            o[x] = floor if v < floor else v
+    return out

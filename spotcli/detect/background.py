@@ -156,7 +156,7 @@ def _kernels():
 
         k = jit.kernels("spotcli.detect._bg_kernels")
         names = ("compact", "int_runs", "box_cells", "median_nearest", "smooth_gradient")
-        names += ("box_keys", "stats_runs", "stats_rows", "stats_rows_keys")
+        names += ("box_keys", "stats_runs", "stats_rows", "stats_rows_keys", "upsample")
         jit.announce("background", *(getattr(k, n) for n in names))
         _KERNELS = k
     return _KERNELS
@@ -380,7 +380,7 @@ def estimate_background(
     h, w = img.shape
     level = _upsample(med, (h, w), box)
     floor = max(float(sig.min()), q / np.sqrt(12.0))
-    rms = np.maximum(_upsample(sig, (h, w), box), floor)
+    rms = _upsample(sig, (h, w), box, floor)
     return Background(level, rms, "mesh", float(np.median(med)), float(np.median(sig)), q)
 
 
@@ -426,16 +426,17 @@ def _smooth_gradient(med: np.ndarray, sig: np.ndarray, gmed: float) -> bool:
     return bool(np.mean(dev > AUTO_MIN_DEV) > AUTO_FRACTION and dev.max() < AUTO_MAX_DEV)
 
 
-def _upsample(mesh: np.ndarray, shape, box: int) -> np.ndarray:
+def _upsample(mesh: np.ndarray, shape, box: int, floor: float = -np.inf) -> np.ndarray:
     """Bicubic interpolation of a mesh whose node (j, i) sits at the centre of
-    box (j, i), i.e. pixel ((j + 0.5)·box - 0.5, (i + 0.5)·box - 0.5).
+    box (j, i), i.e. pixel ((j + 0.5)·box - 0.5, (i + 0.5)·box - 0.5), floored at
+    ``floor``.
 
     ``cv2.resize`` by an integer factor maps destination pixel d to source
     coordinate (d + 0.5)/box - 0.5, which is exactly that alignment; edges
-    replicate the outermost nodes."""
-    import cv2
-
+    replicate the outermost nodes. :func:`_bg_kernels.upsample` computes the same
+    (cv2's float32 taps, bitwise equal) directly at the frame's size."""
     h, w = shape
-    ny, nx = mesh.shape
-    full = cv2.resize(mesh.astype(np.float64), (nx * box, ny * box), interpolation=cv2.INTER_CUBIC)
-    return np.ascontiguousarray(full[:h, :w])
+    m = np.ascontiguousarray(mesh, dtype=np.float64)
+    # a numpy array: numpy asks for huge pages (4 page faults for 8 MB, not 2048)
+    out = np.empty((int(h), int(w)))
+    return _kernels().upsample(m, int(box), float(floor), out)
