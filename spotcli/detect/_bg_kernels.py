@@ -527,3 +527,42 @@ def upsample(mesh, box, floor, out):
             v = r0[x] * b0 + r1[x] * b1 + r2[x] * b2 + r3[x] * b3
             o[x] = floor if v < floor else v
     return out
+
+
+@njit(cache=True)
+def quant_step(u):
+    """background.quant_step of the sorted distinct values ``u``: the smallest gap if
+    every gap is within 1e-3 of an integer multiple of it, else 0 (stops at the
+    first gap that is not: continuous data costs one pass, not four temporaries)."""
+    if u.size < 2:
+        return 0.0
+    q = np.inf
+    for i in range(1, u.size):
+        q = min(q, u[i] - u[i - 1])
+    if not q > 0:
+        return 0.0
+    for i in range(1, u.size):
+        r = (u[i] - u[i - 1]) / q
+        if not abs(r - np.rint(r)) < 1e-3:
+            return 0.0
+    return q
+
+
+@njit(cache=True)
+def sorted_runs(s):
+    """Runs (distinct values, counts) of the sorted finite ``s`` (np.unique's values
+    and counts, one pass)."""
+    n = s.size
+    nu = 0
+    for i in range(n):
+        nu += i == 0 or s[i] != s[i - 1]
+    u = np.empty(nu)
+    c = np.empty(nu, np.int64)
+    j = -1
+    for i in range(n):
+        if i == 0 or s[i] != s[i - 1]:
+            j += 1
+            u[j] = s[i]
+            c[j] = 0
+        c[j] += 1
+    return u, c

@@ -99,26 +99,13 @@ def _ndtri(p):
     return ndtri(p)
 
 
-def _unique(values: np.ndarray, counts: bool = False, presorted: bool = False):
-    """np.unique of a 1-D float sample through one sort (values and counts)."""
-    s = values if presorted else np.sort(values)
-    if s.size == 0:
-        return (s, np.zeros(0, np.int64)) if counts else s
-    new = np.empty(s.size, bool)
-    new[0] = True
-    np.not_equal(s[1:], s[:-1], out=new[1:])
-    u = s[new]
-    if not counts:
-        return u
-    idx = np.flatnonzero(new)
-    return u, np.diff(np.append(idx, s.size))
-
-
 def quant_step(values: np.ndarray, u: np.ndarray | None = None) -> float:
     """Quantisation step of a sample: the smallest gap between distinct values if
     every gap is an integer multiple of it, else 0 (continuous data). ``u``: the
     sample's distinct values, if known."""
     u = np.unique(values) if u is None else u
+    if u.dtype == np.float64 and u.ndim == 1 and u.flags.c_contiguous:
+        return float(_kernels().quant_step(u))
     if u.size < 2:
         return 0.0
     d = np.diff(u)
@@ -157,6 +144,7 @@ def _kernels():
         k = jit.kernels("spotcli.detect._bg_kernels")
         names = ("compact", "int_runs", "box_cells", "median_nearest", "smooth_gradient")
         names += ("box_keys", "stats_runs", "stats_rows", "stats_rows_keys", "upsample")
+        names += ("quant_step", "sorted_runs")
         jit.announce("background", *(getattr(k, n) for n in names))
         _KERNELS = k
     return _KERNELS
@@ -336,7 +324,7 @@ def estimate_background(
         u, c, ok = _kernels().int_runs(vals, vmin, int(vmax - vmin) + 1)
         int_grid = ok
     if not ok:  # one sort for the step, the clip points and the quantiles
-        u, c = _unique(np.sort(vals), counts=True, presorted=True)
+        u, c = _kernels().sorted_runs(np.sort(vals))
     q = quant_step(vals, u)
     lo, hi = clip_points(vals, (u, c))
     gmed, grms = _runs_stats(u, c, q, lo, hi)
