@@ -264,6 +264,34 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
 
 
 @njit(cache=True)
+def subtract_threshold(img, lvl, t, idx, val, raw):
+    """:func:`smooth_threshold` without the filter: the pixels with ``img - lvl > t``
+    (flat indices, ``img - lvl``, ``img``); returns their number and the largest
+    ``|img - lvl|`` bit pattern (>= 0x7FF0... when one is not finite)."""
+    h, w = img.shape
+    cap = idx.size
+    n = 0
+    mx = np.uint64(0)
+    row = np.empty(w, np.float64)
+    ru = row.view(np.uint64)
+    for r in range(h):
+        b = img[r]
+        for c in range(w):
+            row[c] = b[c] - lvl
+        for c in range(w):
+            x = ru[c] & _ABS
+            mx = max(x, mx)
+        for c in range(w):
+            if row[c] > t:
+                if n < cap:
+                    idx[n] = r * w + c
+                    val[n] = row[c]
+                    raw[n] = b[c]
+                n += 1
+    return n, mx
+
+
+@njit(cache=True)
 def _find(parent, i):
     while parent[i] != i:
         parent[i] = parent[parent[i]]

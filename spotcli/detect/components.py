@@ -422,29 +422,31 @@ def _clean(dv, nlab, ids, area, t, pix) -> np.ndarray:
 _LIST_FRACTION = 32
 
 
-def _fast_list(img, level, t):
-    """The pixels above ``t`` of the smoothed ``img - level`` (scalar level and
-    threshold, no bad pixels) without a full-frame detection image: flat indices,
-    detection and raw values (views of per-thread scratch() lists: they must not
-    leave :func:`detect`); None when a pixel is not finite or the frame's sum is
-    (then detection_image's general path, as before)."""
+def _fast_list(img, level, t, smooth=True):
+    """The pixels above ``t`` of the detection image (scalar level and threshold, no
+    bad pixels) without a full-frame detection image: flat indices, detection and
+    raw values (views of per-thread scratch() lists: they must not leave
+    :func:`detect`); None where detection_image takes its general path (a pixel not
+    finite; with ``smooth`` also a frame sum that is not), as before."""
     img = np.ascontiguousarray(img)
     cap = max(1024, img.size // _LIST_FRACTION)
     K = kernels()
+    kern = K.smooth_threshold if smooth else K.subtract_threshold
     while True:
         bufs = [
             scratch(f"list_{k}", (cap,), dt)
             for k, dt in (("i", np.int64), ("d", float), ("r", float))
         ]
-        n, mx = K.smooth_threshold(img, float(level), float(t), *bufs)
+        n, mx = kern(img, float(level), float(t), *bufs)
         if n <= cap:
             break
         cap = n
-    if mx >= np.uint64(0x7FF0000000000000):  # a NaN or inf pixel: the sum is not finite
+    if mx >= np.uint64(0x7FF0000000000000):  # a value is not finite: nor is the sum
         return None
-    amax = float(np.array([mx], np.uint64).view(np.float64)[0])
-    if amax * img.size > 1e307 and not np.isfinite(img.sum()):  # the sum overflows
-        return None
+    if smooth:  # without the filter, finite values are enough (detection_image)
+        amax = float(np.array([mx], np.uint64).view(np.float64)[0])
+        if amax * img.size > 1e307 and not np.isfinite(img.sum()):  # the sum overflows
+            return None
     return tuple(b[:n] for b in bufs)
 
 
@@ -486,8 +488,8 @@ def detect(
     level, rms = background.level, background.rms
     t = threshold_adu if threshold_adu is not None else threshold * rms
     fast = None
-    if smooth and bad is None and np.ndim(level) == 0 and np.ndim(t) == 0 and img.size:
-        fast = _fast_list(img, level, t)
+    if bad is None and np.ndim(level) == 0 and np.ndim(t) == 0 and img.size:
+        fast = _fast_list(img, level, t, smooth)
     if fast is not None:
         flat, dv, iv = fast
         det = None
@@ -548,12 +550,14 @@ def detect(
         obj = ids
     labels = np.zeros((h, w), np.int32)
     labels.reshape(-1)[flat] = keepl
-    sel = keepl > 0
-    rows, cols, lab = prow[sel], pcol[sel], keepl[sel].astype(np.int64)
-    lv = level if np.ndim(level) == 0 else level[rows, cols]
-    iv = iv[sel]
-    okv = np.isfinite(iv) if bad is None else np.isfinite(iv) & ~bad[rows, cols]
-    oarea, bbox, pr, pc, flux = _objects((rows, cols, lab), nobj, iv - lv, okv)
+    # Objects over the whole list: the dropped pixels (id 0) only feed label 0's
+    # entries, which no object reads (each label's reductions run in list order).
+    lab = keepl.astype(np.int64)
+    lv = level if np.ndim(level) == 0 else level[prow, pcol]
+    okv = np.isfinite(iv) if bad is None else np.isfinite(iv) & ~bad[prow, pcol]
+    oarea, bbox, pr, pc, flux = _objects((prow, pcol, lab), nobj, iv - lv, okv)
+    if not keepl.any():  # no kept pixel: np.bincount's empty dtype, as before
+        flux = np.zeros(nobj, np.int64)
     bbox = bbox[obj].astype(np.int64)
     r = root[obj]
     # siblings: the first object of each component is the parent of all
