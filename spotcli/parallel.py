@@ -61,6 +61,10 @@ _STATE: dict = {}
 def _init_worker(job, sources, names, offsets) -> None:
     import signal
 
+    from spotcli import runtime
+
+    runtime.configure()  # a forked worker inherits the CLI's; an API host's gets its own
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the parent's handler (fork copies it)
     _STATE.update(job=job, sources=sources, names=names, offsets=offsets)
@@ -75,7 +79,10 @@ def _pool_unit(unit):
 
 def _dask_unit(ctx, unit):
     """A unit on a Dask worker (``ctx`` = the scattered (job, sources, names, offsets))."""
+    from spotcli import runtime
     from spotcli.pipeline import run_unit
+
+    runtime.configure()  # the reusing malloc (once per worker process; idempotent)
 
     job, sources, names, offsets = ctx
     return run_unit(job, unit, sources, names, offsets)

@@ -89,11 +89,14 @@ def centroid(ctx, inputs, method, params, calibration, force, tune_frames, tune_
       spotcli centroid 'run1/*.fits' -m cgt -p k=4 --window 9 -o -
       spotcli centroid frames/ -m tc --tune-frames collimator/ -o tc.parquet
     """
-    from spotcli.calibrate.inputs import load_calibration_for
     from spotcli.centroid.registry import resolve
 
     parsed = resolve(method, params)
-    calib = load_calibration_for(calibration, method, force) if calibration else None
+    calib = None
+    if calibration:
+        from spotcli.calibrate.inputs import load_calibration_for
+
+        calib = load_calibration_for(calibration, method, force)
     tune = list(tune_frames) or list(tune_frames_old) or None
     _run(
         ctx,
