@@ -300,21 +300,15 @@ def _find(parent, i):
 
 
 @njit(cache=True)
-def _cmp_row(v32, vi, rstart, rc0, rc1, k0, k1, c):
-    """``vi`` >= the float32 values of the pixels in columns c-1..c+1 of the runs
-    ``k0:k1`` (one row, sorted by column)?"""
-    lo, hi = k0, k1
-    while lo < hi:  # first run ending at or after column c - 1
-        mid = (lo + hi) // 2
-        if rc1[mid] < c - 1:
-            lo = mid + 1
-        else:
-            hi = mid
-    k = lo
-    while k < k1 and rc0[k] <= c + 1:
-        for cc in range(max(c - 1, rc0[k]), min(c + 1, rc1[k]) + 1):
-            if not vi >= v32[rstart[k] + cc - rc0[k]]:
-                return False
+def _cmp_row(v32, vi, rstart, rrow, rc0, rc1, k, row, c):
+    """``vi`` >= the float32 values of the pixels in columns c-1..c+1 of row ``row``,
+    scanning its runs from ``k`` (no earlier run of that row reaches column c - 1)?"""
+    n = rrow.size
+    while k < n and rrow[k] == row and rc0[k] <= c + 1:
+        if rc1[k] >= c - 1:
+            for cc in range(max(c - 1, rc0[k]), min(c + 1, rc1[k]) + 1):
+                if not vi >= v32[rstart[k] + cc - rc0[k]]:
+                    return False
         k += 1
     return True
 
@@ -363,11 +357,13 @@ def label_list(idx, val, h, w, tlm):
     # union-find over the runs: a run touches the runs of the row above that overlap
     # it widened by one column (8-connectivity); parents point to smaller run ids
     parent = np.arange(nrun)
-    q = 0  # first run of the row above that may touch
+    up0 = np.empty(nrun, np.int64)  # per run: the first run above that may touch it
+    q = 0
     for k in range(nrun):
         r = rrow[k]
         while q < k and (rrow[q] < r - 1 or (rrow[q] == r - 1 and rc1[q] < rc0[k] - 1)):
             q += 1
+        up0[k] = q
         j = q
         while j < k and rrow[j] == r - 1 and rc0[j] <= rc1[k] + 1:
             a = _find(parent, j)
@@ -410,11 +406,13 @@ def label_list(idx, val, h, w, tlm):
     lm = np.zeros(n, np.bool_)
     if tlm == np.inf:
         return rows, cols, lab, nroot + 1, lm
-    rfirst = np.zeros(h + 3, np.int64)  # runs of row r: rfirst[r + 1] .. rfirst[r + 2]
+    dn0 = np.empty(nrun, np.int64)  # per run: the first run below that may touch it
+    q = 0
     for k in range(nrun):
-        rfirst[rrow[k] + 2] += 1
-    for r in range(1, h + 3):
-        rfirst[r] += rfirst[r - 1]
+        r = rrow[k]
+        while q < nrun and (rrow[q] <= r or (rrow[q] == r + 1 and rc1[q] < rc0[k] - 1)):
+            q += 1
+        dn0[k] = q
     v32 = val.astype(np.float32)
     for i in range(n):
         if not val[i] >= tlm:
@@ -427,9 +425,9 @@ def label_list(idx, val, h, w, tlm):
         if c < rc1[k] and not vi >= v32[i + 1]:
             continue
         r = rows[i]
-        if not _cmp_row(v32, vi, rstart, rc0, rc1, rfirst[r], rfirst[r + 1], c):
+        if not _cmp_row(v32, vi, rstart, rrow, rc0, rc1, up0[k], r - 1, c):
             continue
-        if not _cmp_row(v32, vi, rstart, rc0, rc1, rfirst[r + 2], rfirst[r + 3], c):
+        if not _cmp_row(v32, vi, rstart, rrow, rc0, rc1, dn0[k], r + 1, c):
             continue
         lm[i] = True
     return rows, cols, lab, nroot + 1, lm
