@@ -700,3 +700,43 @@ def test_public_deblend_components_is_unchanged():
     assert a[0].max() > n - 1  # some pairs split
     np.testing.assert_array_equal(a[0], b[0])
     np.testing.assert_array_equal(a[1], b[1])
+
+
+@pytest.mark.parametrize("smooth", [True, False])
+def test_label_list_matches_opencv_and_the_dilate_local_maxima(smooth):
+    """The kernel itself: labels equal cv2.connectedComponents' (8-connected) and the
+    local maxima the float32 8-neighbour test on the full detection image (replicated
+    border), above ``tlm``, on spot frames, blended pairs and dense random masks."""
+    import cv2
+
+    rng = np.random.default_rng(41)
+    imgs = [spots(rng, (128, 160)), rng.normal(100.0, 5.0, (61, 77))]
+    xs, ys = place_spots(20, (128, 128), 20, 8, rng)
+    pairs = render_frame((128, 128), np.r_[xs - 2, xs + 2], np.r_[ys, ys + 1], 1.2, 1.2, 2e4, 100)
+    imgs.append(expose(pairs, Camera(1, 5, 100), rng))
+    K = kernels()
+    for img in imgs:
+        img = img.astype(np.float64)
+        bg = estimate_background(img, None, "global")
+        det = components.detection_image(img, bg.level, None, smooth)
+        for t in (3 * bg.rms, 0.0, -3 * bg.rms, 10 * bg.rms):
+            above = det > t
+            flat = np.flatnonzero(above)
+            dv = det.ravel()[flat]
+            tlm = t + PROMINENCE * (KERNEL_NOISE if smooth else 1.0) * bg.rms
+            rows, cols, lab, nlab, lm = K.label_list(flat, dv, *img.shape, float(tlm))
+            n, ref = cv2.connectedComponents(above.view(np.uint8), connectivity=8, ltype=cv2.CV_32S)
+            assert nlab == n
+            np.testing.assert_array_equal(lab, ref.ravel()[flat])
+            np.testing.assert_array_equal(rows * img.shape[1] + cols, flat)
+            h, w = img.shape
+            v32 = dv.astype(np.float32)
+            old = np.ones(flat.size, bool)
+            for dr in (-1, 0, 1):
+                rr = np.clip(rows + dr, 0, h - 1)
+                for dc in (-1, 0, 1):
+                    if dr or dc:
+                        old &= v32 >= det[rr, np.clip(cols + dc, 0, w - 1)].astype(np.float32)
+            old &= dv >= tlm
+            np.testing.assert_array_equal(lm, old)
+            assert not K.label_list(flat, dv, h, w, np.inf)[4].any()
