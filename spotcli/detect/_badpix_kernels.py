@@ -49,23 +49,42 @@ def _med9(p0, p1, p2, p3, p4, p5, p6, p7, p8):
     return min(p4, p2)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _test(v, a0, a1, a2, a3, a4, a5, a6, a7, a8, fl, lv, s2, k, g, rho, dr):
     """(state, median) of one pixel: state 0 when ``|v - m| <= floor``, 1 a
     candidate that passes, 2 hot or dead (float32, as numpy/OpenCV computed it)."""
     zero = np.float32(0.0)
     half = np.float32(0.5)
+    if fl > 0:
+        # |v - m| > floor needs (float32 rounding is monotone) m < v - floor, i.e. at
+        # least 5 of the 9 (v is not one) below v - floor, or 5 above v + floor:
+        # a cheap count first (with a slack that only lets more pixels through)
+        v8 = np.float64(v)
+        f8 = np.float64(fl)
+        sl = _SLACK * (abs(v8) + f8)
+        lo = v8 - f8 + sl
+        hi = v8 + f8 - sl
+        nlo = (a0 <= lo) + (a1 <= lo) + (a2 <= lo) + (a3 <= lo)
+        nlo += (a5 <= lo) + (a6 <= lo) + (a7 <= lo) + (a8 <= lo)
+        nhi = (a0 >= hi) + (a1 >= hi) + (a2 >= hi) + (a3 >= hi)
+        nhi += (a5 >= hi) + (a6 >= hi) + (a7 >= hi) + (a8 >= hi)
+        if nlo < 5 and nhi < 5:
+            return 0, v
     m = _med9(a0, a1, a2, a3, a4, a5, a6, a7, a8)
     if not abs(v - m) > fl:
         return 0, m
-    ex_v = v - lv
-    sig_v = np.sqrt(s2 + max(ex_v, zero) / g)
-    sig_m = np.sqrt(s2 + max(m - lv, zero) / g)
-    mean2 = min(half * (a3 + a5), half * (a1 + a7)) - lv
+    # the reference's conjunctions, cheapest term first (same booleans)
     nbmax = max(max(max(a0, a1), max(a2, a3)), max(max(a5, a6), max(a7, a8)))
-    hot = v - m > k * sig_v and mean2 < rho * ex_v - half * np.sqrt(s2) and v >= nbmax
-    dead = m - v > k * sig_m and v - lv < dr * (m - lv)
-    return (2 if (hot or dead) else 1), m
+    if v >= nbmax:
+        ex_v = v - lv
+        mean2 = min(half * (a3 + a5), half * (a1 + a7)) - lv
+        if mean2 < rho * ex_v - half * np.sqrt(s2):
+            if v - m > k * np.sqrt(s2 + max(ex_v, zero) / g):
+                return 2, m
+    if v - lv < dr * (m - lv):
+        if m - v > k * np.sqrt(s2 + max(m - lv, zero) / g):
+            return 2, m
+    return 1, m
 
 
 @njit(cache=True)
