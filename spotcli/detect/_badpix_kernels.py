@@ -57,16 +57,17 @@ def _test(v, a0, a1, a2, a3, a4, a5, a6, a7, a8, fl, lv, s2, k, g, rho, dr):
     half = np.float32(0.5)
     if fl > 0:
         # |v - m| > floor needs (float32 rounding is monotone) m < v - floor, i.e. at
-        # least 5 of the 9 (v is not one) below v - floor, or 5 above v + floor:
-        # a cheap count first (with a slack that only lets more pixels through)
+        # least 5 of the 9 values below v - floor, or 5 above v + floor: a cheap
+        # count first (with a slack that only lets more pixels through). The centre
+        # value a4 counts: in the second pass it is the cleaned value, not v.
         v8 = np.float64(v)
         f8 = np.float64(fl)
         sl = _SLACK * (abs(v8) + f8)
         lo = v8 - f8 + sl
         hi = v8 + f8 - sl
-        nlo = (a0 <= lo) + (a1 <= lo) + (a2 <= lo) + (a3 <= lo)
+        nlo = (a0 <= lo) + (a1 <= lo) + (a2 <= lo) + (a3 <= lo) + (a4 <= lo)
         nlo += (a5 <= lo) + (a6 <= lo) + (a7 <= lo) + (a8 <= lo)
-        nhi = (a0 >= hi) + (a1 >= hi) + (a2 >= hi) + (a3 >= hi)
+        nhi = (a0 >= hi) + (a1 >= hi) + (a2 >= hi) + (a3 >= hi) + (a4 >= hi)
         nhi += (a5 >= hi) + (a6 >= hi) + (a7 >= hi) + (a8 >= hi)
         if nlo < 5 and nhi < 5:
             return 0, v
