@@ -1,5 +1,12 @@
-"""Thresholding, OpenCV connected components (8-connected) and deblending.
+"""Thresholding, 8-connected components and deblending.
 
+* **Pixel lists.** Everything after the threshold works on the list of pixels
+  above it (raster order): with no bad pixels and a scalar level and threshold,
+  one numba pass filters, thresholds and lists them without a full-frame
+  detection image (``_kernels.smooth_threshold``); components are a union-find
+  over the runs of the list, numbered as ``cv2.connectedComponents`` numbers
+  them; the per-component reductions are numba passes over the list. The label
+  image (``Detection.labels``) is filled from the list.
 * **Detection image.** With ``smooth`` (default) the background-subtracted
   frame is convolved with SExtractor's ``default.conv`` 3×3 kernel, as a
   *normalised* convolution over the valid pixels (masked, NaN and hot pixels
