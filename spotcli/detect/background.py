@@ -50,8 +50,16 @@ object larger than a box, e.g. a laser beam, that a mesh would subtract). For
 boxes of ≥ 64 px the choice is first made on every 4th pixel (256 samples per
 box, a quarter of the cost); only a frame that passes there is checked again on
 the full mesh, so the mesh is never used where the full test rejects it (a flat
-frame costs the global estimate plus the coarse mesh: 4.5 instead of 15 ms per
-1024² frame).
+frame costs the global estimate plus the coarse mesh, a quarter of the full mesh).
+
+Implementation (issue 10 speed; :mod:`spotcli.detect._bg_kernels`): every step
+above reads the sorted sample only through its *runs* of equal values (value,
+count), so the estimate is one numba pass over the runs. Integer-valued samples
+(camera frames) get their runs from a histogram, with no sort; integer box
+samples are sorted as int32 keys; continuous ones through one np.sort. Same
+results as the former numpy code up to float rounding (tests/test_background_speed.py
+keeps it as the oracle). 1024² uint16 frame with 400 spots, one core: global
+0.2-0.3 ms, auto (flat) 0.7-1.0 ms, mesh 4-5 ms (were 1.7, 3.0 and 10-13 ms).
 
 Measured (benchmarks/detection.py, 1024² frames): σ within 2 % of the truth
 for 16-bit with offset, 8-bit with black level 0 (where the MAD σ was 0.4×
