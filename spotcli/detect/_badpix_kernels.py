@@ -20,6 +20,13 @@ from numba import njit
 
 #: relative slack of the band half-width (float32 rounding of values and level)
 _SLACK = 1e-6
+#: de Bruijn multiplier and table: index of the lowest set bit of a uint64
+_DB = 0x022FDD63CC95386D
+_DBT = np.zeros(64, np.int64)
+for _i in range(64):
+    _DBT[(((1 << _i) * _DB) & (2**64 - 1)) >> 58] = _i
+assert sorted(_DBT) == list(range(64))
+
 #: bits of the (H, W) uint8 mark array (all zero between calls)
 OUTLIER = 1  #: a first-pass outlier: the second pass sees its median (refv)
 LISTED2 = 2  #: in the second pass's candidate list
@@ -211,6 +218,8 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, c2, out):
     MX = np.empty((3, w), np.float32)
     MN = np.empty((3, w), np.float32)
     cand = np.zeros(8 * nw, np.uint8)
+    V = np.zeros(8 * nw + 16, np.uint8)  # one zero word either side
+    VW = V.view(np.uint64)
     cw = cand.view(np.uint64)
     b1 = np.uint64(0x0101010101010101)
     n03 = b1 * np.uint64(3)
@@ -219,8 +228,9 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, c2, out):
     u8 = np.uint64(8)
     u4 = np.uint64(4)
     u56 = np.uint64(56)
-    uff = np.uint64(255)
-    z64 = np.uint64(0)
+    u58 = np.uint64(58)
+    one = np.uint64(1)
+    udb = np.uint64(_DB)
     n1 = 0
     nf = 0
     hasbad = bad.shape[0] > 1
@@ -274,22 +284,18 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, c2, out):
         if scal:
             # SWAR over 8 columns: vertical then horizontal sums of the codes (a
             # nibble each: <= 9), candidates where a nibble reaches 5 or E != 0
-            vprev = (EW[sm, 0] + EW[s0, 0] + EW[sp, 0]) >> u8 & uff  # column 1
-            vprev = vprev << u56
-            vcur = EW[sm, 0] + EW[s0, 0] + EW[sp, 0]
-            for jw in range(nw):
-                vnext = z64
-                if jw + 1 < nw:
-                    vnext = EW[sm, jw + 1] + EW[s0, jw + 1] + EW[sp, jw + 1]
-                if vprev | vcur | vnext:
-                    nn = vcur + ((vcur << u8) | (vprev >> u56)) + ((vcur >> u8) | (vnext << u56))
-                    lo4 = nn & n0f
-                    hi4 = (nn >> u4) & n0f
-                    cw[jw] = EW[s0, jw] | ((lo4 + n03) & n08) | ((hi4 + n03) & n08)
-                else:
-                    cw[jw] = z64
-                vprev = vcur
-                vcur = vnext
+            for c in range(8 * nw):  # vertical sums, bytewise (<= 48): vectorises
+                V[c + 8] = E[sm, c] + E[s0, c] + E[sp, c]
+            V[7] = V[9]  # column -1 is column 1 (column w mirrors w - 2 in E)
+            e0 = EW[s0]
+            for jw in range(nw):  # no carried state: vectorises
+                va = VW[jw]
+                vb = VW[jw + 1]
+                vc = VW[jw + 2]
+                nn = vb + ((vb << u8) | (va >> u56)) + ((vb >> u8) | (vc << u56))
+                lo4 = nn & n0f
+                hi4 = (nn >> u4) & n0f
+                cw[jw] = e0[jw] | ((lo4 + n03) & n08) | ((hi4 + n03) & n08)
         else:
             for c in range(w):
                 hi = np.float64(max(max(MX[sm, c], MX[s0, c]), MX[sp, c]))
@@ -299,11 +305,14 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, c2, out):
                 tq = bq - _SLACK * (abs(lq) + bq)
                 cand[c] = (hi - lq > tq) | (lq - lo > tq)
         for jw in range(nw):
-            if not cw[jw]:
-                continue
-            for c in range(8 * jw, min(8 * jw + 8, w)):
-                if not cand[c]:
-                    continue
+            x = cw[jw]
+            while x:
+                # lowest set bit -> its byte (de Bruijn), then clear that byte
+                b = _DBT[((x & (~x + one)) * udb) >> u58] >> 3
+                x &= ~(np.uint64(255) << np.uint64(8 * b))
+                c = 8 * jw + b
+                if c >= w:
+                    break
                 cm = c - 1 if c > 0 else 1
                 cp = c + 1 if c < w - 1 else w - 2
                 fl = floor[r, c] if fmap else floor[0, 0]
