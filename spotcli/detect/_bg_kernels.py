@@ -319,6 +319,9 @@ def stats_runs(u, c, cum, nu, kmax, q, clip_lo, clip_hi, tab):
         nn = max(n, 1)
         f_lo = max(below_clip - start, 0) / nn
         f_hi = max(stop - below_sat, 0) / nn
+        # Round 0 reads the one-sigma interval low in the distribution ([P6.7, P30.9]
+        # when unclipped), which survives sources covering up to half the sample (a
+        # laser beam); later rounds, with the sources clipped, the symmetric pair.
         if it == 0:
             p1, z1, p2, z2, usable = _pz(-1.5, -np.inf, f_lo, f_hi, n, tab, 0)
         else:
@@ -330,6 +333,7 @@ def stats_runs(u, c, cum, nu, kmax, q, clip_lo, clip_hi, tab):
             q2 = _quantile(u, c, cum, nu, q, n, p2, start, kmax)
             sg = (q2 - q1) / (z2 - z1)
             lv = q1 - sg * z1
+        # Fallback: clipped on both sides, or a degenerate quantile pair.
         fb = not usable or not (sg > 0)
         if fb:
             cnt, mu, var = _window_moments(u, c, cum, nu, start, stop, 0.0, 0.0, False)
@@ -340,6 +344,9 @@ def stats_runs(u, c, cum, nu, kmax, q, clip_lo, clip_hi, tab):
                 lv = np.nan
                 sg = np.nan
         elif q > 0 and sg < 2 * q and f_lo < 0.02 and f_hi < 0.02:
+            # Sub-step noise (σ < 2q, unclipped): the bin interpolation is off by
+            # ±13 % there; the clipped standard deviation of the quantised values
+            # is σ² + q²/12 (Sheppard) and is used instead.
             half = max(3 * sg, 1.5 * q)
             cnt, mu, var = _window_moments(u, c, cum, nu, start, stop, lv, half, True)
             sg = math.sqrt(var)

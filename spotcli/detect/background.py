@@ -58,8 +58,9 @@ count), so the estimate is one numba pass over the runs. Integer-valued samples
 (camera frames) get their runs from a histogram, with no sort; integer box
 samples are sorted as int32 keys; continuous ones through one np.sort. Same
 results as the former numpy code up to float rounding (tests/test_background_speed.py
-keeps it as the oracle). 1024² uint16 frame with 400 spots, one core: global
-0.2-0.3 ms, auto (flat) 0.7-1.0 ms, mesh 4-5 ms (were 1.7, 3.0 and 10-13 ms).
+keeps it as the oracle). 1024² uint16 frames with 400 spots, CPU time of one
+core, A/B in one process: global 1.36 -> 0.26 ms, auto (flat) 2.7 -> 0.8 ms,
+mesh 8.1 -> 2.7 ms.
 
 Measured (benchmarks/detection.py, 1024² frames): σ within 2 % of the truth
 for 16-bit with offset, 8-bit with black level 0 (where the MAD σ was 0.4×
