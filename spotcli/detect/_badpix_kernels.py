@@ -206,9 +206,14 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, c2, out):
     fmap = floor.shape[0] > 1
     smap = rms2.shape[0] > 1
     scal = not lmap and not fmap
-    lv = np.float64(lvl[0, 0])
     big = 0.5 * np.float64(floor[0, 0])
-    t = big - _SLACK * (abs(lv) + big)
+    # band test in float32 for the scalar case: d32 = fv - lv rounded, an excursion
+    # when |d32| >= tau with float32 tau <= floor/2: rounding is monotone, so a pixel
+    # left out has |fv - lv| < tau <= floor/2 exactly
+    tau = np.float32(big)
+    if np.float64(tau) > big:
+        tau = np.nextafter(tau, np.float32(-np.inf))
+    ntau = -tau
     wp = ((w + 7) // 8) * 8
     F = np.empty((3, w), np.float32)
     # E: 1 above the band, 16 below, per byte; column w mirrors w - 2 (reflect-101)
@@ -244,17 +249,17 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, c2, out):
                     x = img[j, c]
                     fv = np.float32(x) if x - x == 0.0 else lv0
                     nbadv += not fv - fv == 0.0
-                    d = np.float64(fv) - lv
+                    d = fv - lv0
                     F[s, c] = fv
-                    E[s, c] = (d > t) + 16 * (d < -t)
+                    E[s, c] = (d >= tau) + 16 * (d <= ntau)
             elif scal:
                 for c in range(w):
                     x = img[j, c]
                     fv = np.float32(x) if (x - x == 0.0) & (not bad[j, c]) else lv0
                     nbadv += not fv - fv == 0.0
-                    d = np.float64(fv) - lv
+                    d = fv - lv0
                     F[s, c] = fv
-                    E[s, c] = (d > t) + 16 * (d < -t)
+                    E[s, c] = (d >= tau) + 16 * (d <= ntau)
             else:
                 for c in range(w):
                     x = img[j, c]
