@@ -74,6 +74,10 @@ def fisher(
     rn2 = np.broadcast_to(np.asarray(read_noise_e, dtype=np.float64) ** 2, (k,))[:, None, None]
     Ex, dEx, dSx = axis_profile(x, sx, w, sampling, deriv=True)
     Ey, dEy, dSy = axis_profile(y, sy, h, sampling, deriv=True)
+    if k >= _KERNEL_MIN:
+        return _fisher_kernel(
+            (Ex, dEx, dSx, Ey, dEy, dSy), F, b, rn2, mask, shot_noise, fit_sigma, (h, w)
+        )
     E = Ey[:, :, None] * Ex[:, None, :]
     mu = F * E + b
     var = variance_e(mu, np.sqrt(rn2), shot_noise) * np.ones_like(mu)
@@ -84,6 +88,44 @@ def fisher(
         J += [F * Ey[:, :, None] * dSx[:, None, :], F * dSy[:, :, None] * Ex[:, None, :]]
     J.append(np.ones_like(E))
     return _information(J, var, mask)
+
+
+#: spots from which :func:`fisher` runs the numba kernel (fewer: numpy, no compile)
+_KERNEL_MIN = 8
+
+
+def _fisher_kernel(prof, F, b, rn2, mask, shot_noise, fit_sigma, shape) -> np.ndarray:
+    """:func:`fisher` by :func:`spotcli.centroid._lm_kernel.fisher_axes`: the
+    same numbers (bit-identical) without the (k, h·w, p) temporaries (~12 ms
+    per 400 spots of 13x13 in numpy, ~1 ms here)."""
+    from spotcli import jit
+    from spotcli.centroid.gaussian import _kernel
+
+    kern = _kernel()
+    k = prof[0].shape[0]
+    nsig = 1 if fit_sigma == "round" else (2 if fit_sigma else 0)
+    # the numpy version's variance uses sqrt(rn²)², which need not be rn² to the bit
+    rv = np.ascontiguousarray(np.broadcast_to(np.sqrt(rn2) ** 2, (k, 1, 1)).reshape(k))
+    use_mask = mask is not None
+    m = (
+        np.ascontiguousarray(np.broadcast_to(mask, (k, *shape)), dtype=np.bool_)
+        if use_mask
+        else np.zeros((1, 1, 1), dtype=np.bool_)
+    )
+    out = np.empty((k, 4 + nsig, 4 + nsig))
+    jit.announce("crlb", kern.fisher_axes)
+    kern.fisher_axes(
+        *(np.ascontiguousarray(a, dtype=np.float64) for a in prof),
+        np.ascontiguousarray(F.reshape(k)),
+        np.ascontiguousarray(b.reshape(k)),
+        rv,
+        m,
+        use_mask,
+        bool(shot_noise),
+        nsig,
+        out,
+    )
+    return out
 
 
 def fisher_rotated(

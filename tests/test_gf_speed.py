@@ -207,3 +207,56 @@ def test_start_and_noise_free_identical(old):
     a = old.fit_batch(b, start=start)
     assert_identical(a, gaussian.fit_batch(b, start=start))
     both(old, "gf", b)
+
+
+@pytest.fixture(scope="module")
+def old_crlb():
+    """``spotcli.crlb`` of the oracle commit (numpy only)."""
+    m = types.ModuleType("gf_oracle_crlb")
+    m.__file__ = "gf_oracle_crlb.py"
+    exec(compile(_git_show("spotcli/crlb.py"), m.__file__, "exec"), m.__dict__)
+    return m
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},
+        {"mask": True},
+        {"fit_sigma": "round"},
+        {"fit_sigma": False, "sampling": "point"},
+        {"shot_noise": False},
+        {"fit_sigma": "round", "sampling": "point", "mask": True},
+    ],
+)
+def test_fisher_kernel_identical(old_crlb, kw):
+    """The numba Fisher matrices equal the numpy ones bit for bit (also with NaN
+    inputs, zero variance and negative model values)."""
+    from spotcli.crlb import fisher
+
+    rng = np.random.default_rng(13)
+    k, h, w = 40, 9, 11
+    x, y = rng.uniform(2, 8, k), rng.uniform(2, 6, k)
+    sx, sy = rng.uniform(0.3, 2, k), rng.uniform(0.3, 2, k)
+    f, b, rn = rng.uniform(10, 1e5, k), rng.uniform(-50, 100, k), rng.uniform(0, 10, k)
+    f[0], b[1], rn[2] = np.nan, -1e6, 0.0
+    if kw.pop("mask", False):
+        kw["mask"] = rng.random((k, h, w)) > 0.2
+    a = old_crlb.fisher((h, w), x, y, sx, sy, f, b, rn, **kw)
+    c = fisher((h, w), x, y, sx, sy, f, b, rn, **kw)
+    assert c.shape == a.shape and np.array_equal(a, c, equal_nan=True)
+
+
+@pytest.mark.parametrize("kw", [{}, {"sigma": 1.2}, {"shape": "round"}, {"model": "point"}])
+def test_crlb_columns_identical(old_crlb, frame_batches, kw):
+    """``add_crlb`` on the detected frame (saturated pixels masked) as before."""
+    from spotcli.crlb import add_crlb, crlb_options
+
+    for b in frame_batches:
+        with np.errstate(all="ignore"):
+            out = gaussian.gf(b, **kw)
+            a = old_crlb.add_crlb(b, dict(out), **crlb_options("gf", kw))
+            c = add_crlb(b, dict(out), **crlb_options("gf", kw))
+        for key in ("crlb_x", "crlb_y"):
+            assert np.array_equal(a[key], c[key], equal_nan=True), key
+        assert np.isfinite(c["crlb_x"]).sum() > 0.8 * b.n

@@ -1480,3 +1480,182 @@ def lm_general(
             out_status[k] = COLLAPSE
         else:
             out_status[k] = status
+
+
+# ----------------------------------------------------------------------------- CRLB
+@numba.njit(cache=True)
+def _fisher6(Ex, dEx, dSx, Ey, dEy, dSy, F, b, rn2, mask, use_mask, shot, out):
+    """:func:`fisher_axes` for both widths free, the 36 sums in scalars (the same
+    operations in the same order)."""
+    k, w = Ex.shape
+    h = Ey.shape[1]
+    for a in range(k):
+        s00 = s01 = s02 = s03 = s04 = s05 = 0.0
+        s10 = s11 = s12 = s13 = s14 = s15 = 0.0
+        s20 = s21 = s22 = s23 = s24 = s25 = 0.0
+        s30 = s31 = s32 = s33 = s34 = s35 = 0.0
+        s40 = s41 = s42 = s43 = s44 = s45 = 0.0
+        s50 = s51 = s52 = s53 = s54 = s55 = 0.0
+        Fa = F[a]
+        ba = b[a]
+        ra = rn2[a]
+        for r in range(h):
+            ey = Ey[a, r]
+            fe = Fa * ey
+            fd = Fa * dEy[a, r]
+            fs = Fa * dSy[a, r]
+            for c in range(w):
+                ex = Ex[a, c]
+                j0 = ey * ex
+                mu = Fa * j0 + ba
+                if shot:
+                    var = ra + (0.0 if mu < 0.0 else mu)
+                else:
+                    var = ra + 0.0
+                q = 1.0 / var if var > 0.0 else 0.0
+                if use_mask:
+                    q = q * (1.0 if mask[a, r, c] else 0.0)
+                j1 = fe * dEx[a, c]
+                j2 = fd * ex
+                j3 = fe * dSx[a, c]
+                j4 = fs * ex
+                j5 = 1.0
+                q0 = q * j0
+                s00 += q0 * j0
+                s01 += q0 * j1
+                s02 += q0 * j2
+                s03 += q0 * j3
+                s04 += q0 * j4
+                s05 += q0 * j5
+                q1 = q * j1
+                s10 += q1 * j0
+                s11 += q1 * j1
+                s12 += q1 * j2
+                s13 += q1 * j3
+                s14 += q1 * j4
+                s15 += q1 * j5
+                q2 = q * j2
+                s20 += q2 * j0
+                s21 += q2 * j1
+                s22 += q2 * j2
+                s23 += q2 * j3
+                s24 += q2 * j4
+                s25 += q2 * j5
+                q3 = q * j3
+                s30 += q3 * j0
+                s31 += q3 * j1
+                s32 += q3 * j2
+                s33 += q3 * j3
+                s34 += q3 * j4
+                s35 += q3 * j5
+                q4 = q * j4
+                s40 += q4 * j0
+                s41 += q4 * j1
+                s42 += q4 * j2
+                s43 += q4 * j3
+                s44 += q4 * j4
+                s45 += q4 * j5
+                q5 = q * j5
+                s50 += q5 * j0
+                s51 += q5 * j1
+                s52 += q5 * j2
+                s53 += q5 * j3
+                s54 += q5 * j4
+                s55 += q5 * j5
+        out[a, 0, 0] = 0.0 + s00
+        out[a, 0, 1] = 0.0 + s01
+        out[a, 0, 2] = 0.0 + s02
+        out[a, 0, 3] = 0.0 + s03
+        out[a, 0, 4] = 0.0 + s04
+        out[a, 0, 5] = 0.0 + s05
+        out[a, 1, 0] = 0.0 + s10
+        out[a, 1, 1] = 0.0 + s11
+        out[a, 1, 2] = 0.0 + s12
+        out[a, 1, 3] = 0.0 + s13
+        out[a, 1, 4] = 0.0 + s14
+        out[a, 1, 5] = 0.0 + s15
+        out[a, 2, 0] = 0.0 + s20
+        out[a, 2, 1] = 0.0 + s21
+        out[a, 2, 2] = 0.0 + s22
+        out[a, 2, 3] = 0.0 + s23
+        out[a, 2, 4] = 0.0 + s24
+        out[a, 2, 5] = 0.0 + s25
+        out[a, 3, 0] = 0.0 + s30
+        out[a, 3, 1] = 0.0 + s31
+        out[a, 3, 2] = 0.0 + s32
+        out[a, 3, 3] = 0.0 + s33
+        out[a, 3, 4] = 0.0 + s34
+        out[a, 3, 5] = 0.0 + s35
+        out[a, 4, 0] = 0.0 + s40
+        out[a, 4, 1] = 0.0 + s41
+        out[a, 4, 2] = 0.0 + s42
+        out[a, 4, 3] = 0.0 + s43
+        out[a, 4, 4] = 0.0 + s44
+        out[a, 4, 5] = 0.0 + s45
+        out[a, 5, 0] = 0.0 + s50
+        out[a, 5, 1] = 0.0 + s51
+        out[a, 5, 2] = 0.0 + s52
+        out[a, 5, 3] = 0.0 + s53
+        out[a, 5, 4] = 0.0 + s54
+        out[a, 5, 5] = 0.0 + s55
+
+
+@numba.njit(cache=True)
+def fisher_axes(Ex, dEx, dSx, Ey, dEy, dSy, F, b, rn2, mask, use_mask, shot, nsig, out):
+    """Fisher matrices ``out`` (k, P, P) of the separable model for
+    :func:`spotcli.crlb.fisher`, θ = (F, x, y, [σ | σx, σy], b), ``nsig`` = 0,
+    1 (round) or 2 free widths, from the 1-D profiles (k, w) / (k, h) of
+    :func:`spotcli.model.axis_profile`.
+
+    The numpy version's arithmetic, operation for operation (bit-identical):
+    ``var = rn2 + max(mu, 0)`` (NaN kept), ``q = 1/var`` (0 where ``var <= 0``)
+    times the mask, and the ``einsum("kn,kni,knj->kij", q, J, J)`` sums
+    ``Σ (q J_i) J_j`` over the pixels in row-major order, every (i, j) on its own.
+    """
+    if nsig == 2:
+        _fisher6(Ex, dEx, dSx, Ey, dEy, dSy, F, b, rn2, mask, use_mask, shot, out)
+        return
+    k, w = Ex.shape
+    h = Ey.shape[1]
+    P = 4 + nsig
+    J = np.zeros(6)
+    acc = np.zeros((6, 6))
+    for a in range(k):
+        for i in range(P):
+            for j in range(P):
+                acc[i, j] = 0.0
+        Fa = F[a]
+        ba = b[a]
+        ra = rn2[a]
+        for r in range(h):
+            ey = Ey[a, r]
+            fe = Fa * ey
+            fd = Fa * dEy[a, r]
+            fs = Fa * dSy[a, r]
+            for c in range(w):
+                ex = Ex[a, c]
+                e = ey * ex
+                mu = Fa * e + ba
+                if shot:
+                    var = ra + (0.0 if mu < 0.0 else mu)
+                else:
+                    var = ra + 0.0
+                q = 1.0 / var if var > 0.0 else 0.0
+                if use_mask:
+                    q = q * (1.0 if mask[a, r, c] else 0.0)
+                J[0] = e
+                J[1] = fe * dEx[a, c]
+                J[2] = fd * ex
+                if nsig == 1:
+                    J[3] = Fa * (ey * dSx[a, c] + dSy[a, r] * ex)
+                elif nsig == 2:
+                    J[3] = fe * dSx[a, c]
+                    J[4] = fs * ex
+                J[P - 1] = 1.0
+                for i in range(P):
+                    qi = q * J[i]
+                    for j in range(P):
+                        acc[i, j] += qi * J[j]
+        for i in range(P):
+            for j in range(P):
+                out[a, i, j] = 0.0 + acc[i, j]

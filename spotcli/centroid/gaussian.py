@@ -336,16 +336,20 @@ def fit_batch(
         """Route each spot: the 6-parameter kernel for single axis-aligned fits
         (the fast path), the general kernel for groups and other shapes."""
         m = len(sel)
+        fast = (nc_sel == 1) & ((shp == k.AXES) | (fs_sel > 0))
+        if m == n and fast.all() and (sel is allidx or np.array_equal(sel, allidx)):
+            # every spot on the fast kernel: its outputs are the result (no copies)
+            P, V, C, it, stt, npx = run(None, fs_sel)
+            return P, V, C, it, stt, npx, _axes_cov(P)
         P, V = np.empty((m, 6)), np.empty((m, 6))
         C, cov = np.empty(m), np.empty((m, 3))
         it, stt, npx = (np.empty(m, dtype=np.int64) for _ in range(3))
-        fast = (nc_sel == 1) & ((shp == k.AXES) | (fs_sel > 0))
         if fast.any():
             f = np.flatnonzero(fast)
             everyone = len(f) == n and np.array_equal(sel, np.arange(n))
             r = run(None if everyone else sel[f], fs_sel[f])  # no copies on the common path
             P[f], V[f], C[f], it[f], stt[f], npx[f] = r
-            cov[f] = np.stack([r[0][:, 3] ** 2, r[0][:, 4] ** 2, np.zeros(len(f))], 1)
+            cov[f] = _axes_cov(r[0])
         for nc_v in np.unique(nc_sel[~fast]):  # one kernel call per group size keeps P fixed
             f = np.flatnonzero(~fast & (nc_sel == nc_v))
             r = run_general(sel[f], fs_sel[f], nc_sel[f], shp)
@@ -424,6 +428,14 @@ def fit_batch(
         out["sigma_xy"] = cov[:, 2] * nan
         out["amplitude"] = flux / (2 * np.pi * a * b) * nan
     return out
+
+
+def _axes_cov(P):
+    """(m, 3) covariance (σx², σy², 0) of axis-aligned parameters ``P`` (m, 6)."""
+    cov = np.zeros((len(P), 3))
+    cov[:, 0] = P[:, 3] ** 2
+    cov[:, 1] = P[:, 4] ** 2
+    return cov
 
 
 def _groups(batch, joint: bool, max_group: int, kmax: int):
