@@ -740,3 +740,31 @@ def test_label_list_matches_opencv_and_the_dilate_local_maxima(smooth):
             old &= dv >= tlm
             np.testing.assert_array_equal(lm, old)
             assert not K.label_list(flat, dv, h, w, np.inf)[4].any()
+
+
+def test_an_interrupt_inside_a_numba_call_stays_an_interrupt(monkeypatch):
+    """numba turns a Ctrl-C that lands while a kernel boxes its result into
+    SystemError(...) caused by the KeyboardInterrupt; detect_frame gives back the
+    KeyboardInterrupt (the pipeline would skip the frame and go on), and leaves other
+    SystemErrors alone."""
+    from spotcli.detect import frame as frame_mod
+    from spotcli.settings import Settings
+
+    img = spots(np.random.default_rng(51), (64, 64), 4)
+
+    def interrupted(*a, **k):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as e:
+            raise SystemError("CPUDispatcher(...) returned a result with an exception set") from e
+
+    monkeypatch.setattr(components, "detect", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        frame_mod.detect_frame(img, None, Settings(), 65535.0)
+
+    def other(*a, **k):
+        raise SystemError("something else")
+
+    monkeypatch.setattr(components, "detect", other)
+    with pytest.raises(SystemError, match="something else"):
+        frame_mod.detect_frame(img, None, Settings(), 65535.0)

@@ -32,6 +32,20 @@ def detect_frame(data, bad, settings, saturation: float, window_scale: float = 1
     (``hot_pixels``) are excluded like ``--mask`` pixels and flag ``BAD_PIXEL``;
     ``detection.hot`` holds them.
     """
+    try:
+        return _detect_frame(data, bad, settings, saturation, window_scale)
+    except SystemError as exc:
+        # A signal (Ctrl-C, SIGTERM) that lands while a numba kernel boxes its result
+        # surfaces as SystemError("... returned a result with an exception set") caused
+        # by the KeyboardInterrupt (measured: 1 in 5 interrupts of a loop of kernel
+        # calls); give the interrupt back, or the run would skip the frame and go on.
+        if isinstance(exc.__cause__, KeyboardInterrupt):
+            raise exc.__cause__ from None
+        raise
+
+
+def _detect_frame(data, bad, settings, saturation, window_scale):
+    """:func:`detect_frame` itself."""
     from spotcli.detect.background import estimate_background
     from spotcli.detect.badpix import find_bad_pixels
     from spotcli.detect.components import detect
