@@ -115,7 +115,7 @@ def _same(img, level, rms, bad=None, k=6.0, gain=1.0):
     assert got.dtype == bool and got.shape == want.shape
     diff = np.argwhere(got != want)
     assert diff.size == 0, f"{len(diff)} pixels differ, first {diff[:5].tolist()}"
-    assert not bp._mark(got.shape).any()  # the kernels leave their scratch clean
+    assert not any(a.any() for a in bp._MARK.arrays.values())  # left clean
     return want
 
 

@@ -96,109 +96,15 @@ def _test(v, a0, a1, a2, a3, a4, a5, a6, a7, a8, fl, lv, s2, k, g, rho, dr):
 
 
 @njit(cache=True)
-def _second(img, lvl, rms2, floor, bad, refv, mark, c2, n2, k, g, rho, dr, out):
-    """The second pass on ``c2[:n2]``: neighbours from the first pass's cleaned frame
-    (OUTLIER pixels replaced by ``refv``), the value tested from the filled frame;
-    sets ``out`` where hot or dead. The loads are written out (a helper taking
-    arrays costs more than the test)."""
-    h, w = img.shape
-    hasbad = bad.shape[0] > 1
-    lmap = lvl.shape[0] > 1
-    lv0 = lvl[0, 0]
-    for i in range(n2):
-        q = c2[i]
-        r = q // w
-        c = q - r * w
-        rm = r - 1 if r > 0 else 1  # numpy 'reflect' = OpenCV BORDER_REFLECT_101
-        rp = r + 1 if r < h - 1 else h - 2
-        cm = c - 1 if c > 0 else 1
-        cp = c + 1 if c < w - 1 else w - 2
-        x = img[rm, cm]
-        if not np.isfinite(x) or (hasbad and bad[rm, cm]):
-            a0 = lvl[rm, cm] if lmap else lv0
-        else:
-            a0 = np.float32(x)
-        if mark[rm, cm] & OUTLIER:
-            a0 = refv[rm, cm]
-        x = img[rm, c]
-        if not np.isfinite(x) or (hasbad and bad[rm, c]):
-            a1 = lvl[rm, c] if lmap else lv0
-        else:
-            a1 = np.float32(x)
-        if mark[rm, c] & OUTLIER:
-            a1 = refv[rm, c]
-        x = img[rm, cp]
-        if not np.isfinite(x) or (hasbad and bad[rm, cp]):
-            a2 = lvl[rm, cp] if lmap else lv0
-        else:
-            a2 = np.float32(x)
-        if mark[rm, cp] & OUTLIER:
-            a2 = refv[rm, cp]
-        x = img[r, cm]
-        if not np.isfinite(x) or (hasbad and bad[r, cm]):
-            a3 = lvl[r, cm] if lmap else lv0
-        else:
-            a3 = np.float32(x)
-        if mark[r, cm] & OUTLIER:
-            a3 = refv[r, cm]
-        x = img[r, c]
-        if not np.isfinite(x) or (hasbad and bad[r, c]):
-            a4 = lvl[r, c] if lmap else lv0
-        else:
-            a4 = np.float32(x)
-        if mark[r, c] & OUTLIER:
-            a4 = refv[r, c]
-        x = img[r, cp]
-        if not np.isfinite(x) or (hasbad and bad[r, cp]):
-            a5 = lvl[r, cp] if lmap else lv0
-        else:
-            a5 = np.float32(x)
-        if mark[r, cp] & OUTLIER:
-            a5 = refv[r, cp]
-        x = img[rp, cm]
-        if not np.isfinite(x) or (hasbad and bad[rp, cm]):
-            a6 = lvl[rp, cm] if lmap else lv0
-        else:
-            a6 = np.float32(x)
-        if mark[rp, cm] & OUTLIER:
-            a6 = refv[rp, cm]
-        x = img[rp, c]
-        if not np.isfinite(x) or (hasbad and bad[rp, c]):
-            a7 = lvl[rp, c] if lmap else lv0
-        else:
-            a7 = np.float32(x)
-        if mark[rp, c] & OUTLIER:
-            a7 = refv[rp, c]
-        x = img[rp, cp]
-        if not np.isfinite(x) or (hasbad and bad[rp, cp]):
-            a8 = lvl[rp, cp] if lmap else lv0
-        else:
-            a8 = np.float32(x)
-        if mark[rp, cp] & OUTLIER:
-            a8 = refv[rp, cp]
-        v = a4
-        x = img[r, c]
-        ok = np.isfinite(x) and not (hasbad and bad[r, c])
-        if mark[r, c] & OUTLIER:
-            v = np.float32(x) if ok else (lvl[r, c] if lmap else lv0)
-        fl = floor[r, c] if floor.shape[0] > 1 else floor[0, 0]
-        lv = lvl[r, c] if lmap else lv0
-        s2 = rms2[r, c] if rms2.shape[0] > 1 else rms2[0, 0]
-        st, _ = _test(v, a0, a1, a2, a3, a4, a5, a6, a7, a8, fl, lv, s2, k, g, rho, dr)
-        # NaN/--mask pixels are not tested (nor values beyond float32)
-        if st == 2 and ok and np.isfinite(np.float32(x)):
-            out[r, c] = True
-
-
-@njit(cache=True)
-def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, c2, out):
+def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
     """Both passes of the reference test; sets ``out``. Rows are streamed: the
     filled rows and their band excursions live in 3-row rings, the first pass
     judges, row by row, only the pixels that can fail (see the module docstring:
     scalar level/floor: a value outside the band or >= 5 of the 9 values of the
     3×3, with reflect-101 repeats, above the band, or >= 5 below; maps: any of
     the 9 outside the pixel's own band). ``mark``: (H, W) uint8, all zero, left
-    so; ``refv``: (H, W) float32, ``l1``/``c2``: (H·W,) int32 work space. Returns
+    so, rows padded to whole words; ``refv``: (H, W) float32, ``l1``: (H·W,) int32
+    work space. Returns
     -1 for the inputs left to the reference code, else the number of first-pass
     outliers."""
     h, w = img.shape
@@ -234,6 +140,7 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, c2, out):
     u4 = np.uint64(4)
     u56 = np.uint64(56)
     u58 = np.uint64(58)
+    z64 = np.uint64(0)
     one = np.uint64(1)
     udb = np.uint64(_DB)
     n1 = 0
@@ -339,27 +246,56 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, c2, out):
         return 0
     # second pass: a pixel without a first-pass outlier in its 3×3 sees the same
     # neighbourhood as in the first: only the first pass's candidates (|v - m| >
-    # floor) and the outliers' 3×3 can be outliers now
-    n2 = 0
+    # floor) and the outliers' 3×3 can be outliers now (marked LISTED2)
     for i in range(n1):
         e = l1[i]
         q = e >> 1
         r = q // w
         c = q - r * w
-        if not mark[r, c] & LISTED2:
-            mark[r, c] |= LISTED2
-            c2[n2] = q
-            n2 += 1
+        mark[r, c] |= LISTED2
         if e & 1:
             for rr in range(max(r - 1, 0), min(r + 2, h)):
                 for cc in range(max(c - 1, 0), min(c + 2, w)):
-                    if not mark[rr, cc] & LISTED2:
-                        mark[rr, cc] |= LISTED2
-                        c2[n2] = rr * w + cc
-                        n2 += 1
-    _second(img, lvl, rms2, floor, bad, refv, mark, c2, n2, k, g, rho, dr, out)
-    for i in range(n2):
-        q = c2[i]
-        r = q // w
-        mark[r, q - r * w] = 0
+                    mark[rr, cc] |= LISTED2
+    # streamed like the first: filled rows F and cleaned rows R (outliers replaced by
+    # their first-pass medians) in 3-row rings; mark rows are cleared once judged
+    R = MX  # the map path's row maxima are not needed any more
+    l2 = b1 * np.uint64(LISTED2)
+    for r in range(h):
+        for j in range(0 if r == 0 else r + 1, min(r + 2, h)):
+            s = j % 3
+            for c in range(w):
+                x = img[j, c]
+                okx = x - x == 0.0
+                if hasbad:
+                    okx = okx and not bad[j, c]
+                fv = np.float32(x) if okx else (lvl[j, c] if lmap else lv0)
+                F[s, c] = fv
+                R[s, c] = refv[j, c] if mark[j, c] & OUTLIER else fv
+        sm = (r - 1 if r > 0 else 1) % 3
+        s0 = r % 3
+        sp = (r + 1 if r < h - 1 else h - 2) % 3
+        mw = mark[r].view(np.uint64)
+        for jw in range(mw.size):
+            x = mw[jw] & l2
+            if not mw[jw]:
+                continue
+            mw[jw] = z64
+            while x:
+                b = _DBT[((x & (~x + one)) * udb) >> u58] >> 3
+                x &= ~(np.uint64(255) << np.uint64(8 * b))
+                c = 8 * jw + b
+                cm = c - 1 if c > 0 else 1
+                cp = c + 1 if c < w - 1 else w - 2
+                fl = floor[r, c] if fmap else floor[0, 0]
+                lq = lvl[r, c] if lmap else lv0
+                s2 = rms2[r, c] if smap else rms2[0, 0]
+                st, _ = _test(
+                    F[s0, c], R[sm, cm], R[sm, c], R[sm, cp], R[s0, cm], R[s0, c], R[s0, cp],
+                    R[sp, cm], R[sp, c], R[sp, cp], fl, lq, s2, k, g, rho, dr,
+                )  # fmt: skip
+                # NaN/--mask pixels are not tested (nor values beyond float32)
+                if st == 2 and np.isfinite(np.float32(img[r, c])):
+                    if not (hasbad and bad[r, c]):
+                        out[r, c] = True
     return nf

@@ -123,13 +123,12 @@ def find_bad_pixels(
     bad2 = np.ascontiguousarray(bad) if bad is not None else np.zeros((1, 1), bool)
     if h * w >= 1 << 30:  # flat indices (×2) in int32
         return reference_bad_pixels(img, level, rms, bad, k, gain)
-    mark = _mark((h, w))
+    mark = _mark((h, 8 * ((w + 7) // 8)))  # rows of whole uint64 words
     f4 = np.float32
     out = np.zeros((h, w), bool)
     nf = K.run(
         img, lvl2, rms22, floor2, bad2, f4(k), f4(g), f4(RHO_MIN), f4(DEAD_RATIO), mark,
-        scratch("bp_refv", (h, w), f4), scratch("bp_l1", (h * w,), np.int32),
-        scratch("bp_c2", (h * w,), np.int32), out,
+        scratch("bp_refv", (h, w), f4), scratch("bp_l1", (h * w,), np.int32), out,
     )  # fmt: skip
     if nf < 0:
         return reference_bad_pixels(img, level, rms, bad, k, gain)
