@@ -768,3 +768,27 @@ def test_an_interrupt_inside_a_numba_call_stays_an_interrupt(monkeypatch):
     monkeypatch.setattr(components, "detect", other)
     with pytest.raises(SystemError, match="something else"):
         frame_mod.detect_frame(img, None, Settings(), 65535.0)
+
+
+def test_blended_pairs_with_masks_mesh_and_deblending_settings():
+    """The level loop (list labelling per level) and the leaf growth on many pairs,
+    through both detection paths (no mask; mask and NaN), every background mode and
+    other deblending settings."""
+    rng = np.random.default_rng(61)
+    xs, ys = place_spots(60, (256, 256), 25, 2, rng)
+    ang = rng.uniform(0, np.pi, xs.size)
+    d = rng.uniform(3.0, 6.0, xs.size) / 2
+    x = np.r_[xs - d * np.cos(ang), xs + d * np.cos(ang)]
+    y = np.r_[ys - d * np.sin(ang), ys + d * np.sin(ang)]
+    f = np.r_[rng.uniform(0.2, 1.0, xs.size), rng.uniform(0.2, 1.0, xs.size)] * 3e4
+    img = expose(render_frame((256, 256), x, y, 1.2, 1.2, f, 100.0), Camera(1, 5, 100), rng)
+    out = check_all(img)
+    assert (out.flag & Flag.DEBLENDED).sum() >= 40
+    bad = rng.random(img.shape) < 0.01
+    nan = img.copy()
+    nan[bad] = np.nan
+    check_all(img, bad)
+    check_all(nan, None, modes=("global",))
+    bg = estimate_background(img, None, "global")
+    for kw in ({"deblend_nthresh": 64}, {"deblend_cont": 0.05}, {"gain": 0.5}, {"min_area": 1}):
+        both(img, bg, None, **kw)

@@ -576,3 +576,53 @@ def object_stats(rows, cols, lab, v, ok, nlab):
                     d2best[lb] = d2
                     best[lb] = i
     return area, list_bbox(rows, cols, lab, nlab), best, flux
+
+
+@njit(cache=True)
+def grow_leaves(rows, cols, leaf, comp, root_of, hh, ww, maxit):
+    """Deblending's last step: grow the leaves over the unassigned pixels (leaf 0)
+    of their own component, one 3×3 dilation per round (all pixels of a round see
+    the previous round's leaves), at most ``maxit`` rounds; as the cv2.dilate loop
+    before (the largest leaf id in the clipped 3×3, taken where its component is
+    the pixel's). ``rows``, ``cols``: the pixels inside an (hh, ww) region,
+    ``comp``: their component ids, ``root_of``: component of each leaf id."""
+    n = rows.size
+    img = np.zeros((hh, ww), np.int64)
+    for i in range(n):
+        img[rows[i], cols[i]] = leaf[i]
+    todo = np.empty(n, np.int64)
+    nt = 0
+    for i in range(n):
+        if leaf[i] == 0:
+            todo[nt] = i
+            nt += 1
+    new = np.empty(n, np.int64)
+    for _ in range(maxit):
+        if nt == 0:
+            break
+        hit = False
+        for k in range(nt):
+            i = todo[k]
+            r, c = rows[i], cols[i]
+            g = 0
+            for rr in range(max(r - 1, 0), min(r + 2, hh)):
+                for cc in range(max(c - 1, 0), min(c + 2, ww)):
+                    g = max(g, img[rr, cc])
+            if g > 0 and root_of[g] == comp[i]:
+                new[k] = g
+                hit = True
+            else:
+                new[k] = 0
+        if not hit:
+            break
+        m = 0
+        for k in range(nt):
+            i = todo[k]
+            if new[k] > 0:
+                leaf[i] = new[k]
+                img[rows[i], cols[i]] = new[k]
+            else:
+                todo[m] = i
+                m += 1
+        nt = m
+    return leaf

@@ -256,8 +256,6 @@ def _deblend_lists(shape, pix, nlab, dv, lm, ids, thresh, noise, nthresh, cont, 
     """:func:`deblend_components` on the pixel lists: the new id of every listed pixel
     (0: dropped) and ``root``. ``dv``: detection-image values of the listed pixels,
     ``lm``: which of them are local maxima (float32, 8-neighbours)."""
-    import cv2
-
     keep = np.zeros(nlab, bool)
     keep[ids] = True
     prow, pcol, plab = pix
@@ -274,14 +272,7 @@ def _deblend_lists(shape, pix, nlab, dv, lm, ids, thresh, noise, nthresh, cont, 
         insel = cand[plab]
         rr, cc = prow[insel], pcol[insel]
         r0, r1, c0, c1 = rr.min(), rr.max() + 1, cc.min(), cc.max() + 1
-        reg_c = np.zeros((r1 - r0, c1 - c0), bool)
-        reg_c[rr - r0, cc - c0] = True
-        # the component labels inside the region (every listed pixel there)
-        inreg = (prow >= r0) & (prow < r1) & (pcol >= c0) & (pcol < c1)
-        lab_c = np.zeros(reg_c.shape, np.int64)
-        lab_c[prow[inreg] - r0, pcol[inreg] - c0] = plab[inreg]
         # Per-component peak, threshold at the peak and total flux.
-        lr, lc = rr - r0, cc - c0  # raster order inside the crop
         ll = plab[insel]
         dv_c = dv[insel]
         n_c = noise if np.ndim(noise) == 0 else noise[rr, cc]
@@ -302,23 +293,33 @@ def _deblend_lists(shape, pix, nlab, dv, lm, ids, thresh, noise, nthresh, cont, 
         lut[cid] = np.arange(1, cid.size + 1)
         root_of = [0, *cid.tolist()]
         o = np.argsort(-dv_c, kind="stable")
-        lr, lc, ll, dvs = lr[o], lc[o], ll[o], dv_c[o]
+        ll, dvs = ll[o], dv_c[o]
         levtab = tt[:, None] * np.exp(logr[:, None] * (np.arange(int(nthresh)) / nthresh))
         sig1 = np.broadcast_to(sig_l, (o.size,))[o]
         leaf_all = lut[ll]
-        act = np.arange(lr.size)  # pixels above the previous level (levels only rise)
-        above = np.zeros(reg_c.shape, np.uint8)
+        act = np.arange(o.size)  # pixels above the previous level (levels only rise)
+        # Branches at each level: components of the pixels above it, by the list
+        # kernel in the region's coordinates (the numbering cv2.connectedComponents
+        # gives on the region's crop).
+        K = kernels()
+        hh, ww = r1 - r0, c1 - c0
+        rflat = (rr - r0) * ww + (cc - c0)  # raster order; sorted position j is o[j]
+        on = np.zeros(o.size, bool)
+        lab_r = np.zeros(o.size, np.int64)
         for i in range(1, int(nthresh)):
             lev_a = levtab[ll[act], i]
             keep_a = dvs[act] > lev_a
-            above[lr[act], lc[act]] = keep_a
             act, lev_a = act[keep_a], lev_a[keep_a]
             if act.size < 2:
                 break
-            ns, sub = cv2.connectedComponents(above, connectivity=8, ltype=cv2.CV_32S)
+            on[:] = False
+            on[o[act]] = True
+            rl = np.flatnonzero(on)
+            _, _, lab_rl, ns, _ = K.label_list(rflat[rl], dv_c[rl], hh, ww, np.inf)
             if ns <= 2:
                 continue
-            s1 = sub[lr[act], lc[act]]
+            lab_r[rl] = lab_rl
+            s1 = lab_r[o[act]]
             area = np.bincount(s1, minlength=ns)
             flux = np.bincount(s1, weights=dvs[act], minlength=ns)
             first = np.zeros(ns, np.int64)
@@ -347,21 +348,13 @@ def _deblend_lists(shape, pix, nlab, dv, lm, ids, thresh, noise, nthresh, cont, 
             in_split = split[leaf_all]
             leaf_all[in_split] = 0
             leaf_all[act] = np.where(in_split[act], sub_new[s1], leaf_all[act])
-        leaf_c = np.zeros(reg_c.shape, np.int64)
-        leaf_c[lr, lc] = leaf_all
-        # Grow the final leaves over the unassigned pixels of their own component.
-        todo = reg_c & (leaf_c == 0)
-        k8 = np.ones((3, 3), np.uint8)
-        root_arr = np.asarray(root_of)
-        for _ in range(max(r1 - r0, c1 - c0)):
-            if not todo.any():
-                break
-            grown = cv2.dilate(leaf_c.astype(np.float32), k8).astype(np.int64)
-            okg = todo & (grown > 0) & (root_arr[grown] == lab_c)
-            if not okg.any():
-                break
-            leaf_c = np.where(okg, grown, leaf_c)
-            todo &= ~okg
+        # Grow the final leaves over the unassigned pixels of their own component
+        # (per candidate pixel, raster order).
+        leafp = np.empty(o.size, np.int64)
+        leafp[o] = leaf_all
+        root_arr = np.asarray(root_of, dtype=np.int64)
+        leafp = K.grow_leaves(rr - r0, cc - c0, leafp, plab[insel], root_arr, hh, ww, max(hh, ww))
+        leaf_c = leafp
     # Final label image: deblended leaves first (ids 1..), then untouched components.
     root_arr = np.asarray(root_of, dtype=np.int64)
     used = np.unique(leaf_c[leaf_c > 0]) if leaf_c is not None else np.empty(0, np.int64)
@@ -382,8 +375,7 @@ def _deblend_lists(shape, pix, nlab, dv, lm, ids, thresh, noise, nthresh, cont, 
     comp_lut[-kind[kind < 0]] = newid[kind < 0]
     newl = comp_lut[plab]  # split components map to 0 here ...
     if used.size:  # ... and their pixels take their leaf's id
-        lv = leaf_c[rr - r0, cc - c0]
-        newl[insel] = np.where(lv > 0, leaf_lut[lv], newl[insel])
+        newl[insel] = np.where(leaf_c > 0, leaf_lut[leaf_c], newl[insel])
     return newl, np.concatenate([[0], roots])
 
 
