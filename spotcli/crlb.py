@@ -74,7 +74,7 @@ def fisher(
     rn2 = np.broadcast_to(np.asarray(read_noise_e, dtype=np.float64) ** 2, (k,))[:, None, None]
     Ex, dEx, dSx = axis_profile(x, sx, w, sampling, deriv=True)
     Ey, dEy, dSy = axis_profile(y, sy, h, sampling, deriv=True)
-    if k >= _KERNEL_MIN:
+    if k >= _KERNEL_MIN and (mask is None or np.asarray(mask).dtype == np.bool_):
         return _fisher_kernel(
             (Ex, dEx, dSx, Ey, dEy, dSy), F, b, rn2, mask, shot_noise, fit_sigma, (h, w)
         )
