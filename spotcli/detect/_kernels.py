@@ -354,6 +354,7 @@ def label_list(idx, val, h, w, tlm):
         rc1[nrun - 1] = c
         rid[i] = nrun - 1
         last = f
+    rrow, rc0, rc1, rstart = rrow[:nrun], rc0[:nrun], rc1[:nrun], rstart[:nrun]
     # union-find over the runs: a run touches the runs of the row above that overlap
     # it widened by one column (8-connectivity); parents point to smaller run ids
     parent = np.arange(nrun)
@@ -458,17 +459,34 @@ def local_max_image(det, rows, cols):
 def clean_moments(rows, cols, lab, v, nlab):
     """_clean's per-label weighted centre and second moments (weights max(v, 0)),
     summed in list order as np.bincount does; and each label's brightest pixel
-    (:func:`label_argmax`)."""
+    (:func:`label_argmax`). Sums run in registers along each run of equal labels
+    (the same additions in the same order)."""
     m0 = np.zeros(nlab)
     sx = np.zeros(nlab)
     sy = np.zeros(nlab)
+    best = np.zeros(nlab, np.int64)
+    seen = np.zeros(nlab, np.bool_)
     n = lab.size
-    for i in range(n):
+    i = 0
+    while i < n:
         lb = lab[i]
-        wv = max(v[i], 0.0)
-        m0[lb] += wv
-        sx[lb] += wv * cols[i]
-        sy[lb] += wv * rows[i]
+        a0, a1, a2 = m0[lb], sx[lb], sy[lb]
+        if not seen[lb]:
+            seen[lb] = True
+            best[lb] = i
+        be = best[lb]
+        bv = v[be]
+        while i < n and lab[i] == lb:
+            wv = max(v[i], 0.0)
+            a0 += wv
+            a1 += wv * cols[i]
+            a2 += wv * rows[i]
+            if v[i] > bv:
+                be = i
+                bv = v[i]
+            i += 1
+        m0[lb], sx[lb], sy[lb] = a0, a1, a2
+        best[lb] = be
     mx = np.empty(nlab)
     my = np.empty(nlab)
     for lb in range(nlab):
@@ -478,20 +496,26 @@ def clean_moments(rows, cols, lab, v, nlab):
     sxx = np.zeros(nlab)
     syy = np.zeros(nlab)
     sxy = np.zeros(nlab)
-    for i in range(n):
+    i = 0
+    while i < n:
         lb = lab[i]
-        wv = max(v[i], 0.0)
-        dx = cols[i] - mx[lb]
-        dy = rows[i] - my[lb]
-        sxx[lb] += wv * dx * dx
-        syy[lb] += wv * dy * dy
-        sxy[lb] += wv * dx * dy
+        a0, a1, a2 = sxx[lb], syy[lb], sxy[lb]
+        cx, cy = mx[lb], my[lb]
+        while i < n and lab[i] == lb:
+            wv = max(v[i], 0.0)
+            dx = cols[i] - cx
+            dy = rows[i] - cy
+            a0 += wv * dx * dx
+            a1 += wv * dy * dy
+            a2 += wv * dx * dy
+            i += 1
+        sxx[lb], syy[lb], sxy[lb] = a0, a1, a2
     for lb in range(nlab):
         den = max(m0[lb], 1e-300)
         sxx[lb] /= den
         syy[lb] /= den
         sxy[lb] /= den
-    return mx, my, sxx, syy, sxy, label_argmax(lab, v, nlab)
+    return mx, my, sxx, syy, sxy, best
 
 
 @njit(cache=True)
@@ -527,25 +551,36 @@ def object_stats(rows, cols, lab, v, ok, nlab):
     (index into the list) and flux (valid pixels, list order). The brightest pixel:
     the first in list order, or where several tie (a saturated plateau) the tied
     pixel nearest their mean position (ties again: the first), as the numpy code
-    before (bincount means, a stable argsort of the squared distances)."""
+    before (bincount means, a stable argsort of the squared distances). Sums run in
+    registers along each run of equal labels (same additions, same order)."""
     area = np.zeros(nlab, np.int64)
     flux = np.zeros(nlab)
     best = np.zeros(nlab, np.int64)
     bkey = np.full(nlab, -np.inf)
     seen = np.zeros(nlab, np.bool_)
     n = lab.size
-    for i in range(n):
+    i = 0
+    while i < n:
         lb = lab[i]
-        area[lb] += 1
-        key = v[i] if ok[i] else -np.inf
-        flux[lb] += v[i] if ok[i] else 0.0
+        ar, fl = area[lb], flux[lb]
         if not seen[lb]:
             seen[lb] = True
             best[lb] = i
-            bkey[lb] = key
-        elif key > bkey[lb]:
-            best[lb] = i
-            bkey[lb] = key
+            bkey[lb] = v[i] if ok[i] else -np.inf
+        be, bk = best[lb], bkey[lb]
+        while i < n and lab[i] == lb:
+            ar += 1
+            if ok[i]:
+                key = v[i]
+                fl += key
+            else:
+                key = -np.inf
+                fl += 0.0
+            if key > bk:
+                be = i
+                bk = key
+            i += 1
+        area[lb], flux[lb], best[lb], bkey[lb] = ar, fl, be, bk
     cnt = np.zeros(nlab, np.int64)
     sr = np.zeros(nlab)
     sc = np.zeros(nlab)
