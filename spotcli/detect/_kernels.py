@@ -547,27 +547,35 @@ def ball_pairs(cx, cy, reach, px, py):
 
 @njit(cache=True)
 def object_stats(rows, cols, lab, v, ok, nlab):
-    """components._objects in one kernel: per label area, bbox, brightest valid pixel
-    (index into the list) and flux (valid pixels, list order). The brightest pixel:
-    the first in list order, or where several tie (a saturated plateau) the tied
-    pixel nearest their mean position (ties again: the first), as the numpy code
-    before (bincount means, a stable argsort of the squared distances). Sums run in
-    registers along each run of equal labels (same additions, same order)."""
+    """components._objects in one kernel: per label area, bbox (as
+    :func:`list_bbox`), brightest valid pixel (index into the list) and flux (valid
+    pixels, list order). The brightest pixel: the first in list order, or where
+    several tie (a saturated plateau) the tied pixel nearest their mean position
+    (ties again: the first), as the numpy code before (bincount means, a stable
+    argsort of the squared distances). Sums run in registers along each run of
+    equal labels (same additions, same order)."""
     area = np.zeros(nlab, np.int64)
     flux = np.zeros(nlab)
     best = np.zeros(nlab, np.int64)
     bkey = np.full(nlab, -np.inf)
+    cnt = np.zeros(nlab, np.int64)  # pixels equal to the (finite) running maximum
     seen = np.zeros(nlab, np.bool_)
+    big = np.int64(1) << 62
+    x0 = np.full(nlab, big, np.int64)
+    y0 = np.full(nlab, big, np.int64)
+    x1 = np.full(nlab, -1, np.int64)
+    y1 = np.full(nlab, -1, np.int64)
     n = lab.size
     i = 0
     while i < n:
         lb = lab[i]
-        ar, fl = area[lb], flux[lb]
+        ar, fl, nt = area[lb], flux[lb], cnt[lb]
         if not seen[lb]:
             seen[lb] = True
             best[lb] = i
             bkey[lb] = v[i] if ok[i] else -np.inf
         be, bk = best[lb], bkey[lb]
+        a0, b0, a1, b1 = x0[lb], y0[lb], x1[lb], y1[lb]
         while i < n and lab[i] == lb:
             ar += 1
             if ok[i]:
@@ -579,22 +587,36 @@ def object_stats(rows, cols, lab, v, ok, nlab):
             if key > bk:
                 be = i
                 bk = key
+                nt = 1 if np.isfinite(key) else 0
+            elif key == bk and np.isfinite(key):
+                nt += 1
+            c, r = cols[i], rows[i]
+            a0 = min(a0, c)
+            a1 = max(a1, c)
+            b0 = min(b0, r)
+            b1 = max(b1, r)
             i += 1
-        area[lb], flux[lb], best[lb], bkey[lb] = ar, fl, be, bk
-    cnt = np.zeros(nlab, np.int64)
-    sr = np.zeros(nlab)
-    sc = np.zeros(nlab)
+        area[lb], flux[lb], best[lb], bkey[lb], cnt[lb] = ar, fl, be, bk, nt
+        x0[lb], y0[lb], x1[lb], y1[lb] = a0, b0, a1, b1
+    bbox = np.zeros((nlab, 4), np.int64)
     tie = False
-    for i in range(n):
-        lb = lab[i]
-        key = v[i] if ok[i] else -np.inf
-        if key == bkey[lb] and np.isfinite(key):
-            cnt[lb] += 1
-            sr[lb] += rows[i]
-            sc[lb] += cols[i]
-            if cnt[lb] > 1:
-                tie = True
+    for lb in range(nlab):
+        if x1[lb] >= 0:
+            bbox[lb, 0] = x0[lb]
+            bbox[lb, 1] = y0[lb]
+            bbox[lb, 2] = x1[lb] - x0[lb] + 1
+            bbox[lb, 3] = y1[lb] - y0[lb] + 1
+        if cnt[lb] > 1:
+            tie = True
     if tie:
+        sr = np.zeros(nlab)
+        sc = np.zeros(nlab)
+        for i in range(n):
+            lb = lab[i]
+            key = v[i] if ok[i] else -np.inf
+            if key == bkey[lb] and np.isfinite(key):
+                sr[lb] += rows[i]
+                sc[lb] += cols[i]
         for lb in range(nlab):
             m = max(cnt[lb], 1)
             sr[lb] = sr[lb] / m
@@ -610,7 +632,7 @@ def object_stats(rows, cols, lab, v, ok, nlab):
                 if d2 < d2best[lb]:
                     d2best[lb] = d2
                     best[lb] = i
-    return area, list_bbox(rows, cols, lab, nlab), best, flux
+    return area, bbox, best, flux
 
 
 @njit(cache=True)
