@@ -1,15 +1,26 @@
 """numba kernels of the hot/dead pixel test (spotcli.detect.badpix): the 3×3 median
-test on the few pixels whose neighbourhood leaves the background band, in the
-float32 arithmetic of the OpenCV/numpy implementation it replaces (bit-identical
-mask; issue 10 speed).
+test on the few pixels that can fail it, in the float32 arithmetic of the
+OpenCV/numpy implementation it replaces (bit-identical mask; issue 10 speed).
 
-Why only those pixels: a pixel is a candidate when ``|v - m| > F`` (``m`` its 3×3
-median, centre included; ``F = k·σ`` at the pixel, a float32). If all 9 values of
-its neighbourhood lie within ``F/2`` of the pixel's level ``b``, then ``v`` and
-``m`` (one of the 9) do too, ``|v - m| <= F`` exactly, and the float32 rounding of
-``v - m`` cannot exceed the float32 ``F``: never a candidate. The band test below
-uses a slightly smaller half-width (covering the float64 -> float32 rounding of
-the pixel values), so it only ever sends extra pixels to the exact test.
+Which pixels can fail: a pixel is a candidate when ``|v - m| > F`` (``m`` its 3×3
+median, centre included, reflect-101 border; ``F = k·σ``, a float32; the float32
+rounding of ``v - m`` is monotone, so it exceeds ``F`` only if the exact
+difference does). With the band ``|value - b| <= F/2`` around the level ``b``:
+
+* scalar level and noise: if ``v`` is in the band and at most 4 of the 9 values
+  (reflected repeats counted) are above it and at most 4 below, ``m`` is in the
+  band too and ``|v - m| <= F``. Each row gets a byte code per pixel (1 above,
+  16 below, from a float32 test that can only over-report), summed over the 3×3
+  eight columns at a time (SWAR); only the pixels with a code or a count >= 5
+  are judged.
+* level or noise maps: a pixel is judged when any of its 9 values leaves its own
+  band (3×3 max/min).
+
+A judged pixel first needs 5 of its 9 values below ``v - F`` (or above ``v + F``),
+a cheap count, before the median network and the hot/dead tests. The second pass
+judges the first pass's candidates and the 3×3 of its outliers: elsewhere the
+cleaned frame equals the filled one. Both passes stream the rows through 3-row
+rings (no full-frame temporaries).
 
 Import through :func:`spotcli.jit.kernels` (cache set-up)."""
 

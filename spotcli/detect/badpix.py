@@ -90,9 +90,10 @@ def find_bad_pixels(
     ``level``/``rms``: background scalar or map; ``bad``: pixels already known bad
     (``--mask``, NaN), which are neither tested nor used as neighbours.
 
-    Only pixels with a value outside ``level ± k·σ/2`` in their 3×3 can fail the
-    3×3 median test (spotcli.detect._badpix_kernels): those few % of the frame are
-    tested, in the float32 arithmetic of :func:`reference_bad_pixels` (same mask)."""
+    Only a pixel whose 3×3 leaves the band ``level ± k·σ/2`` can fail the median
+    test (spotcli.detect._badpix_kernels): those ~2 % of the frame are judged, in
+    the float32 arithmetic of :func:`reference_bad_pixels` (the same mask, bit for
+    bit), which still handles the inputs the kernels leave out."""
     from spotcli.detect.components import scratch
 
     img = np.asarray(img, dtype=np.float64)
