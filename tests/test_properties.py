@@ -134,5 +134,12 @@ def test_integer_shift_is_exact(name, seed, sigma, flux, bg, noise, dx, dy):
     ok = _check_contract(name, b, o)
     assert ok[0] == ok[1], name
     if ok[0]:
-        assert abs(o["x"][1] - o["x"][0] - dx) < 1e-5, name
-        assert abs(o["y"][1] - o["y"][0] - dy) < 1e-5, name
+        # iso11146 iterates until centre and diameters move by < tol·d_major (ISO
+        # 11146 / laserbeamsize's rule): the two copies may stop a round apart, so
+        # the shift is exact to that convergence precision, not to 1e-5
+        atol = 1e-5
+        if name == "iso11146":
+            tol = methods()[name].defaults()["tol"]
+            atol = max(atol, tol * float(np.nanmax(o["d_major"])))
+        assert abs(o["x"][1] - o["x"][0] - dx) < atol, name
+        assert abs(o["y"][1] - o["y"][0] - dy) < atol, name
