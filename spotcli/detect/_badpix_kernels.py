@@ -115,7 +115,7 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
     3×3, with reflect-101 repeats, above the band, or >= 5 below; maps: any of
     the 9 outside the pixel's own band). ``mark``: (H, W) uint8, all zero, left
     so, rows padded to whole words; ``refv``: (H, W) float32, ``l1``: (H·W,) int32
-    work space. Returns
+    work space (the first pass's outliers). Returns
     -1 for the inputs left to the reference code, else the number of first-pass
     outliers."""
     h, w = img.shape
@@ -154,7 +154,6 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
     z64 = np.uint64(0)
     one = np.uint64(1)
     udb = np.uint64(_DB)
-    n1 = 0
     nf = 0
     hasbad = bad.shape[0] > 1
     lv0 = lvl[0, 0]
@@ -197,8 +196,8 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
                     MN[s, c] = min(min(a, b), d)
             E[s, w] = E[s, w - 2]
             if nbadv:
-                for i in range(n1):  # leave mark all zero
-                    q = l1[i] >> 1
+                for i in range(nf):  # leave mark all zero
+                    q = l1[i]
                     mark[q // w, q % w] = 0
                 return -1
         sm = (r - 1 if r > 0 else 1) % 3
@@ -245,36 +244,43 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
                     F[s0, c], F[sm, cm], F[sm, c], F[sm, cp], F[s0, cm], F[s0, c], F[s0, cp],
                     F[sp, cm], F[sp, c], F[sp, cp], fl, lq, s2, k, g, rho, dr,
                 )  # fmt: skip
-                if st:
-                    q = r * w + c
-                    l1[n1] = 2 * q + (st == 2)
-                    n1 += 1
-                    if st == 2:
-                        mark[r, c] = OUTLIER
-                        refv[r, c] = m
-                        nf += 1
+                if st == 2:
+                    l1[nf] = r * w + c
+                    nf += 1
+                    mark[r, c] = OUTLIER
+                    refv[r, c] = m
     if nf == 0:
         return 0
     # second pass: a pixel without a first-pass outlier in its 3×3 sees the same
-    # neighbourhood as in the first: only the first pass's candidates (|v - m| >
-    # floor) and the outliers' 3×3 can be outliers now (marked LISTED2)
-    for i in range(n1):
-        e = l1[i]
-        q = e >> 1
+    # neighbourhood and value as in the first, so it is an outlier again only if it
+    # was one, and then an outlier is in its 3×3 (itself): only the outliers' 3×3
+    # need judging (marked LISTED2; rows with marks in ``act``)
+    act = np.zeros(h, np.bool_)
+    for i in range(nf):
+        q = l1[i]
         r = q // w
         c = q - r * w
-        mark[r, c] |= LISTED2
-        if e & 1:
-            for rr in range(max(r - 1, 0), min(r + 2, h)):
-                for cc in range(max(c - 1, 0), min(c + 2, w)):
-                    mark[rr, cc] |= LISTED2
+        for rr in range(max(r - 1, 0), min(r + 2, h)):
+            act[rr] = True
+            for cc in range(max(c - 1, 0), min(c + 2, w)):
+                mark[rr, cc] |= LISTED2
     # streamed like the first: filled rows F and cleaned rows R (outliers replaced by
-    # their first-pass medians) in 3-row rings; mark rows are cleared once judged
+    # their first-pass medians) in 3-row rings, filled only around the marked rows;
+    # mark rows are cleared once judged (every mark is in a marked row)
     R = MX  # the map path's row maxima are not needed any more
     l2 = b1 * np.uint64(LISTED2)
+    have = np.full(3, -1, np.int64)
     for r in range(h):
-        for j in range(0 if r == 0 else r + 1, min(r + 2, h)):
+        if not act[r]:
+            continue
+        sm = (r - 1 if r > 0 else 1) % 3
+        s0 = r % 3
+        sp = (r + 1 if r < h - 1 else h - 2) % 3
+        for j in (r - 1 if r > 0 else 1, r, r + 1 if r < h - 1 else h - 2):
             s = j % 3
+            if have[s] == j:
+                continue
+            have[s] = j
             for c in range(w):
                 x = img[j, c]
                 okx = x - x == 0.0
@@ -283,9 +289,6 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
                 fv = np.float32(x) if okx else (lvl[j, c] if lmap else lv0)
                 F[s, c] = fv
                 R[s, c] = refv[j, c] if mark[j, c] & OUTLIER else fv
-        sm = (r - 1 if r > 0 else 1) % 3
-        s0 = r % 3
-        sp = (r + 1 if r < h - 1 else h - 2) % 3
         mw = mark[r].view(np.uint64)
         for jw in range(mw.size):
             x = mw[jw] & l2
