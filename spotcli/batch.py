@@ -89,6 +89,15 @@ class SpotBatch:
                 raise ValueError(f"neighbors must be (n, K, 2), got shape {nb.shape}")
             self.neighbors = nb
 
+    @classmethod
+    def trusted(cls, **fields) -> SpotBatch:
+        """A batch from arrays already in the form ``__post_init__`` gives them, without
+        its checks and copies (detection's cutouts: fresh C-contiguous arrays of the
+        final dtypes, ``data`` finite and 0 off ``mask``). Every field must be given."""
+        b = object.__new__(cls)
+        b.__dict__.update(fields)
+        return b
+
     @property
     def n(self) -> int:
         return self.data.shape[0]

@@ -67,15 +67,63 @@ def shape_moments(batch, sub=None) -> dict[str, np.ndarray]:
     background-subtracted footprint (SExtractor's A, B, THETA; module doc).
     NaN where the footprint has no positive flux. ``sub``: ``batch.subtracted()``
     if the caller has it."""
+    if sub is None:
+        sums = _sums(batch)
+        if sums is not None:
+            return _shape(batch, sums)
     sub = batch.subtracted() if sub is None else sub
     w = sub * moment_pixels(batch, sub)
+    s = w.sum(axis=(1, 2))
+    return _shape(
+        batch,
+        {
+            "s": s,
+            "wx": w.sum(axis=1),  # (n, w): column profile
+            "wy": w.sum(axis=2),  # (n, h): row profile
+            "cross": lambda dy, dx: np.einsum("nhw,nh,nw->n", w, dy, dx),
+        },
+    )
+
+
+def _sums(batch) -> dict | None:
+    """The moment and window sums of a batch in one numba pass
+    (``_cut_kernels.shape_sums``; bit for bit the numpy sums), or None for a batch
+    layout the kernels do not take (:func:`spotcli.centroid.moments.fast_batch`)."""
+    from spotcli.centroid.moments import fast_batch
+
+    if not fast_batch(batch):
+        return None
+    from spotcli.detect.cutouts import kernels
+
+    k = kernels()
+    n, h, wd = batch.data.shape
+    sums = {"s": np.empty(n), "wx": np.empty((n, wd)), "wy": np.empty((n, h))}
+    sums.update(flux=np.empty(n), var=np.empty(n))
+    fp, oth = batch.footprint, batch.others
+    kn = FALLBACK_K * batch.noise
+    gain = float(batch.camera.gain)
+    args = (batch.data, batch.mask, batch.background)
+    sel = (fp if fp is not None else batch.mask, fp is not None)
+    sel += (oth if oth is not None else batch.mask, oth is not None, kn)
+    k.shape_sums(*args, batch.noise, gain, *sel, *sums.values())
+
+    def cross(dy, dx):
+        out = np.empty(n)
+        k.shape_cross(*args, *sel, np.ascontiguousarray(dy), np.ascontiguousarray(dx), out)
+        return out
+
+    sums["cross"] = cross
+    return sums
+
+
+def _shape(batch, sums: dict) -> dict[str, np.ndarray]:
+    """:func:`shape_moments` from the weight sums ``s`` (n,), ``wx`` (n, w), ``wy``
+    (n, h) and ``cross(dy, dx)`` = ``Σ w·dy·dx`` per spot."""
+    s, wx, wy = sums["s"], sums["wx"], sums["wy"]
     n = batch.n
     h, wd = batch.shape
     c = np.arange(wd, dtype=np.float64)
     r = np.arange(h, dtype=np.float64)
-    s = w.sum(axis=(1, 2))
-    wx = w.sum(axis=1)  # (n, w): column profile
-    wy = w.sum(axis=2)  # (n, h): row profile
     with np.errstate(invalid="ignore", divide="ignore"):
         xm = wx @ c / s
         ym = wy @ r / s
@@ -85,7 +133,7 @@ def shape_moments(batch, sub=None) -> dict[str, np.ndarray]:
         dy = r[None, :] - ym[:, None]
         x2 = (wx * dx * dx).sum(axis=1) / s
         y2 = (wy * dy * dy).sum(axis=1) / s
-        xy = np.einsum("nhw,nh,nw->n", w, dy, dx) / s
+        xy = sums["cross"](dy, dx) / s
     small = (x2 * y2 - xy * xy) < 1.0 / 144.0
     x2 = np.where(small, x2 + 1.0 / 12.0, x2)
     y2 = np.where(small, y2 + 1.0 / 12.0, y2)
@@ -107,6 +155,10 @@ def window_flux(batch, sub=None) -> tuple[np.ndarray, np.ndarray]:
     the camera model (module doc; :func:`spotcli.model.pixel_variance`)."""
     from spotcli.model import pixel_variance
 
+    if sub is None:
+        sums = _sums(batch)
+        if sums is not None:
+            return sums["flux"], np.sqrt(sums["var"])
     sub = batch.subtracted() if sub is None else sub
     flux = sub.sum(axis=(1, 2))
     var = pixel_variance(batch, np.clip(sub, 0.0, None))
@@ -126,9 +178,10 @@ def spot_columns(batch, out: dict) -> dict[str, np.ndarray]:
     if not want:
         return {}
     cols: dict[str, np.ndarray] = {}
-    sub = batch.subtracted()
+    sums = _sums(batch)  # one numba pass for both (None: the numpy expressions)
+    sub = batch.subtracted() if sums is None else None
     if any(k in want for k in ("a", "b", "theta", "fwhm", "ellipticity")):
-        shape = shape_moments(batch, sub)
+        shape = shape_moments(batch, sub) if sums is None else _shape(batch, sums)
         for k in ("a", "b", "theta"):
             if k in want:
                 cols[k] = shape[k]
@@ -140,7 +193,10 @@ def spot_columns(batch, out: dict) -> dict[str, np.ndarray]:
             if "ellipticity" in want:
                 cols["ellipticity"] = 1.0 - b / a
     if "snr" in want or "flux_err" in want:
-        wsum, werr = window_flux(batch, sub)
+        if sums is None:
+            wsum, werr = window_flux(batch, sub)
+        else:
+            wsum, werr = sums["flux"], np.sqrt(sums["var"])
         err = np.asarray(out["flux_err"], dtype=np.float64) if "flux_err" in out else werr
         flux = np.asarray(out["flux"], dtype=np.float64) if "flux" in out else wsum
         if "flux_err" in want:

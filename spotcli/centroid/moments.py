@@ -107,6 +107,72 @@ def cg(batch):
 
     Negative pixels are kept, as in ``photutils.centroids.centroid_com``.
     """
+    if not fast_batch(batch):
+        return _cg_numpy(batch)
+    from spotcli.detect.cutouts import kernels
+
+    k = kernels()
+    n, h, wd = batch.data.shape
+    s = np.empty((n, h, wd))
+    m = np.empty((n, h, wd), bool)
+    tot = np.empty(n)
+    colp = np.empty((n, wd))
+    rowp = np.empty((n, h))
+    has_o = batch.others is not None
+    # isolated() and subtracted() in one pass, with the sums below (same values)
+    oth = batch.others if has_o else m
+    k.cg_sums(batch.data, batch.mask, oth, has_o, batch.background, s, m, tot, colp, rowp)
+    c, r = np.arange(wd, dtype=np.float64), np.arange(h, dtype=np.float64)
+    ok = tot > 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x = np.where(ok, colp @ c / tot, np.nan) + batch.x0
+        y = np.where(ok, rowp @ r / tot, np.nan) + batch.y0
+        dx = c - (x - batch.x0)[:, None]
+        dy = r - (y - batch.y0)[:, None]
+        ex = np.empty(n)
+        ey = np.empty(n)
+        gain = float(batch.camera.gain)
+        k.cg_error_sums(s, m, batch.noise, gain, tot**2, dx * dx, dy * dy, ex, ey)
+        err_x = np.sqrt(ex)
+        err_y = np.sqrt(ey)
+    flag = np.where(ok, 0, int(Flag.FAILED))
+    return {"x": x, "y": y, "flag": flag, "flux": tot, "err_x": err_x, "err_y": err_y}
+
+
+def fast_batch(batch) -> bool:
+    """Whether the numba moment sums (``spotcli.detect._cut_kernels``) take ``batch``:
+    C-contiguous float64 / bool (n, h, w) arrays with h, w >= 3 (there they add in
+    numpy's order; other layouts keep the numpy expressions)."""
+    d = batch.data
+    if not (
+        isinstance(d, np.ndarray)
+        and d.dtype == np.float64
+        and d.ndim == 3
+        and d.shape[0] > 0
+        and d.shape[1] >= 3
+        and d.shape[2] >= 3
+        and d.shape[1] * d.shape[2] <= 122888  # _cut_kernels.PAIRWISE_MAX
+        and d.flags.c_contiguous
+    ):
+        return False
+    for a in (batch.mask, batch.others, batch.footprint):
+        if a is None and a is not batch.mask:
+            continue  # others / footprint absent
+        if not (
+            isinstance(a, np.ndarray)
+            and a.dtype == np.bool_
+            and a.shape == d.shape
+            and a.flags.c_contiguous
+        ):
+            return False
+    for a in (batch.background, batch.noise):
+        if not (isinstance(a, np.ndarray) and a.shape == d.shape[:1] and a.dtype == np.float64):
+            return False
+    return isinstance(batch.camera.gain, (int, float, np.floating, np.integer))
+
+
+def _cg_numpy(batch):
+    """:func:`cg` in numpy (any batch layout; the reference of the numba path)."""
     batch = isolated(batch)
     s = batch.subtracted()  # already 0 off the mask: the weights as they are
     tot = s.sum(axis=(1, 2))

@@ -9,6 +9,33 @@ from spotcli.detect.background import Background
 from spotcli.detect.components import Detection
 from spotcli.flags import Flag
 
+_KERNELS = None
+
+
+def kernels():
+    """spotcli.detect._cut_kernels, imported once through spotcli.jit (numba cache set-up)."""
+    global _KERNELS
+    if _KERNELS is None:
+        from spotcli import jit
+
+        k = jit.kernels("spotcli.detect._cut_kernels")
+        names = ("cut_windows", "nearest_chebyshev", "window_pairs", "cg_sums")
+        names += ("cg_error_sums", "shape_sums", "shape_cross")
+        jit.announce("cutouts", *(getattr(k, n) for n in names))
+        _KERNELS = k
+    return _KERNELS
+
+
+def _peaks(det: Detection) -> tuple[np.ndarray, np.ndarray] | None:
+    """Peak columns and rows as int64 arrays, or None if they are not integers."""
+    px, py = np.asarray(det.peak_x), np.asarray(det.peak_y)
+    if px.dtype.kind not in "iu" or py.dtype.kind not in "iu":
+        return None
+    return (
+        np.ascontiguousarray(px, dtype=np.int64),
+        np.ascontiguousarray(py, dtype=np.int64),
+    )
+
 
 def window_sizes(
     det: Detection, window: int | str, margin: int = 2, scale: float = 1.0
@@ -26,10 +53,14 @@ def window_sizes(
             # A neighbour peak just outside the window (<= 3 px beyond its edge): grow
             # the window to hold it (at most 2x), so a joint fit can model the blend
             # instead of fitting one spot beside half of another.
-            from scipy.spatial import cKDTree
+            pk = _peaks(det)
+            if pk is not None:  # Chebyshev distance to the nearest other peak (exact)
+                dn = kernels().nearest_chebyshev(*pk)
+            else:
+                from scipy.spatial import cKDTree
 
-            pts = np.c_[det.peak_x, det.peak_y].astype(np.float64)
-            dn = cKDTree(pts).query(pts, k=2, p=np.inf)[0][:, 1].astype(np.int64)
+                pts = np.c_[det.peak_x, det.peak_y].astype(np.float64)
+                dn = cKDTree(pts).query(pts, k=2, p=np.inf)[0][:, 1].astype(np.int64)
             half = side // 2
             grow = (dn > half) & (dn <= half + 3)
             half = np.where(grow, np.minimum(dn + 1, 2 * half), half)
@@ -64,73 +95,192 @@ def cut_batches(
     ``footprint`` (the spot's own pixels in ``det.labels``), ``others`` (pixels of
     other detected objects, incl. deblended siblings) and ``neighbors`` (cutout
     x, y of the other objects' peak pixels inside the window, NaN-padded)."""
-    h, w = img.shape
     sizes = window_sizes(det, window, margin, window_scale)
     lvl_peak, rms_peak = background.at(det.peak_y, det.peak_x)
     neighbours = neighbor_peaks(det, sizes)
+    fast = _fast(img, det, background, bad, hot)
     out = []
     for n in np.unique(sizes):
         idx = np.nonzero(sizes == n)[0]
-        half = n // 2
-        y0 = det.peak_y[idx] - half
-        x0 = det.peak_x[idx] - half
-        rows = y0[:, None] + np.arange(n)
-        cols = x0[:, None] + np.arange(n)
-        in_r = (rows >= 0) & (rows < h)
-        in_c = (cols >= 0) & (cols < w)
-        rr = np.clip(rows, 0, h - 1)[:, :, None]
-        cc = np.clip(cols, 0, w - 1)[:, None, :]
-        inside = in_r[:, :, None] & in_c[:, None, :]
-        raw = img[rr, cc]
-        data = raw.astype(np.float64, copy=False)
-        good = inside & np.isfinite(raw)  # valid pixels, looked up in the windows only
-        if bad is not None:
-            good &= ~bad[rr, cc]
-        if np.ndim(background.level):
-            data = data - background.level[rr, cc] + lvl_peak[idx, None, None]
-        lab = det.labels[rr, cc]
-        own = det.label[idx][:, None, None]
-        footprint = inside & (lab == own)
-        others = inside & (lab != 0) & (lab != own)
-        flag = det.flag[idx].copy()
-        flag |= np.where((~inside).any(axis=(1, 2)), int(Flag.CLIPPED), 0)
-        if hot is not None:
-            hw = inside & hot[rr, cc]
-            flag |= np.where(hw.any(axis=(1, 2)), int(Flag.BAD_PIXEL), 0)
-            user_bad = inside & ~good & ~hw
-        else:
-            user_bad = inside & ~good
-        flag |= np.where(user_bad.any(axis=(1, 2)), int(Flag.MASKED), 0)
-        flag |= np.where(others.any(axis=(1, 2)), int(Flag.NEIGHBOR), 0)
-        flag |= np.where((good & (raw >= saturation)).any(axis=(1, 2)), int(Flag.SATURATED), 0)
-        batch = SpotBatch(
-            data=np.where(good, data, 0.0),
-            x0=x0,
-            y0=y0,
-            mask=good,
-            background=lvl_peak[idx],
-            noise=rms_peak[idx],
-            peak=det.peak[idx],
-            npix=det.npix[idx],
-            flag=flag,
-            saturation=saturation,
-            camera=camera or Camera(),
-            footprint=footprint,
-            others=others,
-            neighbors=neighbours[idx] if neighbours is not None else None,
-        )
+        args = (img, det, background, bad, int(n), idx, lvl_peak, rms_peak, saturation)
+        kw = dict(camera=camera or Camera(), hot=hot, neighbors=neighbours[idx])
+        batch = _cut_numba(*args, **kw) if fast else _cut_numpy(*args, **kw)
         out.append((idx, batch))
     return out
 
 
+def _fast(img, det, background, bad, hot) -> bool:
+    """Whether :func:`_cut_numba` takes these inputs (the dtypes detection gives)."""
+    shape = np.shape(img)
+
+    def plane(a, kinds):
+        return isinstance(a, np.ndarray) and a.shape == shape and a.dtype.kind in kinds
+
+    lvl = background.level
+    return (
+        isinstance(img, np.ndarray)
+        and img.ndim == 2
+        and img.dtype == np.float64
+        and (bad is None or plane(bad, "b"))
+        and (hot is None or plane(hot, "b"))
+        and plane(det.labels, "iu")
+        and all(np.asarray(a).dtype == np.int64 for a in (det.label, det.peak_x, det.peak_y))
+        and np.asarray(det.flag).dtype == np.int64
+        and (np.ndim(lvl) == 0 or (plane(lvl, "f") and np.asarray(lvl).itemsize >= 4))
+    )
+
+
+def _cut_numba(img, det, background, bad, n, idx, lvl_peak, rms_peak, saturation, **kw):
+    """One size class of windows in one numba pass (``_cut_kernels.cut_windows``);
+    the same batch as :func:`_cut_numpy`."""
+    half = n // 2
+    y0 = det.peak_y[idx] - half
+    x0 = det.peak_x[idx] - half
+    m = idx.size
+    data = np.empty((m, n, n))
+    mask = np.empty((m, n, n), bool)
+    foot = np.empty((m, n, n), bool)
+    oth = np.empty((m, n, n), bool)
+    bits = np.empty(m, np.int64)
+    mesh = np.ndim(background.level) != 0
+    none = np.zeros((1, 1), bool)
+    kernels().cut_windows(
+        img,
+        none if bad is None else bad,
+        bad is not None,
+        none if kw["hot"] is None else kw["hot"],
+        kw["hot"] is not None,
+        det.labels,
+        background.level if mesh else np.zeros((1, 1)),
+        mesh,
+        np.asarray(lvl_peak[idx], dtype=np.float64),
+        y0,
+        x0,
+        det.label[idx],
+        float(saturation),
+        data,
+        mask,
+        foot,
+        oth,
+        bits,
+    )
+    return SpotBatch.trusted(
+        data=data,
+        x0=x0,
+        y0=y0,
+        mask=mask,
+        background=np.asarray(lvl_peak[idx], dtype=np.float64),
+        noise=np.asarray(rms_peak[idx], dtype=np.float64),
+        peak=np.asarray(det.peak[idx], dtype=np.float64),
+        npix=np.asarray(det.npix[idx], dtype=np.int64),
+        flag=det.flag[idx] | bits,
+        saturation=saturation,
+        camera=kw["camera"],
+        footprint=foot,
+        others=oth,
+        neighbors=kw["neighbors"],
+    )
+
+
+def _cut_numpy(img, det, background, bad, n, idx, lvl_peak, rms_peak, saturation, **kw):
+    """One size class of windows by numpy fancy indexing (any input dtypes)."""
+    hot = kw["hot"]
+    h, w = img.shape
+    half = n // 2
+    y0 = det.peak_y[idx] - half
+    x0 = det.peak_x[idx] - half
+    rows = y0[:, None] + np.arange(n)
+    cols = x0[:, None] + np.arange(n)
+    in_r = (rows >= 0) & (rows < h)
+    in_c = (cols >= 0) & (cols < w)
+    rr = np.clip(rows, 0, h - 1)[:, :, None]
+    cc = np.clip(cols, 0, w - 1)[:, None, :]
+    inside = in_r[:, :, None] & in_c[:, None, :]
+    raw = img[rr, cc]
+    data = raw.astype(np.float64, copy=False)
+    good = inside & np.isfinite(raw)  # valid pixels, looked up in the windows only
+    if bad is not None:
+        good &= ~bad[rr, cc]
+    if np.ndim(background.level):
+        data = data - background.level[rr, cc] + lvl_peak[idx, None, None]
+    lab = det.labels[rr, cc]
+    own = det.label[idx][:, None, None]
+    footprint = inside & (lab == own)
+    others = inside & (lab != 0) & (lab != own)
+    flag = det.flag[idx].copy()
+    flag |= np.where((~inside).any(axis=(1, 2)), int(Flag.CLIPPED), 0)
+    if hot is not None:
+        hw = inside & hot[rr, cc]
+        flag |= np.where(hw.any(axis=(1, 2)), int(Flag.BAD_PIXEL), 0)
+        user_bad = inside & ~good & ~hw
+    else:
+        user_bad = inside & ~good
+    flag |= np.where(user_bad.any(axis=(1, 2)), int(Flag.MASKED), 0)
+    flag |= np.where(others.any(axis=(1, 2)), int(Flag.NEIGHBOR), 0)
+    flag |= np.where((good & (raw >= saturation)).any(axis=(1, 2)), int(Flag.SATURATED), 0)
+    return SpotBatch(
+        data=np.where(good, data, 0.0),
+        x0=x0,
+        y0=y0,
+        mask=good,
+        background=lvl_peak[idx],
+        noise=rms_peak[idx],
+        peak=det.peak[idx],
+        npix=det.npix[idx],
+        flag=flag,
+        saturation=saturation,
+        camera=kw["camera"],
+        footprint=footprint,
+        others=others,
+        neighbors=kw["neighbors"],
+    )
+
+
 def neighbor_peaks(det: Detection, sizes: np.ndarray) -> np.ndarray:
     """(n, K, 2) cutout (x, y) of the other objects' peak pixels inside each spot's
-    window (side ``sizes``, centred on its peak), NaN-padded; K >= 1, sorted by distance."""
-    from scipy.spatial import cKDTree
+    window (side ``sizes``, centred on its peak), NaN-padded; K >= 1, sorted by distance.
 
+    Neighbours of one spot at the same distance keep the order of the k-d tree's pair
+    list (:func:`_neighbor_peaks_tree`); without such ties the pairs come from a
+    direct scan (numba), the same result."""
     n = det.n
     if n < 2:
         return np.full((n, 1, 2), np.nan)
+    pk = _peaks(det)
+    half = sizes // 2
+    if pk is None or np.asarray(half).dtype.kind not in "iu":
+        return _neighbor_peaks_tree(det, sizes)
+    i, j = kernels().window_pairs(*pk, np.ascontiguousarray(half, dtype=np.int64))
+    if i.size == 0:
+        return np.full((n, 1, 2), np.nan)
+    pts = np.c_[det.peak_x, det.peak_y].astype(np.float64)
+    dist = np.hypot(*(pts[j] - pts[i]).T)
+    order = np.lexsort((dist, i))
+    i, j, dist = i[order], j[order], dist[order]
+    if ((i[1:] == i[:-1]) & (dist[1:] == dist[:-1])).any():
+        return _neighbor_peaks_tree(det, sizes)  # ties: the tree's order decides
+    return _neighbor_table(det, pts, half, i, j)
+
+
+def _neighbor_table(det: Detection, pts, half, i, j) -> np.ndarray:
+    """The (n, K, 2) table of :func:`neighbor_peaks` from its pairs sorted by (i, distance)."""
+    n = det.n
+    start = np.searchsorted(i, np.arange(n))
+    rank = np.arange(i.size) - start[i]
+    K = int(rank.max()) + 1
+    out = np.full((n, K, 2), np.nan)
+    x0 = det.peak_x - half
+    y0 = det.peak_y - half
+    out[i, rank, 0] = pts[j, 0] - x0[i]
+    out[i, rank, 1] = pts[j, 1] - y0[i]
+    return out
+
+
+def _neighbor_peaks_tree(det: Detection, sizes: np.ndarray) -> np.ndarray:
+    """:func:`neighbor_peaks` through a k-d tree's pair list (the reference)."""
+    from scipy.spatial import cKDTree
+
+    n = det.n
     pts = np.c_[det.peak_x, det.peak_y].astype(np.float64)
     half = sizes // 2
     pairs = cKDTree(pts).query_pairs(float(half.max()), p=np.inf, output_type="ndarray")
@@ -145,13 +295,4 @@ def neighbor_peaks(det: Detection, sizes: np.ndarray) -> np.ndarray:
         return np.full((n, 1, 2), np.nan)
     dist = np.hypot(*(pts[j] - pts[i]).T)
     order = np.lexsort((dist, i))
-    i, j = i[order], j[order]
-    start = np.searchsorted(i, np.arange(n))
-    rank = np.arange(i.size) - start[i]
-    K = int(rank.max()) + 1
-    out = np.full((n, K, 2), np.nan)
-    x0 = det.peak_x - half
-    y0 = det.peak_y - half
-    out[i, rank, 0] = pts[j, 0] - x0[i]
-    out[i, rank, 1] = pts[j, 1] - y0[i]
-    return out
+    return _neighbor_table(det, pts, half, i[order], j[order])

@@ -1,0 +1,613 @@
+"""numba kernels of the cutouts and of the moment sums over a batch (issue 10 speed):
+one pass over the windows instead of numpy fancy indexing with many (n, h, w)
+temporaries.
+
+The sums reproduce numpy's summation order exactly, so that the results are bit
+for bit those of the numpy expressions they replace:
+
+* ``a.sum(axis=(1, 2))`` / ``a.sum(axis=2)`` of a C-contiguous (n, h, w) float64
+  array: ``0.0 +`` numpy's pairwise sum of the ``h·w`` (``w``) contiguous values
+  (:func:`pairwise`, numpy's ``pairwise_sum``: 8 accumulators up to 128 values,
+  halves beyond);
+* ``a.sum(axis=1)`` (w >= 2): rows added in order to a zero start;
+* ``np.einsum("nhw,nh,nw->n", a, dy, dx)`` (h >= 3): one accumulator over the
+  rows and columns in order, of ``a·dy·dx`` left to right.
+
+``tests/test_cut_speed.py`` checks each against numpy on random arrays. Callers use
+these kernels only for C-contiguous arrays (frames, and (n, h, w) cutouts with
+``h, w >= 3``) and keep the numpy expressions otherwise.
+
+Style: the arrays are indexed flat with ``_u(i)`` (an unsigned index: numba then
+emits no negative-index wraparound, which kept LLVM from vectorising the loops) and
+no views are taken inside loops (each costs a reference-count update).
+
+Every kernel uses ``error_model="numpy"``: a division by 0 gives inf / NaN as in
+numpy, not ZeroDivisionError.
+
+Import through :func:`spotcli.jit.kernels` (cache set-up).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from numba import uint64 as _u
+
+# spotcli.flags.Flag bits (plain ints for numba)
+_SATURATED = 2
+_CLIPPED = 4
+_NEIGHBOR = 8
+_MASKED = 64
+_BAD_PIXEL = 512
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _pw0(a, lo, n):
+    """numpy's pairwise sum of ``a[lo:lo + n]`` for ``n <= 128``: 8 accumulators."""
+    if n < 8:
+        res = -0.0
+        for i in range(lo, lo + n):
+            res += a[_u(i)]
+        return res
+    r0 = a[_u(lo)]
+    r1 = a[_u(lo + 1)]
+    r2 = a[_u(lo + 2)]
+    r3 = a[_u(lo + 3)]
+    r4 = a[_u(lo + 4)]
+    r5 = a[_u(lo + 5)]
+    r6 = a[_u(lo + 6)]
+    r7 = a[_u(lo + 7)]
+    for j in range(1, n // 8):
+        i = lo + 8 * j
+        r0 += a[_u(i)]
+        r1 += a[_u(i + 1)]
+        r2 += a[_u(i + 2)]
+        r3 += a[_u(i + 3)]
+        r4 += a[_u(i + 4)]
+        r5 += a[_u(i + 5)]
+        r6 += a[_u(i + 6)]
+        r7 += a[_u(i + 7)]
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    for i in range(lo + n - n % 8, lo + n):
+        res += a[_u(i)]
+    return res
+
+
+@njit(cache=True, error_model="numpy")
+def _pw1(a, lo, n):
+    if n <= 128:
+        return _pw0(a, lo, n)
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pw0(a, lo, n2) + _pw0(a, lo + n2, n - n2)
+
+
+@njit(cache=True, error_model="numpy")
+def _pw2(a, lo, n):
+    if n <= 128:
+        return _pw0(a, lo, n)
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pw1(a, lo, n2) + _pw1(a, lo + n2, n - n2)
+
+
+@njit(cache=True, error_model="numpy")
+def _pw3(a, lo, n):
+    if n <= 128:
+        return _pw0(a, lo, n)
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pw2(a, lo, n2) + _pw2(a, lo + n2, n - n2)
+
+
+@njit(cache=True, error_model="numpy")
+def _pw4(a, lo, n):
+    if n <= 128:
+        return _pw0(a, lo, n)
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pw3(a, lo, n2) + _pw3(a, lo + n2, n - n2)
+
+
+@njit(cache=True, error_model="numpy")
+def _pw5(a, lo, n):
+    if n <= 128:
+        return _pw0(a, lo, n)
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pw4(a, lo, n2) + _pw4(a, lo + n2, n - n2)
+
+
+@njit(cache=True, error_model="numpy")
+def _pw6(a, lo, n):
+    if n <= 128:
+        return _pw0(a, lo, n)
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pw5(a, lo, n2) + _pw5(a, lo + n2, n - n2)
+
+
+@njit(cache=True, error_model="numpy")
+def _pw7(a, lo, n):
+    if n <= 128:
+        return _pw0(a, lo, n)
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pw6(a, lo, n2) + _pw6(a, lo + n2, n - n2)
+
+
+@njit(cache=True, error_model="numpy")
+def _pw8(a, lo, n):
+    if n <= 128:
+        return _pw0(a, lo, n)
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pw7(a, lo, n2) + _pw7(a, lo + n2, n - n2)
+
+
+@njit(cache=True, error_model="numpy")
+def _pw9(a, lo, n):
+    if n <= 128:
+        return _pw0(a, lo, n)
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pw8(a, lo, n2) + _pw8(a, lo + n2, n - n2)
+
+
+@njit(cache=True, error_model="numpy")
+def _pw10(a, lo, n):
+    if n <= 128:
+        return _pw0(a, lo, n)
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pw9(a, lo, n2) + _pw9(a, lo + n2, n - n2)
+
+
+#: largest ``n`` :func:`pairwise` takes (numpy's halving reaches <= 128 in 10 steps)
+PAIRWISE_MAX = 122888
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def pairwise(a, lo, n):
+    """numpy's pairwise sum of ``a[lo:lo + n]`` (1-D float64), same order: 8
+    accumulators up to 128 values, else the halves (at multiples of 8) added. A fixed
+    chain of functions instead of recursion (numba's on-disk cache mishandles
+    recursive functions), entered at the depth ``n`` needs; ``n <= PAIRWISE_MAX``."""
+    if n <= 128:
+        return _pw0(a, lo, n)
+    return _pw_deep(a, lo, n)
+
+
+@njit(cache=True, error_model="numpy")
+def _pw_deep(a, lo, n):
+    if n <= 248:
+        return _pw1(a, lo, n)
+    if n <= 488:
+        return _pw2(a, lo, n)
+    if n <= 968:
+        return _pw3(a, lo, n)
+    if n <= 1928:
+        return _pw4(a, lo, n)
+    if n <= 3848:
+        return _pw5(a, lo, n)
+    if n <= 7688:
+        return _pw6(a, lo, n)
+    if n <= 15368:
+        return _pw7(a, lo, n)
+    if n <= 30728:
+        return _pw8(a, lo, n)
+    if n <= 61448:
+        return _pw9(a, lo, n)
+    return _pw10(a, lo, n)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _sums(buf, lo, h, w, colp, cl, rowp, rl):
+    """numpy's ``.sum(axis=(1, 2))`` (returned), ``.sum(axis=1)`` (into
+    ``colp[cl:cl + w]``) and ``.sum(axis=2)`` (into ``rowp[rl:rl + h]``) of one (h, w)
+    cutout held flat in ``buf[lo:lo + h·w]``."""
+    for c in range(cl, cl + w):
+        colp[_u(c)] = 0.0
+    for r in range(h):
+        q = lo + r * w
+        for c in range(w):
+            colp[_u(cl + c)] += buf[_u(q + c)]
+        rowp[_u(rl + r)] = 0.0 + pairwise(buf, q, w)
+    return 0.0 + pairwise(buf, lo, h * w)
+
+
+# ------------------------------------------------------------------ cutouts
+
+
+@njit(cache=True, error_model="numpy")
+def cut_windows(
+    img,
+    bad,
+    has_bad,
+    hot,
+    has_hot,
+    labels,
+    level,
+    has_level,
+    lvl_peak,
+    y0,
+    x0,
+    own,
+    saturation,
+    data,
+    mask,
+    foot,
+    oth,
+    flags,
+):
+    """Fill the (m, n, n) windows with origins ``(y0, x0)``: ``data`` (0 off the
+    mask; a mesh level flattened as ``(raw - level) + lvl_peak``), ``mask`` (in the
+    frame, finite, not ``bad``, finite after the flattening), ``foot`` (label
+    ``own``), ``oth`` (another label) and the flag bits of the window in ``flags``
+    (as ``cutouts.cut_batches`` defines them). C-contiguous frames.
+
+    Windows inside the frame: the rows are gathered first, then one loop over the
+    window's pixels. Clipped windows: :func:`_cut_clipped`, pixel by pixel."""
+    hh, ww = img.shape
+    m, n, _ = data.shape
+    npx = n * n
+    im = img.reshape(-1)
+    lb_ = labels.reshape(-1)
+    bd = bad.reshape(-1)
+    ht = hot.reshape(-1)
+    lvf = level.reshape(-1)
+    dfl = data.reshape(-1)
+    mfl = mask.reshape(-1)
+    ffl = foot.reshape(-1)
+    ofl = oth.reshape(-1)
+    lab = np.empty(npx, labels.dtype)
+    bb = np.zeros(npx, np.bool_)
+    hb = np.zeros(npx, np.bool_)
+    lv = np.empty(npx)
+    for k in range(m):
+        ys = y0[k]
+        xs = x0[k]
+        if ys < 0 or xs < 0 or ys + n > hh or xs + n > ww:
+            _cut_clipped(
+                img, bad, has_bad, hot, has_hot, labels, level, has_level, lvl_peak[k],
+                ys, xs, own[k], saturation, data[k], mask[k], foot[k], oth[k], flags, k,
+            )  # fmt: skip
+            continue
+        lo = k * npx
+        for r in range(n):
+            src = (ys + r) * ww + xs
+            q = r * n
+            for c in range(n):
+                dfl[_u(lo + q + c)] = im[_u(src + c)]
+            for c in range(n):
+                lab[_u(q + c)] = lb_[_u(src + c)]
+            if has_bad:
+                for c in range(n):
+                    bb[_u(q + c)] = bd[_u(src + c)]
+            if has_hot:
+                for c in range(n):
+                    hb[_u(q + c)] = ht[_u(src + c)]
+            if has_level:
+                for c in range(n):
+                    lv[_u(q + c)] = lvf[_u(src + c)]
+        ok = own[k]
+        lp = lvl_peak[k]
+        any_b = False
+        any_h = False
+        any_o = False
+        any_s = False
+        for i in range(npx):
+            iu = _u(i)
+            ju = _u(lo + i)
+            raw = dfl[ju]
+            g = ((raw - raw) == 0.0) & (not bb[iu])  # finite, not bad
+            h = hb[iu]
+            any_h |= h
+            any_b |= (not g) & (not h)
+            lb = lab[iu]
+            fp = lb == ok
+            o = (lb != 0) & (not fp)
+            ffl[ju] = fp
+            ofl[ju] = o
+            any_o |= o
+            any_s |= g & (raw >= saturation)
+            if has_level:
+                v = (raw - lv[iu]) + lp
+                g = g & ((v - v) == 0.0)
+                dfl[ju] = v if g else 0.0
+            else:
+                dfl[ju] = raw if g else 0.0
+            mfl[ju] = g
+        flags[k] = (
+            (_MASKED if any_b else 0)
+            | (_BAD_PIXEL if any_h else 0)
+            | (_NEIGHBOR if any_o else 0)
+            | (_SATURATED if any_s else 0)
+        )
+
+
+@njit(cache=True, error_model="numpy")
+def _cut_clipped(
+    img, bad, has_bad, hot, has_hot, labels, level, has_level, lp,
+    ys, xs, ok, saturation, data, mask, foot, oth, flags, k,
+):  # fmt: skip
+    """:func:`cut_windows` for one window that the frame border clips."""
+    hh, ww = img.shape
+    n = data.shape[0]
+    bits = _CLIPPED
+    for r in range(n):
+        y = ys + r
+        for c in range(n):
+            x = xs + c
+            if y < 0 or y >= hh or x < 0 or x >= ww:
+                data[r, c] = 0.0
+                mask[r, c] = False
+                foot[r, c] = False
+                oth[r, c] = False
+                continue
+            raw = img[y, x]
+            good = math.isfinite(raw)
+            if has_bad and bad[y, x]:
+                good = False
+            if has_hot and hot[y, x]:
+                bits |= _BAD_PIXEL
+            elif not good:
+                bits |= _MASKED
+            lab = labels[y, x]
+            fp = lab == ok
+            o = lab != 0 and not fp
+            foot[r, c] = fp
+            oth[r, c] = o
+            if o:
+                bits |= _NEIGHBOR
+            if good and raw >= saturation:
+                bits |= _SATURATED
+            v = raw
+            if has_level:
+                v = (raw - level[y, x]) + lp
+                good = good and math.isfinite(v)
+            data[r, c] = v if good else 0.0
+            mask[r, c] = good
+    flags[k] = bits
+
+
+@njit(cache=True, error_model="numpy")
+def nearest_chebyshev(px, py):
+    """Chebyshev (max-norm) distance of each point to its nearest other point
+    (integer coordinates, n >= 2); 0 for a duplicate."""
+    n = px.size
+    order = np.argsort(px)
+    xs = px[order]
+    ys = py[order]
+    out = np.empty(n, np.int64)
+    for a in range(n):
+        best = np.int64(1) << 62
+        b = a + 1
+        while b < n and xs[b] - xs[a] < best:
+            d = max(xs[b] - xs[a], abs(ys[b] - ys[a]))
+            if d < best:
+                best = d
+            b += 1
+        b = a - 1
+        while b >= 0 and xs[a] - xs[b] < best:
+            d = max(xs[a] - xs[b], abs(ys[b] - ys[a]))
+            if d < best:
+                best = d
+            b -= 1
+        out[order[a]] = best
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _scan_pairs(px, py, half, order, xs, ii, jj, fill):
+    cnt = 0
+    n = px.size
+    for a in range(n):
+        i = order[a]
+        hf = half[i]
+        for step in (1, -1):
+            b = a + step
+            while b >= 0 and b < n and abs(xs[b] - xs[a]) <= hf:
+                j = order[b]
+                if abs(py[j] - py[i]) <= hf:
+                    if fill:
+                        ii[cnt] = i
+                        jj[cnt] = j
+                    cnt += 1
+                b += step
+    return cnt
+
+
+@njit(cache=True, error_model="numpy")
+def window_pairs(px, py, half):
+    """All ``(i, j)``, ``j != i``, with ``|px[j] - px[i]| <= half[i]`` and
+    ``|py[j] - py[i]| <= half[i]`` (integer coordinates), in no particular order."""
+    order = np.argsort(px)
+    xs = px[order]
+    none = np.empty(0, np.int64)
+    cnt = _scan_pairs(px, py, half, order, xs, none, none, False)
+    ii = np.empty(cnt, np.int64)
+    jj = np.empty(cnt, np.int64)
+    _scan_pairs(px, py, half, order, xs, ii, jj, True)
+    return ii, jj
+
+
+# ------------------------------------------------------------------ moment sums
+
+
+@njit(cache=True, error_model="numpy")
+def cg_sums(data, mask, others, has_others, bg, s_out, m_out, tot, colp, rowp):
+    """The centre of gravity's pass over a batch: ``moments.isolated`` (pixels of
+    other spots masked; a masked pixel with >= 3 valid edge neighbours takes their
+    mean) and the background-subtracted pixels ``s_out`` (0 off ``m_out``, the
+    isolated mask), with their sums (:func:`_sums`)."""
+    n, h, w = data.shape
+    npx = h * w
+    dfl = data.reshape(-1)
+    mfl = mask.reshape(-1)
+    ofl = others.reshape(-1)
+    sfl = s_out.reshape(-1)
+    vfl = m_out.reshape(-1)
+    cfl = colp.reshape(-1)
+    rfl = rowp.reshape(-1)
+    for k in range(n):
+        lo = k * npx
+        b = bg[k]
+        full = True
+        for i in range(lo, lo + npx):
+            iu = _u(i)
+            v = mfl[iu]
+            if has_others:
+                v = v & (not ofl[iu])
+            vfl[iu] = v
+            full &= v
+            sfl[iu] = dfl[iu] - b if v else 0.0
+        if not full:
+            _fill(dfl, vfl, ofl, has_others, b, lo, h, w, sfl)
+        tot[k] = _sums(sfl, lo, h, w, cfl, k * w, rfl, k * h)
+
+
+@njit(cache=True, error_model="numpy")
+def _fill(d, v, o, has_others, b, lo, h, w, s):
+    """``moments.isolated``'s fill of the cutout at ``lo`` (flat arrays): an invalid
+    pixel (not another spot's) with >= 3 valid edge neighbours becomes valid, ``s``
+    their mean minus ``b``; ``v`` (the valid pixels before the fill) is updated in
+    place."""
+    fill = np.zeros(h * w, np.bool_)
+    for r in range(h):
+        for c in range(w):
+            i = lo + r * w + c
+            if v[i] or (has_others and o[i]):
+                continue
+            cnt = 0
+            du = 0.0
+            dd = 0.0
+            dl = 0.0
+            dr = 0.0
+            if r > 0 and v[i - w]:
+                du = d[i - w]
+                cnt += 1
+            if r < h - 1 and v[i + w]:
+                dd = d[i + w]
+                cnt += 1
+            if c > 0 and v[i - 1]:
+                dl = d[i - 1]
+                cnt += 1
+            if c < w - 1 and v[i + 1]:
+                dr = d[i + 1]
+                cnt += 1
+            if cnt >= 3:
+                fill[r * w + c] = True
+                s[i] = (((du + dd) + dl) + dr) / cnt - b
+    for i in range(h * w):
+        if fill[i]:
+            v[lo + i] = True
+
+
+@njit(cache=True, error_model="numpy")
+def cg_error_sums(s, m, noise, gain, t2, dxx, dyy, ex, ey):
+    """``Σ g·dxx`` and ``Σ g·dyy`` (numpy's pairwise order) with
+    ``g = (m · (noise² + max(s, 0) / gain)) / t2``: the error sums of ``moments.cg``."""
+    n, h, w = s.shape
+    npx = h * w
+    unit = gain == 1.0  # x / 1.0 == x exactly: no division
+    sfl = s.reshape(-1)
+    mfl = m.reshape(-1)
+    xfl = dxx.reshape(-1)
+    yfl = dyy.reshape(-1)
+    gx = np.empty(npx)
+    gy = np.empty(npx)
+    for k in range(n):
+        lo = k * npx
+        nz2 = noise[k] * noise[k]
+        tk = t2[k]
+        for r in range(h):
+            yr = yfl[_u(k * h + r)]
+            for c in range(w):
+                i = r * w + c
+                v = sfl[_u(lo + i)]
+                cl = v if (v > 0.0 or v != v) else 0.0
+                mf = 1.0 if mfl[_u(lo + i)] else 0.0
+                g = (mf * (nz2 + (cl if unit else cl / gain))) / tk
+                gx[_u(i)] = g * xfl[_u(k * w + c)]
+                gy[_u(i)] = g * yr
+        ex[k] = 0.0 + pairwise(gx, 0, npx)
+        ey[k] = 0.0 + pairwise(gy, 0, npx)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _weights(dfl, mfl, pfl, has_sel, ofl, has_others, lo, npx, b, t, wb, sb):
+    """Background-subtracted pixels ``sb`` of the cutout at ``lo`` and its moment
+    weights ``wb = sb · pix`` (:func:`shape_sums`)."""
+    for i in range(npx):
+        iu = _u(lo + i)
+        m = mfl[iu]
+        v = dfl[iu] - b if m else 0.0
+        if has_sel:
+            p = pfl[iu] & m
+        else:
+            p = m & (v > t)
+            if has_others:
+                p = p & (not ofl[iu])
+        sb[_u(i)] = v
+        wb[_u(i)] = v * (1.0 if p else 0.0)
+
+
+@njit(cache=True, error_model="numpy")
+def shape_sums(
+    data, mask, bg, noise, gain, sel, has_sel, others, has_others, kn, tot, colp, rowp, flux, var
+):
+    """The pass of ``columns.shape_moments`` and ``columns.window_flux`` over a batch:
+    ``sub = mask ? data - bg : 0``; the moment weights ``w = sub · pix`` with ``pix`` =
+    ``sel & mask`` (the footprint) or, without one, ``mask & sub > kn & ~others``; their
+    sums (:func:`_sums`); ``flux = Σ sub``, ``var = Σ mask · (noise² + max(sub, 0)/gain)``."""
+    n, h, w = data.shape
+    npx = h * w
+    unit = gain == 1.0  # x / 1.0 == x exactly: no division
+    dfl = data.reshape(-1)
+    mfl = mask.reshape(-1)
+    pfl = sel.reshape(-1)
+    ofl = others.reshape(-1)
+    cfl = colp.reshape(-1)
+    rfl = rowp.reshape(-1)
+    wb = np.empty(npx)
+    sb = np.empty(npx)
+    vb = np.empty(npx)
+    for k in range(n):
+        lo = k * npx
+        _weights(dfl, mfl, pfl, has_sel, ofl, has_others, lo, npx, bg[k], kn[k], wb, sb)
+        nz2 = noise[k] * noise[k]
+        for i in range(npx):
+            v = sb[_u(i)]
+            cl = v if (v > 0.0 or v != v) else 0.0
+            mf = 1.0 if mfl[_u(lo + i)] else 0.0
+            vb[_u(i)] = (nz2 + (cl if unit else cl / gain)) * mf
+        tot[k] = _sums(wb, 0, h, w, cfl, k * w, rfl, k * h)
+        flux[k] = 0.0 + pairwise(sb, 0, npx)
+        var[k] = 0.0 + pairwise(vb, 0, npx)
+
+
+@njit(cache=True, error_model="numpy")
+def shape_cross(data, mask, bg, sel, has_sel, others, has_others, kn, dy, dx, out):
+    """``np.einsum("nhw,nh,nw->n", w, dy, dx)`` of the moment weights ``w`` of
+    :func:`shape_sums` (same order, h >= 3)."""
+    n, h, w = data.shape
+    npx = h * w
+    dfl = data.reshape(-1)
+    mfl = mask.reshape(-1)
+    pfl = sel.reshape(-1)
+    ofl = others.reshape(-1)
+    yfl = dy.reshape(-1)
+    xfl = dx.reshape(-1)
+    wb = np.empty(npx)
+    sb = np.empty(npx)
+    for k in range(n):
+        _weights(dfl, mfl, pfl, has_sel, ofl, has_others, k * npx, npx, bg[k], kn[k], wb, sb)
+        acc = 0.0
+        for r in range(h):
+            yr = yfl[_u(k * h + r)]
+            for c in range(w):
+                acc += wb[_u(r * w + c)] * yr * xfl[_u(k * w + c)]
+        out[k] = acc
