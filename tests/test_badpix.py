@@ -232,6 +232,11 @@ def test_benchmark_frame():
     _same(img, bg.level, bg.rms)
     rng = np.random.default_rng(1)
     assert _same(_inject(rng, img), bg.level, bg.rms).sum() > 20000
+    few = img.copy()  # a few hot pixels, some beside spot cores: a short second pass
+    few.flat[rng.choice(img.size, 100, replace=False)] = 65535.0
+    peaks = np.argwhere(img > 1500)[::7]
+    few[peaks[:, 0], np.minimum(peaks[:, 1] + 1, img.shape[1] - 1)] = 30000.0
+    assert _same(few, bg.level, bg.rms).sum() > 100
 
 
 @settings(max_examples=80, deadline=None)

@@ -18,9 +18,9 @@ difference does). With the band ``|value - b| <= F/2`` around the level ``b``:
 
 A judged pixel first needs 5 of its 9 values below ``v - F`` (or above ``v + F``),
 a cheap count, before the median network and the hot/dead tests. The second pass
-judges the first pass's candidates and the 3×3 of its outliers: elsewhere the
-cleaned frame equals the filled one. Both passes stream the rows through 3-row
-rings (no full-frame temporaries).
+judges only the 3×3 of the first pass's outliers: elsewhere the neighbourhood and
+the value are the first pass's, and so is the outcome (not an outlier). Both
+passes stream the rows through 3-row rings (no full-frame temporaries).
 
 Import through :func:`spotcli.jit.kernels` (cache set-up)."""
 
