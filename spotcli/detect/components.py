@@ -87,8 +87,9 @@ def kernels():
         from spotcli import jit
 
         k = jit.kernels("spotcli.detect._kernels")
-        names = ("list_bbox", "label_argmax", "fill_f32", "dequantise", "count_rows")
-        names += ("flat_nonzero", "smooth_subtract")
+        # only kernels every detect() call compiles: a listed kernel that a run never
+        # calls has no cache entry, and the note would come back on every run
+        names = ("label_list", "object_stats")
         jit.announce("detection", *(getattr(k, n) for n in names))
         _KERNELS = k
     return _KERNELS
