@@ -24,6 +24,11 @@ import os
 
 for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
+# the process set-up of the command line (one thread per library, a reusing malloc),
+# so that in-process figures, SEP's included, run as the CLI's workers do
+from spotcli import runtime  # noqa: E402
+
+runtime.configure()
 
 import argparse  # noqa: E402
 import json  # noqa: E402
