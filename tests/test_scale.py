@@ -294,3 +294,39 @@ def test_interrupt_before_any_frame_writes_a_header_only_partial(
     assert len(part) == 0 and list(part.columns) == e.value.result.columns
     meta = json.loads((tmp_path / "run.partial.meta.json").read_text())
     assert meta["interrupted"] is True and meta["last_frame"] is None and meta["frames"] == 0
+
+
+# ------------------------------------------ the script's quick exit (spotcli.__main__)
+
+
+def _script(args, **kw):
+    return subprocess.run(
+        [sys.executable, "-m", "spotcli", *args], capture_output=True, env=ENV, **kw
+    )
+
+
+def test_script_exit_codes_and_streams_survive_the_quick_exit(inputs, tmp_path):
+    # stdout streamed to a pipe: every byte arrives, the same bytes as the file
+    out = tmp_path / "f.csv"
+    ref = _script(["centroid", str(inputs), "-o", str(out), "--jobs", "1", "-q"])
+    piped = _script(["centroid", str(inputs), "-o", "-", "--jobs", "2", "-q"])
+    assert ref.returncode == piped.returncode == 1  # a6.fits is skipped: exit 1
+    assert piped.stdout == out.read_bytes() and out.stat().st_size > 1000
+    assert b"a6.fits" in piped.stderr and piped.stderr.endswith(b"\n")
+    assert json.loads(out.with_suffix(".meta.json").read_text())["frames"] == 18
+    usage = _script(["centroid", str(inputs), "--jobs", "-3", "-o", str(tmp_path / "u.csv")])
+    assert usage.returncode == 2 and usage.stderr.startswith(b"Error:")
+    version = _script(["--version"])
+    assert version.returncode == 0 and version.stdout.startswith(b"spotcli")
+
+
+def test_quick_exit_runs_atexit_and_keeps_sys_exit_semantics():
+    code = (
+        "import atexit, sys; from spotcli.__main__ import _leave; "
+        "atexit.register(lambda: print('bye', flush=False)); "
+        "print('unflushed', end=''); _leave(sys.argv[1] if sys.argv[1] != '7' else 7)"
+    )
+    p = subprocess.run([sys.executable, "-c", code, "7"], capture_output=True, text=True)
+    assert p.returncode == 7 and p.stdout == "unflushedbye\n"
+    p = subprocess.run([sys.executable, "-c", code, "boom"], capture_output=True, text=True)
+    assert p.returncode == 1 and p.stderr == "boom\n" and p.stdout == "unflushedbye\n"
