@@ -289,6 +289,8 @@ def process_frame(frame, job: Job) -> FrameOut:
         out.skip = str(exc)
         return out
     except Exception as exc:  # a bug or resource limit must not lose the rest of the run
+        if _interrupted(exc):
+            raise KeyboardInterrupt from None
         out.skip = f"internal error ({type(exc).__name__}: {exc})"
         return out
     head = {
@@ -312,6 +314,17 @@ def process_frame(frame, job: Job) -> FrameOut:
         **{k: v for k, v in frame.meta.items() if k in ("DATE-OBS", "EXPTIME")},
     }
     return out
+
+
+def _interrupted(exc: BaseException) -> bool:
+    """Whether ``exc`` stands for a Ctrl-C: numba returns a KeyboardInterrupt that
+    lands while a kernel hands back its arrays as a SystemError caused by it."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return False
 
 
 def _sky_time(frame, job: Job, cols: dict, n: int, out: FrameOut) -> dict:

@@ -321,3 +321,24 @@ def test_method_settings_only_fill_what_was_not_given():
     assert (s.background, s.hot_pixels) == ("global", True)
     s = resolve_settings(get("cg"), {})
     assert (s.background, s.hot_pixels) == ("auto", True)  # the global defaults
+
+
+def test_interrupt_inside_a_kernel_is_not_a_skipped_frame(monkeypatch):
+    """numba hands a Ctrl-C that lands in a kernel back as a SystemError caused by
+    the KeyboardInterrupt: the run must stop, not skip the frame and go on."""
+    from spotcli import io, pipeline
+    from spotcli.settings import Settings
+
+    def boom(*a, **k):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as ki:
+            raise SystemError("<numba dispatcher> returned a result with an exception set") from ki
+
+    monkeypatch.setattr(pipeline, "frame_batches", boom)
+    job = pipeline.Job(Settings(), "cg", {}, io.Calibration.load(), None, {}, False)
+    frame = io.Frame(np.zeros((16, 16)), "mem", 0, 0, {}, 65535.0)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.process_frame(frame, job)
+    monkeypatch.setattr(pipeline, "frame_batches", lambda *a, **k: 1 / 0)
+    assert "ZeroDivisionError" in pipeline.process_frame(frame, job).skip
