@@ -394,3 +394,39 @@ def test_tiny_frame_background_equals_bb3d317():
     assert img.shape == (5, 5)
     assert repr(estimate_background(img).global_level) == "109.70674555335584"
     assert repr(float(_run(img)["x"].iloc[0])) == "0.9180845416417807"
+
+
+def _big_spot():
+    """One elliptical spot of sigma 15 x 12 px (7107-pixel footprint) on a 240^2 frame."""
+    r = np.random.default_rng(3)
+    yy, xx = np.mgrid[:240, :240]
+    g = np.exp(-((xx - 120.3) ** 2 / (2 * 15.0**2) + (yy - 110.7) ** 2 / (2 * 12.0**2)))
+    return np.round(100 + r.normal(0, 3, (240, 240)) + 5000 * g).astype(np.uint16)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="columns: theta of a large spot (window ~100+ px) differs from bb3d317 in the last "
+    "bits (-0.002312955304798823 vs ...566; a, b, x equal): the cross-moment kernel does not "
+    "add in einsum's order for large windows",
+)
+def test_large_spot_theta_equals_bb3d317():
+    df = _run(_big_spot(), background="global")
+    assert len(df) == 1 and int(df["npix"].iloc[0]) == 7107
+    assert repr(float(df["x"].iloc[0])) == "120.29545450160853"  # equal today
+    assert repr(float(df["a"].iloc[0])) == "14.907549503183919"  # equal today
+    assert repr(float(df["theta"].iloc[0])) == "-0.002312955304798566"
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="detect/frame.magnitude_scale: 2.0 ** (20 - frexp(amax)) overflows for a frame whose "
+    "largest |value| is below ~1e-302 (denormals): the frame is skipped as 'internal error "
+    "(OverflowError)' (also on bb3d317, not a regression)",
+)
+def test_denormal_frame_is_detected_like_its_scaled_copy():
+    img = _spots(64, 64, 8, seed=0)
+    ref = _run(img)
+    df = _run(img * 1e-310)
+    assert not df.attrs.get("skipped"), df.attrs.get("skipped")
+    assert len(df) == len(ref)
