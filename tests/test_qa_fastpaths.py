@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import hashlib
+import re
 import warnings
 
 import numpy as np
@@ -418,15 +419,22 @@ def test_large_spot_theta_equals_bb3d317():
     assert repr(float(df["theta"].iloc[0])) == "-0.002312955304798566"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="detect/frame.magnitude_scale: 2.0 ** (20 - frexp(amax)) overflows for a frame whose "
-    "largest |value| is below ~1e-302 (denormals): the frame is skipped as 'internal error "
-    "(OverflowError)' (also on bb3d317, not a regression)",
-)
 def test_denormal_frame_is_detected_like_its_scaled_copy():
+    """magnitude_scale's 2**k overflowed for |value| < ~1e-302 (the frame was skipped
+    as 'internal error (OverflowError)'); the scale is capped at 2**1023 now."""
     img = _spots(64, 64, 8, seed=0)
     ref = _run(img)
     df = _run(img * 1e-310)
     assert not df.attrs.get("skipped"), df.attrs.get("skipped")
     assert len(df) == len(ref)
+
+
+def test_constant_frame_message_gives_the_frames_own_value():
+    """A constant frame detected in the scaled space names its real value, not the
+    rescaled one (it said 'all pixels 782878' for a frame of 1e300)."""
+    from spotcli.detect import detect_frame
+    from spotcli.settings import Settings
+
+    for value in (1e300, 1e-300, 5.0):
+        with pytest.raises(ValueError, match=re.escape(f"all pixels {value:g})")):
+            detect_frame(np.full((16, 16), value), None, Settings(), None)

@@ -61,7 +61,8 @@ def _detect_frame(data, bad, settings, saturation, window_scale):
     t_adu = _get(s, "threshold_adu")
     if t_adu is None and not bg.global_rms > 0:
         raise ValueError(
-            f"constant frame (all pixels {bg.global_level:g}): noise is 0, use --threshold-adu"
+            f"constant frame (all pixels {bg.global_level * getattr(s, 'unscale', 1.0):g}):"
+            " noise is 0, use --threshold-adu"
         )
     cam = s.camera()
     hot = None
@@ -127,7 +128,9 @@ def magnitude_scale(data) -> float:
         return 1.0
     import math
 
-    return 2.0 ** (TARGET_EXP - math.frexp(amax)[1])
+    # capped at 2**1023 (the largest power of two): a denormal frame (|value| < 1e-302)
+    # still lands at >= 2**-51, inside the ordinary range
+    return math.ldexp(1.0, min(TARGET_EXP - math.frexp(amax)[1], 1023))
 
 
 def _detect_scaled(data, bad, s, saturation, window_scale, scale):
@@ -145,7 +148,8 @@ def _detect_scaled(data, bad, s, saturation, window_scale, scale):
     cam = s.camera()
     scam = Camera(cam.gain / scale, cam.read_noise, cam.offset * scale)
     t_adu = _get(s, "threshold_adu")
-    fields = {"threshold_adu": None if t_adu is None else t_adu * scale}
+    # unscale: messages give the frame's own values
+    fields = {"threshold_adu": None if t_adu is None else t_adu * scale, "unscale": 1.0 / scale}
     view = _Scaled(s, scam, fields)
     sat = saturation if saturation is None else saturation * scale
     # gain / scale may pass float32's range (a Poisson term of 0 in scaled units: right)
