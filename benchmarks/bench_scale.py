@@ -50,16 +50,16 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 #: a run of the CLI that reports its own peak RSS (VmHWM: reset at exec, unlike
 #: ru_maxrss, which keeps the forking parent's size) and its largest worker's
 _RSS = (
-    "import resource, runpy, sys\n"
+    "import atexit, resource, runpy, sys\n"
+    "def report():\n"
+    "    hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1]\n"
+    "    me = resource.getrusage(resource.RUSAGE_SELF)\n"
+    "    ch = resource.getrusage(resource.RUSAGE_CHILDREN)\n"
+    "    cpu = me.ru_utime + me.ru_stime, ch.ru_utime + ch.ru_stime\n"
+    "    print('PEAK_RSS_KB', hwm, ch.ru_maxrss, *cpu, file=sys.stderr, flush=True)\n"
+    "atexit.register(report)\n"  # the entry point leaves through atexit + os._exit
     "sys.argv = ['spotcli'] + sys.argv[1:]\n"
-    "try:\n"
-    "    runpy.run_module('spotcli', run_name='__main__')\n"
-    "except SystemExit as e:\n"
-    "    code = e.code\n"
-    "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1]\n"
-    "me, ch = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)\n"
-    "cpu = me.ru_utime + me.ru_stime, ch.ru_utime + ch.ru_stime\n"
-    "print('PEAK_RSS_KB', hwm, ch.ru_maxrss, *cpu, file=sys.stderr)\n"
+    "runpy.run_module('spotcli', run_name='__main__')\n"
 )
 
 
@@ -210,7 +210,7 @@ def main():
                     "worker_rss_mb": rss[1],
                 }
             )
-        ngf = min(a.frames, 60)
+        ngf = min(a.frames, 200)
         gfdir = os.path.join(tmp, "gf")
         os.makedirs(gfdir)
         for i in range(ngf):
