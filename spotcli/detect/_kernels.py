@@ -64,52 +64,6 @@ def fill_f32(img, lvl, bad, out):
 
 
 @njit(cache=True)
-def dequantise(s, q):
-    """background._dequantise: spread each run of equal values of the row-sorted ``s``
-    (NaN last) evenly over its bin of width ``q`` (same arithmetic, one pass)."""
-    m, k = s.shape
-    out = np.empty_like(s)
-    for i in range(m):
-        j = 0
-        while j < k:
-            e = j
-            while e + 1 < k and s[i, e + 1] == s[i, j]:
-                e += 1
-            n = e - j + 1
-            for t in range(j, e + 1):
-                out[i, t] = s[i, t] + q * ((t - j + 0.5) / n - 0.5)
-            j = e + 1
-    return out
-
-
-@njit(cache=True)
-def count_rows(s, nfin, lo, hi):
-    """Per row of the row-sorted ``s`` (finite values first, ``nfin`` of them): the
-    number of values < ``lo`` and the number <= ``hi`` (binary search)."""
-    m = s.shape[0]
-    below = np.empty(m, np.int64)
-    upto = np.empty(m, np.int64)
-    for i in range(m):
-        a, b = 0, nfin[i]
-        while a < b:
-            mid = (a + b) // 2
-            if s[i, mid] < lo[i]:
-                a = mid + 1
-            else:
-                b = mid
-        below[i] = a
-        a, b = 0, nfin[i]
-        while a < b:
-            mid = (a + b) // 2
-            if s[i, mid] <= hi[i]:
-                a = mid + 1
-            else:
-                b = mid
-        upto[i] = a
-    return below, upto
-
-
-@njit(cache=True)
 def _nonzero_scan(words, tail, out, fill):
     """Count the set bytes of ``words`` (uint64) then ``tail``; with ``fill``
     also write their flat indices to ``out``."""
