@@ -192,12 +192,16 @@ class FrameOut:
     wcs: dict | None = None
 
 
-def frame_batches(data, bad, settings: Settings, saturation: float, window_scale: float = 1.0):
+def frame_batches(
+    data, bad, settings: Settings, saturation: float, window_scale: float = 1.0, scale=None
+):
     """Detect spots in one calibrated frame and cut their batches (see
     :func:`spotcli.detect.detect_frame`)."""
     from spotcli.detect import detect_frame
 
-    return detect_frame(data, bad, settings, saturation, window_scale)
+    if scale is None:  # keep the call detect_frame's tests patch
+        return detect_frame(data, bad, settings, saturation, window_scale)
+    return detect_frame(data, bad, settings, saturation, window_scale, scale=scale)
 
 
 def centroid_frame(batches, det, method: str | None, params: dict, settings: Settings) -> dict:
@@ -276,9 +280,13 @@ def process_frame(frame, job: Job) -> FrameOut:
                 f"frame is {_wh(frame.data.shape)} but the first frame was {_wh(job.shape)};"
                 " one run needs frames of one size"
             )
-        data, bad = job.cal.apply(frame)
+        scan = getattr(job.cal, "apply_scan", None)
+        if scan is not None:  # one pass: finite pixels and magnitude_scale
+            data, bad, scale = scan(frame)
+        else:
+            (data, bad), scale = job.cal.apply(frame), None
         sat = s.saturation if s.saturation is not None else frame.saturation
-        bg, det, batches = frame_batches(data, bad, s, sat, job.window_scale)
+        bg, det, batches = frame_batches(data, bad, s, sat, job.window_scale, scale)
         cols = centroid_frame(batches, det, job.method, job.params, s)
         n = det.n
         out.warning = getattr(det, "warning", None)

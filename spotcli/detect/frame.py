@@ -22,7 +22,9 @@ def _get(s, name):
     return getattr(s, name, DEFAULTS.get(name))
 
 
-def detect_frame(data, bad, settings, saturation: float, window_scale: float = 1.0):
+def detect_frame(
+    data, bad, settings, saturation: float, window_scale: float = 1.0, scale: float | None = None
+):
     """Detect spots in one calibrated frame and cut their batches.
 
     ``settings`` is a :class:`spotcli.settings.Settings` (or anything with its
@@ -30,10 +32,11 @@ def detect_frame(data, bad, settings, saturation: float, window_scale: float = 1
     ``(background, detection, [(indices, batch), ...])``; raises ValueError with a
     one-line reason for a frame that cannot be used. Hot/dead pixels found here
     (``hot_pixels``) are excluded like ``--mask`` pixels and flag ``BAD_PIXEL``;
-    ``detection.hot`` holds them.
+    ``detection.hot`` holds them. ``scale`` is :func:`magnitude_scale` of ``data``
+    when the caller already knows it (None: computed here).
     """
     try:
-        return _detect_frame(data, bad, settings, saturation, window_scale)
+        return _detect_frame(data, bad, settings, saturation, window_scale, scale)
     except SystemError as exc:
         # A signal (Ctrl-C, SIGTERM) that lands while a numba kernel boxes its result
         # surfaces as SystemError("... returned a result with an exception set") caused
@@ -44,7 +47,7 @@ def detect_frame(data, bad, settings, saturation: float, window_scale: float = 1
         raise
 
 
-def _detect_frame(data, bad, settings, saturation, window_scale):
+def _detect_frame(data, bad, settings, saturation, window_scale, scale=None):
     """:func:`detect_frame` itself."""
     from spotcli.detect.background import estimate_background
     from spotcli.detect.badpix import find_bad_pixels
@@ -54,7 +57,8 @@ def _detect_frame(data, bad, settings, saturation, window_scale):
     s = settings
     if data.ndim != 2 or min(data.shape) < 3:
         raise ValueError(f"image too small for detection ({'x'.join(map(str, data.shape[::-1]))})")
-    scale = magnitude_scale(data)
+    if scale is None:
+        scale = magnitude_scale(data)
     if scale != 1.0:
         return _detect_scaled(data, bad, s, saturation, window_scale, scale)
     bg = estimate_background(data, bad, s.background, s.back_size, s.back_filter)

@@ -91,7 +91,14 @@ class DarkFlat:
 
     def apply(self, frame: Frame) -> tuple[np.ndarray, np.ndarray | None]:
         """(corrected data, bad-pixel mask incl. NaN/inf pixels, or None when no
-        pixel is bad) for ``frame``.
+        pixel is bad) for ``frame``; see :meth:`apply_scan`."""
+        data, bad, _ = self.apply_scan(frame)
+        return data, bad
+
+    def apply_scan(self, frame: Frame) -> tuple[np.ndarray, np.ndarray | None, float | None]:
+        """(corrected data, bad-pixel mask incl. NaN/inf pixels, or None when no
+        pixel is bad, ``detect_frame``'s ``scale``: 1.0 when one pass found every pixel
+        finite and of ordinary magnitude, else None, unknown) for ``frame``.
 
         Returns ``frame.data`` itself (no copy) when there is nothing to apply.
         Raises :class:`InputError` naming ``frame.file`` when shapes differ.
@@ -107,14 +114,40 @@ class DarkFlat:
                 data = data - self.dark
             if self.flat is not None:
                 data = data / self.flat
+        if self.bad is None and _ordinary(data):
+            return data, None, 1.0  # all finite, magnitude_scale 1.0: one pass for both
         if self.bad is None and (
             (frame.finite and self.dark is None and self.flat is None) or np.isfinite(data.sum())
         ):
-            return data, None  # every pixel finite, no mask: detection's fast paths
+            return data, None, None  # every pixel finite, no mask: detection's fast paths
         bad = ~np.isfinite(data)
         if self.bad is not None:
             bad |= self.bad
-        return data, bad
+        return data, bad, None
+
+
+def _ordinary(data) -> bool:
+    """Whether every pixel of ``data`` is finite and its magnitude surely ordinary
+    (``detect_frame``'s ``magnitude_scale`` is 1.0), from one numba pass; False
+    also for data the kernel does not take (then the caller's usual passes run).
+    The sum of squares must lie inside magnitude_scale's own range by a factor 2,
+    so the summation order cannot change the answer."""
+    if data.dtype != np.float64 or data.ndim != 2 or not data.flags.c_contiguous:
+        return False
+    global _KERNELS
+    if _KERNELS is None:
+        from spotcli import jit
+
+        _KERNELS = jit.kernels("spotcli.io._scan_kernels")
+    from spotcli.detect.frame import LIMIT_EXP
+
+    z, ss = _KERNELS.finite_sumsq(data.reshape(-1))
+    return z == 0.0 and 2.0 * data.size * 2.0 ** (-2 * LIMIT_EXP) <= ss <= 0.5 * 2.0 ** (
+        2 * LIMIT_EXP
+    )
+
+
+_KERNELS = None
 
 
 #: Old name, kept so existing code keeps working.
