@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from spotcli.io.formats import fits as ff
+from spotcli.io.formats.base import ReadError
 
 astropy_fits = pytest.importorskip("astropy.io.fits")
 
@@ -295,3 +296,71 @@ def test_finite_bound():
     assert ff._finite(16, None, 1.0, 32768.0) and ff._finite(64, None, 1.0, 0.0)
     assert not ff._finite(32, None, 1e300, 0.0)  # 2**31 * 1e300 overflows float64
     assert not ff._finite(16, 7, 1.0, 0.0) and not ff._finite(-64, None, 1.0, 0.0)
+
+
+# --- the numba read kernels (_fits_kernels) against numpy's _physical ---------------
+
+
+def _via_kernel(be, blank, bscale, bzero):
+    pytest.importorskip("numba")  # imported: the read kernels serve (see fits._kernel)
+    scaled = bscale != 1.0 or bzero != 0.0
+    bitpix = be.dtype.itemsize * 8
+    kernel = ff._kernel(bitpix, blank, scaled)
+    assert kernel is not None
+    out = np.empty(be.shape, np.float64)
+    mode = 2 if bscale != 1.0 else (1 if scaled else 0)
+    u = np.frombuffer(be.tobytes(), dtype=f"u{be.dtype.itemsize}")
+    kernel(u, mode, blank is not None, blank or 0, bscale, bzero, out.ravel())
+    return out
+
+
+@pytest.mark.parametrize("bitpix", [8, 16, 32, 64])
+def test_read_kernel_bits_equal_numpy(bitpix):
+    rng = np.random.default_rng(bitpix)
+    dt = np.dtype(_DT[bitpix])
+    info = np.iinfo(dt)
+    x = rng.integers(info.min, info.max, (37, 41), dtype=dt, endpoint=True)
+    edge = [info.min, info.max, info.min + 1, info.max - 1, 0, 1, -1 if info.min else 2]
+    x.flat[: len(edge)] = edge
+    be = x.astype(dt.newbyteorder(">"))
+    scalings = [(1.0, 0.0), (1.0, 2.0 ** (bitpix - 1)), (2.5, -3.25), (1e-3, 1e8), (-1.0, 0.0)]
+    scalings += [(-0.7, 0.0), (1e300, 0.0), (float(rng.random()), float(rng.normal() * 1e5))]
+    for bscale, bzero in scalings:
+        for blank in (None, int(x.flat[7]), 0, int(info.max)):
+            scaled = bscale != 1.0 or bzero != 0.0
+            if blank is None and not scaled:
+                assert ff._kernel(bitpix, None, False) is None  # returned as stored
+                continue
+            with np.errstate(over="ignore"):
+                ref = ff._physical(be, blank, scaled, bscale, bzero)
+                got = _via_kernel(be, blank, bscale, bzero)
+            assert got.dtype == ref.dtype == np.float64
+            assert np.array_equal(got.view(np.uint64), ref.view(np.uint64)), (bscale, bzero, blank)
+
+
+def test_read_kernel_left_out():
+    pytest.importorskip("numba")
+    assert ff._kernel(-32, None, True) is None and ff._kernel(-64, None, True) is None
+    assert ff._kernel(16, 40000, True) is None  # BLANK outside int16: numpy's path
+    assert ff._kernel(16, None, True) is not None and ff._kernel(8, 3, False) is not None
+
+
+@pytest.mark.parametrize("bitpix,bscale,bzero,blank", [(16, 1, 32768, None), (32, 2.5, 1, 7)])
+def test_read_kernel_cube_and_truncated(tmp_path, bitpix, bscale, bzero, blank):
+    p = tmp_path / "k.fits"
+    _write(p, bitpix, (4, 9, 13), bscale, bzero, blank)
+    _same(p)
+    planes = _planes(ff._fast_load(str(p), None))
+    assert all(q.data.flags.c_contiguous and q.data.dtype == np.float64 for q in planes)
+    assert len({id(q.data) for q in planes}) == 4 and not np.shares_memory(
+        planes[0].data, planes[1].data
+    )
+    opened = ff._fast_load(str(p), None)
+    with open(p, "r+b") as fh:  # shortened after opening: the last plane is cut
+        fh.truncate(2880 + (3 * 9 * 13 + 5) * (bitpix // 8))
+    got = opened.planes()
+    for _ in range(3):
+        next(got)
+    with pytest.raises(ReadError, match="plane 3"):
+        next(got)
+    opened.close()

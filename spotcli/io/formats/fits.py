@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import os
 import re
+import sys
+import threading
 from collections.abc import Iterator
 
 import numpy as np
@@ -419,10 +421,24 @@ def _fast_load(path: str, hdu) -> Opened | None:
     scaled = bscale != 1.0 or bzero != 0.0
     finite = _finite(bitpix, blank, bscale, bzero)
     fh = open(path, "rb")
+    kernel = _kernel(bitpix, blank, scaled)
+    if kernel is not None:
+        mode = 2 if bscale != 1.0 else (1 if scaled else 0)
+        has_blank = blank is not None
+        nbytes = plane * stored.itemsize
+        native = np.dtype(f"u{stored.itemsize}")
 
     def planes(first: int = 0) -> Iterator[Plane]:
         for i in range(first, count):
             fh.seek(start + i * plane * stored.itemsize)
+            if kernel is not None:  # one pass: read bytes, swap, scale into a fresh array
+                buf = _buffer(nbytes)
+                if fh.readinto(buf) < nbytes:
+                    raise ReadError(f"truncated or corrupt FITS data in plane {i}")
+                data = np.empty(shape[-2:], np.float64)
+                kernel(buf.view(native), mode, has_blank, blank or 0, bscale, bzero, data.ravel())
+                yield Plane(i, data, full, dict(meta), finite=finite)
+                continue
             raw = np.fromfile(fh, dtype=stored, count=plane)
             if raw.size < plane:
                 raise ReadError(f"truncated or corrupt FITS data in plane {i}")
@@ -430,6 +446,50 @@ def _fast_load(path: str, hdu) -> Opened | None:
             yield Plane(i, data, full, dict(meta), finite=finite)
 
     return Opened(count, planes, fh.close)
+
+
+_KERNELS: dict | None = None
+_scratch = threading.local()
+
+
+def _kernel(bitpix: int, blank, scaled: bool):
+    """The numba kernel of :mod:`._fits_kernels` turning stored big-endian integers of
+    ``bitpix`` into :func:`_physical`'s float64 (bit-identical), or ``None`` to use
+    numpy: floats, unscaled data without BLANK (returned as stored), a big-endian
+    machine, a BLANK outside the stored range, or numba unavailable. numba is not
+    imported for this (~0.5 s): the kernels serve once something else (detection)
+    has imported it, and the first frames of a run read through numpy (same bits)."""
+    global _KERNELS
+    if bitpix <= 0 or not (scaled or blank is not None) or sys.byteorder != "little":
+        return None
+    if _KERNELS is None and "numba" not in sys.modules:
+        return None
+    if blank is not None:
+        info = np.iinfo(_STORED[bitpix])
+        if not info.min <= blank <= info.max:
+            return None
+    if _KERNELS is None:
+        try:
+            from spotcli import jit
+
+            k = jit.kernels("spotcli.io.formats._fits_kernels")
+            _KERNELS = {8: k.physical8, 16: k.physical16, 32: k.physical32, 64: k.physical64}
+        except Exception:  # numba missing or broken: numpy's path
+            _KERNELS = {}
+    kernel = _KERNELS.get(bitpix)
+    if kernel is not None:
+        from spotcli import jit
+
+        jit.announce("FITS reading", kernel)
+    return kernel
+
+
+def _buffer(nbytes: int) -> np.ndarray:
+    """A reusable byte buffer of ``nbytes`` (per thread; its contents never escape)."""
+    buf = getattr(_scratch, "buf", None)
+    if buf is None or buf.size < nbytes:
+        buf = _scratch.buf = np.empty(nbytes, np.uint8)
+    return buf[:nbytes]
 
 
 def _physical(raw: np.ndarray, blank, scaled: bool, bscale: float, bzero: float) -> np.ndarray:

@@ -1,0 +1,87 @@
+"""numba kernels of the raw FITS reader: big-endian stored integers (read as bytes
+into a native unsigned view) to physical float64 in one pass, byte swap, BLANK ->
+NaN and ``BZERO + BSCALE * stored`` in the order of ``fits._physical``:
+``float64(stored) + BZERO`` for ``BSCALE = 1`` without BLANK, else
+``float64(stored) * BSCALE + BZERO`` (BLANK pixels NaN). ``mode``: 0 unscaled,
+1 ``+ bzero`` only, 2 ``* bscale + bzero``."""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_M8 = np.uint64(0xFF)
+_S8 = np.uint64(8)
+_S16 = np.uint64(16)
+_S24 = np.uint64(24)
+_S40 = np.uint64(40)
+_S48 = np.uint64(48)
+_S56 = np.uint64(56)
+
+
+@njit(cache=True)
+def _v8(u):
+    return np.int64(u)
+
+
+@njit(cache=True)
+def _v16(u):
+    x = np.int64(u)
+    s = (x >> 8) | ((x & 0xFF) << 8)
+    return s - ((s & 0x8000) << 1)
+
+
+@njit(cache=True)
+def _v32(u):
+    x = np.int64(u)
+    s = (x >> 24) | ((x >> 8) & 0xFF00) | ((x & 0xFF00) << 8) | ((x & 0xFF) << 24)
+    return s - ((s & 0x80000000) << 1)
+
+
+@njit(cache=True)
+def _v64(u):
+    s = (
+        (u >> _S56)
+        | ((u >> _S40) & (_M8 << _S8))
+        | ((u >> _S24) & (_M8 << _S16))
+        | ((u >> _S8) & (_M8 << _S24))
+        | ((u & (_M8 << _S24)) << _S8)
+        | ((u & (_M8 << _S16)) << _S24)
+        | ((u & (_M8 << _S8)) << _S40)
+        | (u << _S56)
+    )
+    return np.int64(s)
+
+
+def _make(value):
+    def physical(u, mode, has_blank, blank, bscale, bzero, out):
+        n = u.size
+        if has_blank:
+            for i in range(n):
+                v = value(u[i])
+                if v == blank:
+                    out[i] = np.nan
+                elif mode == 2:
+                    out[i] = np.float64(v) * bscale + bzero
+                elif mode == 1:
+                    out[i] = np.float64(v) * 1.0 + bzero
+                else:
+                    out[i] = np.float64(v)
+        elif mode == 2:
+            for i in range(n):
+                out[i] = np.float64(value(u[i])) * bscale + bzero
+        elif mode == 1:
+            for i in range(n):
+                out[i] = np.float64(value(u[i])) + bzero
+        else:
+            for i in range(n):
+                out[i] = np.float64(value(u[i]))
+
+    return physical
+
+
+# one kernel per stored width (one signature each: a native unsigned 1-D view)
+physical8 = njit(cache=True)(_make(_v8))
+physical16 = njit(cache=True)(_make(_v16))
+physical32 = njit(cache=True)(_make(_v32))
+physical64 = njit(cache=True)(_make(_v64))
