@@ -140,8 +140,8 @@ def _shape(batch, sums: dict) -> dict[str, np.ndarray]:
     half = 0.5 * (x2 + y2)
     root = np.sqrt((0.5 * (x2 - y2)) ** 2 + xy * xy)
     ok = (s > 0) & np.isfinite(half)
-    a = np.where(ok, np.sqrt(np.clip(half + root, 0.0, None)), np.nan)
-    b = np.where(ok, np.sqrt(np.clip(half - root, 0.0, None)), np.nan)
+    a = np.where(ok, np.sqrt(np.maximum(half + root, 0.0)), np.nan)
+    b = np.where(ok, np.sqrt(np.maximum(half - root, 0.0)), np.nan)
     theta = np.degrees(0.5 * np.arctan2(2.0 * xy, x2 - y2))
     theta = np.where(theta <= -90.0, theta + 180.0, theta)
     theta = np.where(ok, theta, np.nan)
@@ -204,4 +204,10 @@ def spot_columns(batch, out: dict) -> dict[str, np.ndarray]:
         if "snr" in want:
             with np.errstate(invalid="ignore", divide="ignore"):
                 cols["snr"] = np.where(err > 0, flux / err, np.nan)
-    return {k: np.broadcast_to(v, (n,)).astype(np.float64) for k, v in cols.items()}
+    # each value is a new array of this call: float64 (n,) ones need no copy
+    return {
+        k: v
+        if isinstance(v, np.ndarray) and v.dtype == np.float64 and v.shape == (n,)
+        else np.broadcast_to(v, (n,)).astype(np.float64)
+        for k, v in cols.items()
+    }

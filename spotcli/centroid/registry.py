@@ -99,6 +99,7 @@ REGISTRY: dict[str, Method] = {}
 
 #: Spots per call of a method's function: larger batches are run in chunks of this size.
 CHUNK = 4096
+_FAILED = int(Flag.FAILED)
 
 
 def register(
@@ -252,12 +253,14 @@ def run(name: str, batch, **params) -> dict[str, np.ndarray]:
             }
     x = np.asarray(out["x"], dtype=np.float64).copy()
     y = np.asarray(out["y"], dtype=np.float64).copy()
-    flag = np.asarray(out.get("flag", 0), dtype=np.int64) | batch.flag
-    flag = np.broadcast_to(flag, (n,)).copy()
-    bad = ~(np.isfinite(x) & np.isfinite(y)) | (flag & Flag.FAILED).astype(bool)
-    x[bad] = np.nan
-    y[bad] = np.nan
-    flag[bad] |= Flag.FAILED
+    flag = np.asarray(out.get("flag", 0), dtype=np.int64) | batch.flag  # a new array
+    if flag.shape != (n,):
+        flag = np.broadcast_to(flag, (n,)).copy()
+    bad = ~(np.isfinite(x) & np.isfinite(y)) | ((flag & _FAILED) != 0)
+    if bad.any():
+        x[bad] = np.nan
+        y[bad] = np.nan
+        flag[bad] |= _FAILED
     out.update(x=x, y=y, flag=flag)
     for k, v in out.items():
         v = np.asarray(v)

@@ -114,10 +114,14 @@ class DarkFlat:
                 data = data - self.dark
             if self.flat is not None:
                 data = data / self.flat
-        if self.bad is None and _ordinary(data):
-            return data, None, 1.0  # all finite, magnitude_scale 1.0: one pass for both
+        finite = None  # unknown
+        if self.bad is None:
+            finite, ordinary = _scan(data)
+            if finite and ordinary:
+                return data, None, 1.0  # all finite, magnitude_scale 1.0: one pass for both
         if self.bad is None and (
-            (frame.finite and self.dark is None and self.flat is None) or np.isfinite(data.sum())
+            (frame.finite and self.dark is None and self.flat is None)
+            or (finite is not False and np.isfinite(data.sum()))  # a NaN/inf makes the sum so
         ):
             return data, None, None  # every pixel finite, no mask: detection's fast paths
         bad = ~np.isfinite(data)
@@ -126,14 +130,14 @@ class DarkFlat:
         return data, bad, None
 
 
-def _ordinary(data) -> bool:
-    """Whether every pixel of ``data`` is finite and its magnitude surely ordinary
-    (``detect_frame``'s ``magnitude_scale`` is 1.0), from one numba pass; False
-    also for data the kernel does not take (then the caller's usual passes run).
+def _scan(data) -> tuple[bool | None, bool]:
+    """(every pixel of ``data`` finite, its magnitude surely ordinary:
+    ``detect_frame``'s ``magnitude_scale`` is 1.0) from one numba pass; (None, False)
+    for data the kernel does not take (then the caller's usual passes run).
     The sum of squares must lie inside magnitude_scale's own range by a factor 2,
     so the summation order cannot change the answer."""
     if data.dtype != np.float64 or data.ndim != 2 or not data.flags.c_contiguous:
-        return False
+        return None, False
     global _KERNELS
     if _KERNELS is None:
         from spotcli import jit
@@ -142,9 +146,8 @@ def _ordinary(data) -> bool:
     from spotcli.detect.frame import LIMIT_EXP
 
     z, ss = _KERNELS.finite_sumsq(data.reshape(-1))
-    return z == 0.0 and 2.0 * data.size * 2.0 ** (-2 * LIMIT_EXP) <= ss <= 0.5 * 2.0 ** (
-        2 * LIMIT_EXP
-    )
+    lo, hi = 2.0 * data.size * 2.0 ** (-2 * LIMIT_EXP), 0.5 * 2.0 ** (2 * LIMIT_EXP)
+    return z == 0.0, bool(lo <= ss <= hi)
 
 
 _KERNELS = None

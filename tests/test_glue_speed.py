@@ -1,0 +1,201 @@
+"""The per-frame glue's fast paths (issue 10): DarkFlat.apply_scan's one numba pass
+(every pixel finite + magnitude_scale known 1.0) against the plain path it
+replaces (DarkFlat.apply, then detect_frame computing magnitude_scale itself), and
+registry.run / spot_columns after their copy and check trims."""
+
+import numpy as np
+import pytest
+
+from spotcli import io
+from spotcli.batch import Camera
+from spotcli.detect.frame import magnitude_scale
+from spotcli.flags import Flag
+from spotcli.io.darkflat import _scan
+from spotcli.simulate import expose, render_frame
+
+
+def _frame(seed=0, shape=(96, 128)):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(8, shape[1] - 8, 12)
+    y = rng.uniform(8, shape[0] - 8, 12)
+    cam = Camera(gain=1.0, read_noise=5.0, offset=100.0)
+    return expose(render_frame(shape, x, y, 1.3, 1.3, 2e4, 100.0), cam, rng, bit_depth=16).astype(
+        np.float64
+    )
+
+
+class _Plain:
+    """A calibration without apply_scan: process_frame takes the plain path."""
+
+    def __init__(self, cal):
+        self.cal = cal
+
+    def apply(self, frame):
+        return self.cal.apply(frame)
+
+
+def _job(cal, method="cg"):
+    from spotcli.pipeline import Job, _probe_schema
+    from spotcli.settings import Settings
+
+    job = Job(Settings(), method, {}, cal, None, {}, False)
+    job.schema = _probe_schema(job, None)
+    return job
+
+
+def _same(a, b):
+    assert (a.skip, a.n, a.warning) == (b.skip, b.n, b.warning)
+    assert (a.cols is None) == (b.cols is None)
+    if a.cols is None:
+        return
+    assert list(a.cols) == list(b.cols)
+    for k in a.cols:
+        x, y = np.asarray(a.cols[k]), np.asarray(b.cols[k])
+        assert x.dtype == y.dtype and x.shape == y.shape, k
+        if x.dtype.kind == "f":  # bit for bit, NaN positions included
+            assert np.array_equal(x.view(np.uint64), y.view(np.uint64)), k
+        else:
+            assert np.array_equal(x, y), k
+    assert a.stats == b.stats or str(a.stats) == str(b.stats)
+
+
+def _cases():
+    base = _frame()
+    nan = base.copy()
+    nan[10, 20] = np.nan
+    nan[30, 40] = np.inf
+    return {
+        "plain": base,
+        "nan_inf": nan,
+        "huge": base * 2.0**990,  # magnitude_scale must still scale
+        "bscale_1e300": np.round(base - 100.0) * 1e300,
+        "tiny": base * 2.0**-50,
+        "tiny70": base * 2.0**-70,  # below the sum-of-squares range, amax inside: 1.0
+        "denormal": base * 1e-310,
+        "edge_hi": base * 2.0**40,
+        "edge_58": base * 2.0**58,  # amax above 2**60: scaled
+        "non_contiguous": _frame(1, (192, 256))[::2, ::2],
+        "float32": base.astype(np.float32),
+        "constant": np.full((32, 32), 3.0),
+    }
+
+
+@pytest.mark.parametrize("name", list(_cases()))
+@pytest.mark.parametrize("finite", [False, True])
+def test_scan_path_equals_plain_path(name, finite):
+    from spotcli.pipeline import process_frame
+
+    data = _cases()[name]
+    cal = io.DarkFlat.load()
+    fast, plain = _job(cal), _job(_Plain(cal))
+    for job in (fast, plain):
+        assert callable(getattr(job.cal, "apply_scan", None)) == (job is fast)
+    a = process_frame(io.Frame(data, "mem", 0, 0, {}, 65535.0, finite=finite), fast)
+    b = process_frame(io.Frame(data, "mem", 0, 0, {}, 65535.0, finite=finite), plain)
+    _same(a, b)
+    if name in ("plain", "huge", "tiny"):
+        assert a.n > 0 and a.skip is None
+
+
+def test_scan_path_with_dark_flat_mask():
+    from spotcli.pipeline import process_frame
+
+    rng = np.random.default_rng(3)
+    shape = (96, 128)
+    dark = rng.normal(100.0, 2.0, shape)
+    flat = rng.uniform(0.9, 1.1, shape)
+    mask = np.zeros(shape, bool)
+    mask[5:9, 50:70] = True
+    for data in (_cases()["plain"], _cases()["nan_inf"]):
+        for kw in ({"dark": dark}, {"flat": flat}, {"mask": mask}, {"dark": dark, "flat": flat}):
+            cal = io.DarkFlat.load(**kw)
+            a = process_frame(io.Frame(data, "mem", 0, 0, {}, 65535.0), _job(cal))
+            b = process_frame(io.Frame(data, "mem", 0, 0, {}, 65535.0), _job(_Plain(cal)))
+            _same(a, b)
+
+
+@pytest.mark.parametrize("name", list(_cases()))
+def test_scan_against_numpy(name):
+    data = _cases()[name]
+    finite, ordinary = _scan(data)
+    if data.dtype != np.float64 or not data.flags.c_contiguous:
+        assert (finite, ordinary) == (None, False)
+        return
+    assert finite == bool(np.isfinite(data).all())
+    if finite and ordinary:  # the claim apply_scan hands to detect_frame
+        assert magnitude_scale(data) == 1.0
+    if name in ("plain", "tiny", "edge_hi"):
+        assert finite and ordinary
+    if name in ("huge", "bscale_1e300", "denormal"):
+        assert not ordinary and magnitude_scale(data) != 1.0
+    cal = io.DarkFlat.load()
+    frame = io.Frame(data, "mem", 0, 0, {}, 65535.0)
+    d, bad, scale = cal.apply_scan(frame)
+    d0, bad0 = cal.apply(frame)
+    assert d is d0 is data and scale in (None, 1.0)
+    assert (bad is None) == (bad0 is None) == bool(np.isfinite(data.sum()))
+    if bad is not None:
+        assert np.array_equal(bad, ~np.isfinite(data))
+
+
+def test_scan_nan_anywhere():
+    """The vectorised finiteness sum sees a NaN / inf at any position (loop tails)."""
+    for n in (1, 3, 5, 17):
+        for i in range(n):
+            for bad in (np.nan, np.inf, -np.inf):
+                a = np.ones((1, n))
+                a[0, i] = bad
+                assert _scan(a)[0] is False
+        assert _scan(np.ones((1, n)))[0] is True
+
+
+def test_run_contract_after_trim():
+    """registry.run: NaN x or y, or FAILED from the method, give NaN x and y and
+    FAILED; detection flags are OR-ed in; outputs are copies of the method's."""
+    from spotcli.centroid import registry
+    from spotcli.pipeline import frame_batches
+    from spotcli.settings import Settings
+
+    _, det, batches = frame_batches(_frame(), None, Settings(), 65535.0)
+    batch = max((b for _, b in batches), key=lambda b: b.n)
+    n = batch.n
+    xs = np.arange(n, dtype=np.float64)
+    ys = xs + 0.5
+    fl = np.zeros(n, np.int64)
+    xs[1], ys[2], fl[3] = np.nan, np.inf, int(Flag.FAILED)
+    batch.flag = batch.flag.copy()
+    batch.flag[4] |= int(Flag.BAD_PIXEL)
+
+    @registry.register("_glue_test", summary="test", paper="none")
+    def _m(b):
+        return {"x": xs, "y": ys, "flag": fl}
+
+    try:
+        out = registry.run("_glue_test", batch)
+    finally:
+        registry.REGISTRY.pop("_glue_test", None)
+    bad = np.zeros(n, bool)
+    bad[[1, 2, 3]] = True
+    assert np.array_equal(np.isnan(out["x"]), bad) and np.array_equal(np.isnan(out["y"]), bad)
+    assert np.array_equal((out["flag"] & int(Flag.FAILED)) != 0, bad)
+    assert out["flag"][4] & int(Flag.BAD_PIXEL)
+    assert np.array_equal(out["flag"] & ~int(Flag.FAILED), batch.flag & ~int(Flag.FAILED))
+    assert out["x"] is not xs and out["flag"] is not fl and np.isnan(xs).sum() == 1
+
+
+def test_spot_columns_fresh_float_arrays():
+    from spotcli.centroid import run
+    from spotcli.columns import spot_columns
+    from spotcli.pipeline import frame_batches
+    from spotcli.settings import Settings
+
+    _, det, batches = frame_batches(_frame(), None, Settings(), 65535.0)
+    for _, batch in batches:
+        out = run("cg", batch)
+        cols = spot_columns(batch, dict(out))
+        ids = set()
+        for k, v in cols.items():
+            assert v.dtype == np.float64 and v.shape == (batch.n,), k
+            assert not any(v is o for o in out.values()), k
+            ids.add(id(v))
+        assert len(ids) == len(cols)
