@@ -381,3 +381,25 @@ def test_fast_paths_match_oracle(old):
 
             same_columns(columns.spot_columns(b, dict(out)), old.columns.spot_columns(b, dict(out)))
             same_columns(columns.spot_columns(b, {}), old.columns.spot_columns(b, {}))
+
+
+def test_non_contiguous_frame_is_cut_like_its_copy():
+    """The kernels flatten their planes; a strided frame (data[::2, ::2]) reaching
+    process_frame was skipped as 'internal error (TypingError ...)'."""
+    from spotcli import io
+    from spotcli.pipeline import Job, process_frame
+    from spotcli.settings import Settings
+
+    rng = np.random.default_rng(4)
+    big = 100.0 + rng.normal(0, 3, (256, 256))
+    yy, xx = np.mgrid[0:256, 0:256]
+    for cx, cy in ((40.3, 60.7), (90.2, 30.4), (100.6, 100.1)):
+        big += 4e3 * np.exp(-((xx - 2 * cx) ** 2 + (yy - 2 * cy) ** 2) / (2 * 2.4**2))
+    view = big[::2, ::2]
+    assert not view.flags.c_contiguous
+    job = Job(Settings(), "cg", {}, io.Calibration.load(), None, {}, False)
+    got = process_frame(io.Frame(view, "mem", 0, 0, {}, 65535.0), job)
+    ref = process_frame(io.Frame(np.ascontiguousarray(view), "mem", 0, 0, {}, 65535.0), job)
+    assert got.skip is None and got.n == ref.n == 3
+    for k, v in ref.cols.items():
+        np.testing.assert_array_equal(got.cols[k], v, err_msg=k)

@@ -113,14 +113,20 @@ def _fast(img, det, background, bad, hot) -> bool:
     """Whether :func:`_cut_numba` takes these inputs (the dtypes detection gives)."""
     shape = np.shape(img)
 
-    def plane(a, kinds):
-        return isinstance(a, np.ndarray) and a.shape == shape and a.dtype.kind in kinds
+    def plane(a, kinds):  # the kernels flatten their planes: C order only
+        return (
+            isinstance(a, np.ndarray)
+            and a.shape == shape
+            and a.dtype.kind in kinds
+            and a.flags.c_contiguous
+        )
 
     lvl = background.level
     return (
         isinstance(img, np.ndarray)
         and img.ndim == 2
         and img.dtype == np.float64
+        and img.flags.c_contiguous
         and (bad is None or plane(bad, "b"))
         and (hot is None or plane(hot, "b"))
         and plane(det.labels, "iu")
