@@ -8,6 +8,7 @@ Gaussian family: ``paper003_batch`` (the paper 003 §3.3 camera and spot).
 from __future__ import annotations
 
 import os
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,33 @@ REAL_DATA_DIR = Path(
         "SPOTCLI_REAL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
     )
 )
+
+
+#: the commit whose code the speed tests of issue 10 keep as their reference
+ORACLE = "bb3d317"
+
+
+@pytest.fixture(scope="session")
+def oracle_source():
+    """``read(path) -> str``: a spotcli file as of commit :data:`ORACLE` (``git
+    show``; ``read.commit`` names it). A test that asks for one is skipped where the
+    commit is missing (a shallow clone or a source archive)."""
+    root = Path(__file__).resolve().parents[1]
+
+    def read(path: str) -> str:
+        try:
+            return subprocess.run(
+                ["git", "show", f"{ORACLE}:{path}"],
+                cwd=root,
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout
+        except (OSError, subprocess.CalledProcessError):
+            pytest.skip(f"commit {ORACLE} is not available (shallow clone?)")
+
+    read.commit = ORACLE
+    return read
 
 
 @pytest.fixture(scope="session")

@@ -15,10 +15,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import subprocess
 import sys
 import types
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,46 +28,32 @@ from spotcli.detect import cutouts, detect_frame
 from spotcli.settings import Settings
 from spotcli.simulate import expose, place_spots, render_frame
 
-ORACLE = "bb3d317"
-ROOT = Path(__file__).resolve().parents[1]
 FIELDS = ("data", "x0", "y0", "mask", "background", "noise", "peak", "npix", "flag")
 FIELDS += ("footprint", "others", "neighbors")
 CAM = Camera(gain=1.0, read_noise=5.0, offset=100.0)
 
 
-def _git_show(path: str) -> str:
-    try:
-        return subprocess.run(
-            ["git", "show", f"{ORACLE}:{path}"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout
-    except (OSError, subprocess.CalledProcessError):
-        pytest.skip(f"commit {ORACLE} is not available (shallow clone?)")
-
-
-def _module(name: str, path: str, repl=()) -> types.ModuleType:
-    src = _git_show(path)
+def _module(read, name: str, path: str, repl=()) -> types.ModuleType:
+    src = read(path)
     for a, b in repl:
         assert a in src, a
         src = src.replace(a, b)
     mod = types.ModuleType(name)
-    mod.__file__ = f"<{ORACLE}:{path}>"
+    mod.__file__ = f"<{read.commit}:{path}>"
     sys.modules[name] = mod
     exec(compile(src, mod.__file__, "exec"), mod.__dict__)
     return mod
 
 
 @pytest.fixture(scope="module")
-def old():
+def old(oracle_source):
     """batch, model, cutouts, moments and columns of the oracle commit."""
     names = ("cut_old_batch", "cut_old_model", "cut_old_cutouts")
     names += ("cut_old_moments", "cut_old_columns")
-    b = _module(names[0], "spotcli/batch.py")
-    _module(names[1], "spotcli/model.py")
+    b = _module(oracle_source, names[0], "spotcli/batch.py")
+    _module(oracle_source, names[1], "spotcli/model.py")
     c = _module(
+        oracle_source,
         names[2],
         "spotcli/detect/cutouts.py",
         [("from spotcli.batch import", f"from {b.__name__} import")],
@@ -79,11 +63,12 @@ def old():
     )
     pv = ("from spotcli.model import pixel_variance", f"from {names[1]} import pixel_variance")
     m = _module(
+        oracle_source,
         names[3],
         "spotcli/centroid/moments.py",
         [("from spotcli.centroid.registry import Param, register", stub), pv],
     )
-    cols = _module(names[4], "spotcli/columns.py", [pv])
+    cols = _module(oracle_source, names[4], "spotcli/columns.py", [pv])
     yield types.SimpleNamespace(cutouts=c, moments=m, columns=cols)
     for n in names:
         sys.modules.pop(n, None)

@@ -14,7 +14,6 @@ camera-model errors, collapse refits, bad pixels, joint groups, shapes).
 from __future__ import annotations
 
 import importlib.util
-import subprocess
 import sys
 import tempfile
 import types
@@ -27,41 +26,25 @@ from spotcli.batch import Camera, from_cutouts
 from spotcli.centroid import gaussian
 from spotcli.simulate import expose, render_frame, simulate_batch, spot_fraction
 
-ORACLE = "bb3d317"
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _git_show(path: str) -> str:
-    try:
-        return subprocess.run(
-            ["git", "show", f"{ORACLE}:{path}"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout
-    except (OSError, subprocess.CalledProcessError):
-        pytest.skip(f"commit {ORACLE} is not available (shallow clone?)")
-
 
 @pytest.fixture(scope="module")
-def old():
+def old(oracle_source):
     """``gaussian`` of the oracle commit, running the oracle's kernel module.
 
     The kernel source goes to a fixed temporary directory and is rewritten only
     when it differs, so numba's on-disk cache of it (keyed by path and mtime)
     saves the compilation on later runs."""
-    d = Path(tempfile.gettempdir()) / f"spotcli_gf_oracle_{ORACLE}"
+    d = Path(tempfile.gettempdir()) / f"spotcli_gf_oracle_{oracle_source.commit}"
     d.mkdir(exist_ok=True)
     kpath = d / "gf_oracle_lm_kernel.py"
-    ksrc = _git_show("spotcli/centroid/_lm_kernel.py")
+    ksrc = oracle_source("spotcli/centroid/_lm_kernel.py")
     if not kpath.exists() or kpath.read_text() != ksrc:
         kpath.write_text(ksrc)
     spec = importlib.util.spec_from_file_location("gf_oracle_lm_kernel", kpath)
     k = importlib.util.module_from_spec(spec)
     sys.modules["gf_oracle_lm_kernel"] = k
     spec.loader.exec_module(k)
-    src = _git_show("spotcli/centroid/gaussian.py")
+    src = oracle_source("spotcli/centroid/gaussian.py")
     src = src.replace('"spotcli.centroid._lm_kernel"', '"gf_oracle_lm_kernel"')
     src = src.replace(
         "from spotcli.centroid.registry import Param, register",
@@ -210,11 +193,11 @@ def test_start_and_noise_free_identical(old):
 
 
 @pytest.fixture(scope="module")
-def old_crlb():
+def old_crlb(oracle_source):
     """``spotcli.crlb`` of the oracle commit (numpy only)."""
     m = types.ModuleType("gf_oracle_crlb")
     m.__file__ = "gf_oracle_crlb.py"
-    exec(compile(_git_show("spotcli/crlb.py"), m.__file__, "exec"), m.__dict__)
+    exec(compile(oracle_source("spotcli/crlb.py"), m.__file__, "exec"), m.__dict__)
     return m
 
 

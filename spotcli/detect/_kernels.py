@@ -95,53 +95,60 @@ def flat_nonzero(words, tail):
 
 
 @njit(cache=True)
+def _smooth_row(a, b, d, lvl, o):
+    """``o`` = row ``b`` of the 3×3 default.conv filter of the frame minus ``lvl``,
+    ``a``/``d`` the rows above and below (already reflected at the frame's edge),
+    border cv2.BORDER_REFLECT, products summed in the kernel's row-major order."""
+    w = b.size
+    k0, k1, k2 = 1.0 / 16.0, 2.0 / 16.0, 4.0 / 16.0
+    cb = 1 if w > 1 else 0  # column 0: its left neighbour is itself
+    o[0] = (
+        k0 * (a[0] - lvl)
+        + k1 * (a[0] - lvl)
+        + k0 * (a[cb] - lvl)
+        + k1 * (b[0] - lvl)
+        + k2 * (b[0] - lvl)
+        + k1 * (b[cb] - lvl)
+        + k0 * (d[0] - lvl)
+        + k1 * (d[0] - lvl)
+        + k0 * (d[cb] - lvl)
+    )
+    for c in range(1, w - 1):
+        o[c] = (
+            k0 * (a[c - 1] - lvl)
+            + k1 * (a[c] - lvl)
+            + k0 * (a[c + 1] - lvl)
+            + k1 * (b[c - 1] - lvl)
+            + k2 * (b[c] - lvl)
+            + k1 * (b[c + 1] - lvl)
+            + k0 * (d[c - 1] - lvl)
+            + k1 * (d[c] - lvl)
+            + k0 * (d[c + 1] - lvl)
+        )
+    c = w - 1
+    ca = c - 1 if c > 0 else 0
+    o[c] = (
+        k0 * (a[ca] - lvl)
+        + k1 * (a[c] - lvl)
+        + k0 * (a[c] - lvl)
+        + k1 * (b[ca] - lvl)
+        + k2 * (b[c] - lvl)
+        + k1 * (b[c] - lvl)
+        + k0 * (d[ca] - lvl)
+        + k1 * (d[c] - lvl)
+        + k0 * (d[c] - lvl)
+    )
+
+
+@njit(cache=True)
 def smooth_subtract(img, lvl, out):
     """``out`` = 3×3 default.conv filter of ``img - lvl`` (scalar level), border
     cv2.BORDER_REFLECT, products summed in the kernel's row-major order (bitwise
     equal to cv2.filter2D on the subtracted frame, measured)."""
-    h, w = img.shape
-    k0, k1, k2 = 1.0 / 16.0, 2.0 / 16.0, 4.0 / 16.0
+    h = img.shape[0]
     for r in range(h):
-        a = img[r - 1 if r > 0 else 0]
-        b = img[r]
-        d = img[r + 1 if r < h - 1 else h - 1]
-        o = out[r]
-        cb = 1 if w > 1 else 0  # column 0: its left neighbour is itself
-        o[0] = (
-            k0 * (a[0] - lvl)
-            + k1 * (a[0] - lvl)
-            + k0 * (a[cb] - lvl)
-            + k1 * (b[0] - lvl)
-            + k2 * (b[0] - lvl)
-            + k1 * (b[cb] - lvl)
-            + k0 * (d[0] - lvl)
-            + k1 * (d[0] - lvl)
-            + k0 * (d[cb] - lvl)
-        )
-        for c in range(1, w - 1):
-            o[c] = (
-                k0 * (a[c - 1] - lvl)
-                + k1 * (a[c] - lvl)
-                + k0 * (a[c + 1] - lvl)
-                + k1 * (b[c - 1] - lvl)
-                + k2 * (b[c] - lvl)
-                + k1 * (b[c + 1] - lvl)
-                + k0 * (d[c - 1] - lvl)
-                + k1 * (d[c] - lvl)
-                + k0 * (d[c + 1] - lvl)
-            )
-        c = w - 1
-        ca = c - 1 if c > 0 else 0
-        o[c] = (
-            k0 * (a[ca] - lvl)
-            + k1 * (a[c] - lvl)
-            + k0 * (a[c] - lvl)
-            + k1 * (b[ca] - lvl)
-            + k2 * (b[c] - lvl)
-            + k1 * (b[c] - lvl)
-            + k0 * (d[ca] - lvl)
-            + k1 * (d[c] - lvl)
-            + k0 * (d[c] - lvl)
+        _smooth_row(
+            img[r - 1 if r > 0 else 0], img[r], img[r + 1 if r < h - 1 else h - 1], lvl, out[r]
         )
 
 
@@ -157,7 +164,6 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
     bit pattern of ``img`` (>= 0x7FF0... when a pixel is not finite). Same
     arithmetic as :func:`smooth_subtract`."""
     h, w = img.shape
-    k0, k1, k2 = 1.0 / 16.0, 2.0 / 16.0, 4.0 / 16.0
     cap = idx.size
     row = np.empty(w, np.float64)
     n = 0
@@ -170,43 +176,7 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
         for c in range(w):
             x = bu[c] & _ABS
             mx = max(x, mx)
-        cb = 1 if w > 1 else 0
-        row[0] = (
-            k0 * (a[0] - lvl)
-            + k1 * (a[0] - lvl)
-            + k0 * (a[cb] - lvl)
-            + k1 * (b[0] - lvl)
-            + k2 * (b[0] - lvl)
-            + k1 * (b[cb] - lvl)
-            + k0 * (d[0] - lvl)
-            + k1 * (d[0] - lvl)
-            + k0 * (d[cb] - lvl)
-        )
-        for c in range(1, w - 1):
-            row[c] = (
-                k0 * (a[c - 1] - lvl)
-                + k1 * (a[c] - lvl)
-                + k0 * (a[c + 1] - lvl)
-                + k1 * (b[c - 1] - lvl)
-                + k2 * (b[c] - lvl)
-                + k1 * (b[c + 1] - lvl)
-                + k0 * (d[c - 1] - lvl)
-                + k1 * (d[c] - lvl)
-                + k0 * (d[c + 1] - lvl)
-            )
-        c = w - 1
-        ca = c - 1 if c > 0 else 0
-        row[c] = (
-            k0 * (a[ca] - lvl)
-            + k1 * (a[c] - lvl)
-            + k0 * (a[c] - lvl)
-            + k1 * (b[ca] - lvl)
-            + k2 * (b[c] - lvl)
-            + k1 * (b[c] - lvl)
-            + k0 * (d[ca] - lvl)
-            + k1 * (d[c] - lvl)
-            + k0 * (d[c] - lvl)
-        )
+        _smooth_row(a, b, d, lvl, row)
         for c in range(w):
             if row[c] > t:
                 if n < cap:

@@ -255,16 +255,22 @@ def _box_cells(
     reusable work array (sort it in place, use it before the next call)."""
     from spotcli.detect.components import scratch
 
-    h, w = img.shape
-    ny, nx = -(-h // box), -(-w // box)
-    if step is None:
-        step = 2 if box >= 32 and box % 2 == 0 else 1
-    b = box // step
-    sub, sb = _strided(img, bad, step, "bg_cells_sub")
+    sub, sb, b, ny, nx = _box_grid(img, bad, box, step)
     out = scratch("bg_cells", (ny * nx, b * b), np.float64)
     has = sb is not None
     _kernels().box_cells(sub, sb if has else _NO_MASK, has, b, ny, nx, out)
     return out, ny, nx
+
+
+def _box_grid(img, bad, box: int, step: int | None):
+    """The strided sample of :func:`_box_cells` (and its mask, or None), the box
+    side in samples and the mesh size ``ny, nx``."""
+    h, w = img.shape
+    ny, nx = -(-h // box), -(-w // box)
+    if step is None:
+        step = 2 if box >= 32 and box % 2 == 0 else 1
+    sub, sb = _strided(img, bad, step, "bg_cells_sub")
+    return sub, sb, box // step, ny, nx
 
 
 def _box_keys(img, bad, box, step, base):
@@ -273,12 +279,7 @@ def _box_keys(img, bad, box, step, base):
     ``base`` plus an int32 (then the float cells are used)."""
     from spotcli.detect.components import scratch
 
-    h, w = img.shape
-    ny, nx = -(-h // box), -(-w // box)
-    if step is None:
-        step = 2 if box >= 32 and box % 2 == 0 else 1
-    b = box // step
-    sub, sb = _strided(img, bad, step, "bg_cells_sub")
+    sub, sb, b, ny, nx = _box_grid(img, bad, box, step)
     out = scratch("bg_keys", (ny * nx, b * b), np.int32)
     has = sb is not None
     if not _kernels().box_keys(sub, sb if has else _NO_MASK, has, b, ny, nx, float(base), out):

@@ -109,6 +109,7 @@ def find_bad_pixels(
     if (
         h < 2
         or w < 2
+        or h * w >= 1 << 30  # flat indices (×2) in int32
         or not (usable(lvl) and usable(rms2))
         or floor.dtype != np.float32
         or (bad is not None and (bad.dtype != np.bool_ or bad.shape != (h, w)))
@@ -122,8 +123,6 @@ def find_bad_pixels(
     rms22 = np.ascontiguousarray(rms2.reshape(1, 1) if rms2.ndim == 0 else rms2)
     floor2 = np.ascontiguousarray(floor.reshape(1, 1) if floor.ndim == 0 else floor)
     bad2 = np.ascontiguousarray(bad) if bad is not None else np.zeros((1, 1), bool)
-    if h * w >= 1 << 30:  # flat indices (×2) in int32
-        return reference_bad_pixels(img, level, rms, bad, k, gain)
     mark = _mark((h, 8 * ((w + 7) // 8)))  # rows of whole uint64 words
     f4 = np.float32
     out = np.zeros((h, w), bool)
