@@ -50,3 +50,36 @@ def test_configure_is_idempotent(monkeypatch):
     monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
     runtime.configure()  # already done: changes nothing
     assert "OPENBLAS_NUM_THREADS" not in os.environ
+
+
+def test_second_run_compiles_nothing(tmp_path):
+    """Every kernel a plain run uses is found again in numba's cache by the next
+    process: a kernel made by a closure per variant (the FITS byte-swap kernels
+    were) missed the cache on every run and was compiled anew, ~0.45 s of each
+    run's start-up. Both integer widths a camera writes are read."""
+    import numpy as np
+
+    from spotcli.io import write_frames
+    from spotcli.simulate import render_frame
+
+    img = render_frame(
+        (64, 64), np.array([20.3, 40.7]), np.array([30.1, 22.9]), 1.3, 1.3, 4e3, 100.0
+    )
+    write_frames(str(tmp_path / "a.fits"), np.round(img).astype(np.uint16))
+    write_frames(str(tmp_path / "b.fits"), np.round(img).astype(np.int32))
+    cmd = [
+        sys.executable,
+        "-m",
+        "spotcli",
+        "centroid",
+        str(tmp_path),
+        "-o",
+        str(tmp_path / "o.csv"),
+        "-q",
+    ]
+    env = {**os.environ, "NUMBA_DEBUG_CACHE": "1"}
+    runs = [subprocess.run(cmd, capture_output=True, text=True, env=env) for _ in range(2)]
+    assert all(p.returncode == 0 for p in runs), runs[-1].stderr
+    assert "data loaded" in runs[1].stdout + runs[1].stderr  # the cache is in use
+    saved = [ln for ln in (runs[1].stdout + runs[1].stderr).splitlines() if "saved" in ln]
+    assert saved == []

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+from numba.extending import overload
 
 _M8 = np.uint64(0xFF)
 _S8 = np.uint64(8)
@@ -53,35 +54,41 @@ def _v64(u):
     return np.int64(s)
 
 
-def _make(value):
-    def physical(u, mode, has_blank, blank, bscale, bzero, out):
-        n = u.size
-        if has_blank:
-            for i in range(n):
-                v = value(u[i])
-                if v == blank:
-                    out[i] = np.nan
-                elif mode == 2:
-                    out[i] = np.float64(v) * bscale + bzero
-                elif mode == 1:
-                    out[i] = np.float64(v) * 1.0 + bzero
-                else:
-                    out[i] = np.float64(v)
-        elif mode == 2:
-            for i in range(n):
-                out[i] = np.float64(value(u[i])) * bscale + bzero
-        elif mode == 1:
-            for i in range(n):
-                out[i] = np.float64(value(u[i])) + bzero
-        else:
-            for i in range(n):
-                out[i] = np.float64(value(u[i]))
-
-    return physical
+def _value(u):  # pragma: no cover - typed by the overload below
+    raise NotImplementedError
 
 
-# one kernel per stored width (one signature each: a native unsigned 1-D view)
-physical8 = njit(cache=True)(_make(_v8))
-physical16 = njit(cache=True)(_make(_v16))
-physical32 = njit(cache=True)(_make(_v32))
-physical64 = njit(cache=True)(_make(_v64))
+@overload(_value, jit_options={"cache": True})
+def _value_width(u):
+    """The stored integer of a native unsigned view's element, by its width."""
+    f = {8: _v8, 16: _v16, 32: _v32, 64: _v64}[u.bitwidth]
+    return lambda u: f(u)
+
+
+@njit(cache=True)
+def physical(u, mode, has_blank, blank, bscale, bzero, out):
+    """``out[:] = physical value of the big-endian stored u[:]`` (one compiled
+    specialisation per stored width; a module-level function so that numba's
+    cache finds it again: a closure made per width missed the cache on every
+    run and was compiled anew, ~0.45 s of each run's start-up)."""
+    n = u.size
+    if has_blank:
+        for i in range(n):
+            v = _value(u[i])
+            if v == blank:
+                out[i] = np.nan
+            elif mode == 2:
+                out[i] = np.float64(v) * bscale + bzero
+            elif mode == 1:
+                out[i] = np.float64(v) * 1.0 + bzero
+            else:
+                out[i] = np.float64(v)
+    elif mode == 2:
+        for i in range(n):
+            out[i] = np.float64(_value(u[i])) * bscale + bzero
+    elif mode == 1:
+        for i in range(n):
+            out[i] = np.float64(_value(u[i])) + bzero
+    else:
+        for i in range(n):
+            out[i] = np.float64(_value(u[i]))

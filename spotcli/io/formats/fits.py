@@ -473,7 +473,7 @@ def _kernel(bitpix: int, blank, scaled: bool):
             from spotcli import jit
 
             k = jit.kernels("spotcli.io.formats._fits_kernels")
-            _KERNELS = {8: k.physical8, 16: k.physical16, 32: k.physical32, 64: k.physical64}
+            _KERNELS = dict.fromkeys((8, 16, 32, 64), k.physical)
         except Exception:  # numba missing or broken: numpy's path
             _KERNELS = {}
     kernel = _KERNELS.get(bitpix)
