@@ -67,10 +67,9 @@ def shape_moments(batch, sub=None) -> dict[str, np.ndarray]:
     background-subtracted footprint (SExtractor's A, B, THETA; module doc).
     NaN where the footprint has no positive flux. ``sub``: ``batch.subtracted()``
     if the caller has it."""
-    if sub is None:
-        sums = _sums(batch)
-        if sums is not None:
-            return _shape(batch, sums)
+    if sub is None and _fast(batch):
+        cols, _ = _fast_columns(batch, {}, ("a", "b", "theta"))
+        return cols
     sub = batch.subtracted() if sub is None else sub
     w = sub * moment_pixels(batch, sub)
     s = w.sum(axis=(1, 2))
@@ -85,35 +84,63 @@ def shape_moments(batch, sub=None) -> dict[str, np.ndarray]:
     )
 
 
-def _sums(batch) -> dict | None:
-    """The moment and window sums of a batch in one numba pass
-    (``_cut_kernels.shape_sums``; bit for bit the numpy sums), or None for a batch
-    layout the kernels do not take (:func:`spotcli.centroid.moments.fast_batch`)."""
+def _fast(batch) -> bool:
+    """Whether the numba pass (:func:`_fast_columns`) takes ``batch``."""
     from spotcli.centroid.moments import fast_batch
 
-    if not fast_batch(batch):
-        return None
+    return fast_batch(batch)
+
+
+#: the order in which :func:`spot_columns` returns its columns
+_ORDER = ("a", "b", "theta", "fwhm", "ellipticity", "flux_err", "snr")
+
+
+def _vec(v, n: int) -> np.ndarray:
+    """A method's column as a C-contiguous float64 (n,) array (same values)."""
+    v = np.asarray(v, dtype=np.float64)
+    if v.shape != (n,) or not v.flags.c_contiguous:
+        v = np.ascontiguousarray(np.broadcast_to(v, (n,)))
+    return v
+
+
+def _fast_columns(batch, out: dict, want) -> tuple[dict, np.ndarray]:
+    """The columns of :func:`spot_columns` named in ``want`` (in ``_ORDER``) and the
+    window sum, in two numba calls (``_cut_kernels.shape_sums`` and ``shape_finish``,
+    bit for bit the numpy expressions) around numpy's dot products and ``arctan2``."""
     from spotcli.detect.cutouts import kernels
 
     k = kernels()
     n, h, wd = batch.data.shape
-    sums = {"s": np.empty(n), "wx": np.empty((n, wd)), "wy": np.empty((n, h))}
-    sums.update(flux=np.empty(n), var=np.empty(n))
-    fp, oth = batch.footprint, batch.others
-    kn = FALLBACK_K * batch.noise
-    gain = float(batch.camera.gain)
-    args = (batch.data, batch.mask, batch.background)
-    sel = (fp if fp is not None else batch.mask, fp is not None)
-    sel += (oth if oth is not None else batch.mask, oth is not None, kn)
-    k.shape_sums(*args, batch.noise, gain, *sel, *sums.values())
-
-    def cross(dy, dx):
-        out = np.empty(n)
-        k.shape_cross(*args, *sel, np.ascontiguousarray(dy), np.ascontiguousarray(dx), out)
-        return out
-
-    sums["cross"] = cross
-    return sums
+    s, flux, var = np.empty(n), np.empty(n), np.empty(n)
+    wx, wy, wts = np.empty((n, wd)), np.empty((n, h)), np.empty((n, h, wd))
+    fp, oth, mask = batch.footprint, batch.others, batch.mask
+    k.shape_sums(
+        batch.data, mask, batch.background, batch.noise, float(batch.camera.gain),
+        mask if fp is None else fp, fp is not None, mask if oth is None else oth,
+        oth is not None, FALLBACK_K * batch.noise, s, wx, wy, flux, var, wts,
+    )  # fmt: skip
+    qx = wx @ np.arange(wd, dtype=np.float64)
+    qy = wy @ np.arange(h, dtype=np.float64)
+    a, b, p, q, err = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    fwhm, ell, snr, nok = np.empty(n), np.empty(n), np.empty(n), np.empty(n, np.bool_)
+    fa = _vec(out["a"], n) if "a" in out else a
+    fb = _vec(out["b"], n) if "b" in out else b
+    fl = _vec(out["flux"], n) if "flux" in out else flux
+    fe = _vec(out["flux_err"], n) if "flux_err" in out else err
+    k.shape_finish(
+        s, wx, wy, qx, qy, wts, var, fa, fb, fl, fe, FWHM_PER_SIGMA,
+        a, b, p, q, nok, err, fwhm, ell, snr,
+    )  # fmt: skip
+    cols = {"a": a, "b": b, "theta": None, "fwhm": fwhm, "ellipticity": ell}
+    cols.update(flux_err=err, snr=snr)
+    if "theta" in want:
+        theta = np.arctan2(p, q)
+        np.multiply(theta, 0.5, out=theta)
+        np.degrees(theta, out=theta)
+        np.add(theta, 180.0, out=theta, where=theta <= -90.0)
+        np.copyto(theta, np.nan, where=nok)
+        cols["theta"] = theta
+    return {c: cols[c] for c in _ORDER if c in want}, flux
 
 
 def _shape(batch, sums: dict) -> dict[str, np.ndarray]:
@@ -155,10 +182,9 @@ def window_flux(batch, sub=None) -> tuple[np.ndarray, np.ndarray]:
     the camera model (module doc; :func:`spotcli.model.pixel_variance`)."""
     from spotcli.model import pixel_variance
 
-    if sub is None:
-        sums = _sums(batch)
-        if sums is not None:
-            return sums["flux"], np.sqrt(sums["var"])
+    if sub is None and _fast(batch):
+        cols, flux = _fast_columns(batch, {}, ("flux_err",))
+        return flux, cols["flux_err"]
     sub = batch.subtracted() if sub is None else sub
     flux = sub.sum(axis=(1, 2))
     var = pixel_variance(batch, np.clip(sub, 0.0, None))
@@ -177,11 +203,12 @@ def spot_columns(batch, out: dict) -> dict[str, np.ndarray]:
     want = [k for k in COLUMNS if k not in out]
     if not want:
         return {}
+    if _fast(batch):  # two numba passes (else the numpy expressions below)
+        return _fast_columns(batch, out, want)[0]
     cols: dict[str, np.ndarray] = {}
-    sums = _sums(batch)  # one numba pass for both (None: the numpy expressions)
-    sub = batch.subtracted() if sums is None else None
+    sub = batch.subtracted()
     if any(k in want for k in ("a", "b", "theta", "fwhm", "ellipticity")):
-        shape = shape_moments(batch, sub) if sums is None else _shape(batch, sums)
+        shape = shape_moments(batch, sub)
         for k in ("a", "b", "theta"):
             if k in want:
                 cols[k] = shape[k]
@@ -193,10 +220,7 @@ def spot_columns(batch, out: dict) -> dict[str, np.ndarray]:
             if "ellipticity" in want:
                 cols["ellipticity"] = 1.0 - b / a
     if "snr" in want or "flux_err" in want:
-        if sums is None:
-            wsum, werr = window_flux(batch, sub)
-        else:
-            wsum, werr = sums["flux"], np.sqrt(sums["var"])
+        wsum, werr = window_flux(batch, sub)
         err = np.asarray(out["flux_err"], dtype=np.float64) if "flux_err" in out else werr
         flux = np.asarray(out["flux"], dtype=np.float64) if "flux" in out else wsum
         if "flux_err" in want:

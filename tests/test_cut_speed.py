@@ -301,11 +301,6 @@ def test_kernel_sums_match_numpy():
         same_array(tot, sub.sum(axis=(1, 2)))
         same_array(colp, sub.sum(axis=1))
         same_array(rowp, sub.sum(axis=2))
-        dy, dx = rng.standard_normal((m, h)), rng.standard_normal((m, w))
-        out = np.empty(m)
-        z = np.zeros(m)
-        k.shape_cross(d, ones, z, ones, True, ones, False, z, dy, dx, out)
-        same_array(out, np.einsum("nhw,nh,nw->n", d, dy, dx))
 
 
 def _random_batch(rng, n, h, w, footprint=True, others=True):

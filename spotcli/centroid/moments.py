@@ -115,27 +115,17 @@ def cg(batch):
     n, h, wd = batch.data.shape
     s = np.empty((n, h, wd))
     m = np.empty((n, h, wd), bool)
-    tot = np.empty(n)
-    colp = np.empty((n, wd))
-    rowp = np.empty((n, h))
+    tot, colp, rowp = np.empty(n), np.empty((n, wd)), np.empty((n, h))
     has_o = batch.others is not None
     # isolated() and subtracted() in one pass, with the sums below (same values)
     oth = batch.others if has_o else m
     k.cg_sums(batch.data, batch.mask, oth, has_o, batch.background, s, m, tot, colp, rowp)
-    c, r = np.arange(wd, dtype=np.float64), np.arange(h, dtype=np.float64)
-    ok = tot > 0
-    with np.errstate(invalid="ignore", divide="ignore"):
-        x = np.where(ok, colp @ c / tot, np.nan) + batch.x0
-        y = np.where(ok, rowp @ r / tot, np.nan) + batch.y0
-        dx = c - (x - batch.x0)[:, None]
-        dy = r - (y - batch.y0)[:, None]
-        ex = np.empty(n)
-        ey = np.empty(n)
-        gain = float(batch.camera.gain)
-        k.cg_error_sums(s, m, batch.noise, gain, tot**2, dx * dx, dy * dy, ex, ey)
-        err_x = np.sqrt(ex)
-        err_y = np.sqrt(ey)
-    flag = np.where(ok, 0, int(Flag.FAILED))
+    qx = colp @ np.arange(wd, dtype=np.float64)  # numpy's BLAS order, as _cg_numpy
+    qy = rowp @ np.arange(h, dtype=np.float64)
+    x, y, err_x, err_y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    flag = np.empty(n, np.int64)
+    gain = float(batch.camera.gain)
+    k.cg_finish(tot, qx, qy, batch.x0, batch.y0, s, m, batch.noise, gain, x, y, err_x, err_y, flag)
     return {"x": x, "y": y, "flag": flag, "flux": tot, "err_x": err_x, "err_y": err_y}
 
 

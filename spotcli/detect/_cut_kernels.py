@@ -39,6 +39,7 @@ from numba import uint64 as _u
 _SATURATED = 2
 _CLIPPED = 4
 _NEIGHBOR = 8
+_FAILED = 16
 _MASKED = 64
 _BAD_PIXEL = 512
 
@@ -507,60 +508,63 @@ def _fill(d, v, o, has_others, b, lo, h, w, s):
 
 
 @njit(cache=True, error_model="numpy")
-def cg_error_sums(s, m, noise, gain, t2, dxx, dyy, ex, ey):
-    """``Σ g·dxx`` and ``Σ g·dyy`` (numpy's pairwise order) with
-    ``g = (m · (noise² + max(s, 0) / gain)) / t2``: the error sums of ``moments.cg``."""
+def cg_finish(tot, qx, qy, x0, y0, s, m, noise, gain, x, y, ex, ey, flag):
+    """The rest of ``moments.cg`` after :func:`cg_sums` and the profiles' dot products
+    ``qx = colp @ c``, ``qy = rowp @ r`` (numpy's BLAS, kept in numpy): ``x, y`` (frame
+    coordinates, NaN and ``FAILED`` where ``tot <= 0``) and ``err_x, err_y`` =
+    ``sqrt(Σ g·dx²)``, ``sqrt(Σ g·dy²)`` (numpy's pairwise order) with
+    ``g = (m · (noise² + max(s, 0) / gain)) / tot²``."""
     n, h, w = s.shape
     npx = h * w
     unit = gain == 1.0  # x / 1.0 == x exactly: no division
     sfl = s.reshape(-1)
     mfl = m.reshape(-1)
-    xfl = dxx.reshape(-1)
-    yfl = dyy.reshape(-1)
     gx = np.empty(npx)
     gy = np.empty(npx)
+    dxx = np.empty(w)
+    dyy = np.empty(h)
     for k in range(n):
+        t = tot[k]
+        ok = t > 0.0
+        fx = float(x0[k])
+        fy = float(y0[k])
+        xv = (qx[k] / t if ok else np.nan) + fx
+        yv = (qy[k] / t if ok else np.nan) + fy
+        x[k] = xv
+        y[k] = yv
+        flag[k] = 0 if ok else _FAILED
+        xl = xv - fx
+        yl = yv - fy
+        for c in range(w):
+            d = c - xl
+            dxx[_u(c)] = d * d
+        for r in range(h):
+            d = r - yl
+            dyy[_u(r)] = d * d
         lo = k * npx
         nz2 = noise[k] * noise[k]
-        tk = t2[k]
+        tk = t * t
         for r in range(h):
-            yr = yfl[_u(k * h + r)]
+            yr = dyy[_u(r)]
             for c in range(w):
                 i = r * w + c
                 v = sfl[_u(lo + i)]
                 cl = v if (v > 0.0 or v != v) else 0.0
                 mf = 1.0 if mfl[_u(lo + i)] else 0.0
                 g = (mf * (nz2 + (cl if unit else cl / gain))) / tk
-                gx[_u(i)] = g * xfl[_u(k * w + c)]
+                gx[_u(i)] = g * dxx[_u(c)]
                 gy[_u(i)] = g * yr
-        ex[k] = 0.0 + pairwise(gx, 0, npx)
-        ey[k] = 0.0 + pairwise(gy, 0, npx)
-
-
-@njit(cache=True, inline="always", error_model="numpy")
-def _weights(dfl, mfl, pfl, has_sel, ofl, has_others, lo, npx, b, t, wb, sb):
-    """Background-subtracted pixels ``sb`` of the cutout at ``lo`` and its moment
-    weights ``wb = sb · pix`` (:func:`shape_sums`)."""
-    for i in range(npx):
-        iu = _u(lo + i)
-        m = mfl[iu]
-        v = dfl[iu] - b if m else 0.0
-        if has_sel:
-            p = pfl[iu] & m
-        else:
-            p = m & (v > t)
-            if has_others:
-                p = p & (not ofl[iu])
-        sb[_u(i)] = v
-        wb[_u(i)] = v * (1.0 if p else 0.0)
+        ex[k] = math.sqrt(0.0 + pairwise(gx, 0, npx))
+        ey[k] = math.sqrt(0.0 + pairwise(gy, 0, npx))
 
 
 @njit(cache=True, error_model="numpy")
 def shape_sums(
-    data, mask, bg, noise, gain, sel, has_sel, others, has_others, kn, tot, colp, rowp, flux, var
-):
+    data, mask, bg, noise, gain, sel, has_sel, others, has_others, kn, tot, colp, rowp, flux, var,
+    wts,
+):  # fmt: skip
     """The pass of ``columns.shape_moments`` and ``columns.window_flux`` over a batch:
-    ``sub = mask ? data - bg : 0``; the moment weights ``w = sub · pix`` with ``pix`` =
+    ``sub = mask ? data - bg : 0``; the moment weights ``wts = sub · pix`` with ``pix`` =
     ``sel & mask`` (the footprint) or, without one, ``mask & sub > kn & ~others``; their
     sums (:func:`_sums`); ``flux = Σ sub``, ``var = Σ mask · (noise² + max(sub, 0)/gain)``."""
     n, h, w = data.shape
@@ -572,42 +576,92 @@ def shape_sums(
     ofl = others.reshape(-1)
     cfl = colp.reshape(-1)
     rfl = rowp.reshape(-1)
-    wb = np.empty(npx)
+    wfl = wts.reshape(-1)
     sb = np.empty(npx)
     vb = np.empty(npx)
     for k in range(n):
         lo = k * npx
-        _weights(dfl, mfl, pfl, has_sel, ofl, has_others, lo, npx, bg[k], kn[k], wb, sb)
+        b = bg[k]
+        t = kn[k]
         nz2 = noise[k] * noise[k]
         for i in range(npx):
-            v = sb[_u(i)]
+            iu = _u(lo + i)
+            m = mfl[iu]
+            v = dfl[iu] - b if m else 0.0
+            if has_sel:
+                p = pfl[iu] & m
+            else:
+                p = m & (v > t)
+                if has_others:
+                    p = p & (not ofl[iu])
+            sb[_u(i)] = v
+            wfl[iu] = v * (1.0 if p else 0.0)
             cl = v if (v > 0.0 or v != v) else 0.0
-            mf = 1.0 if mfl[_u(lo + i)] else 0.0
-            vb[_u(i)] = (nz2 + (cl if unit else cl / gain)) * mf
-        tot[k] = _sums(wb, 0, h, w, cfl, k * w, rfl, k * h)
+            vb[_u(i)] = (nz2 + (cl if unit else cl / gain)) * (1.0 if m else 0.0)
+        tot[k] = _sums(wfl, lo, h, w, cfl, k * w, rfl, k * h)
         flux[k] = 0.0 + pairwise(sb, 0, npx)
         var[k] = 0.0 + pairwise(vb, 0, npx)
 
 
 @njit(cache=True, error_model="numpy")
-def shape_cross(data, mask, bg, sel, has_sel, others, has_others, kn, dy, dx, out):
-    """``np.einsum("nhw,nh,nw->n", w, dy, dx)`` of the moment weights ``w`` of
-    :func:`shape_sums` (same order, h >= 3)."""
-    n, h, w = data.shape
+def shape_finish(
+    s, wx, wy, qx, qy, wts, var, fa, fb, fl, fe, fk, a, b, p, q, nok, err, fwhm, ell, snr
+):
+    """``columns._shape`` and ``columns.spot_columns`` after :func:`shape_sums` and the
+    profiles' dot products ``qx = wx @ c``, ``qy = wy @ r`` (numpy's BLAS): the second
+    moments about the barycentre (``(wx·dx·dx).sum(1)`` pairwise,
+    ``einsum("nhw,nh,nw->n")`` in order), ``a``, ``b`` (NaN where ``nok``),
+    ``p = 2·σxy`` and ``q = σx² − σy²`` for theta's ``arctan2``, ``err = sqrt(var)``;
+    ``fwhm = fk·sqrt((fa² + fb²)/2)``, ``ell = 1 − fb/fa``, ``snr = fl/fe`` (NaN where
+    ``fe <= 0``), each read after spot ``k``'s own values are written (``fa`` may be
+    ``a``, ``fe`` may be ``err``)."""
+    n, h, w = wts.shape
     npx = h * w
-    dfl = data.reshape(-1)
-    mfl = mask.reshape(-1)
-    pfl = sel.reshape(-1)
-    ofl = others.reshape(-1)
-    yfl = dy.reshape(-1)
-    xfl = dx.reshape(-1)
-    wb = np.empty(npx)
-    sb = np.empty(npx)
+    wfl = wts.reshape(-1)
+    xfl = wx.reshape(-1)
+    yfl = wy.reshape(-1)
+    dx = np.empty(w)
+    dy = np.empty(h)
+    tmp = np.empty(max(h, w))
     for k in range(n):
-        _weights(dfl, mfl, pfl, has_sel, ofl, has_others, k * npx, npx, bg[k], kn[k], wb, sb)
+        sk = s[k]
+        xm = qx[k] / sk
+        ym = qy[k] / sk
+        for c in range(w):
+            d = c - xm
+            dx[_u(c)] = d
+            tmp[_u(c)] = (xfl[_u(k * w + c)] * d) * d
+        x2 = (0.0 + pairwise(tmp, 0, w)) / sk
+        for r in range(h):
+            d = r - ym
+            dy[_u(r)] = d
+            tmp[_u(r)] = (yfl[_u(k * h + r)] * d) * d
+        y2 = (0.0 + pairwise(tmp, 0, h)) / sk
+        lo = k * npx
         acc = 0.0
         for r in range(h):
-            yr = yfl[_u(k * h + r)]
+            yr = dy[_u(r)]
             for c in range(w):
-                acc += wb[_u(r * w + c)] * yr * xfl[_u(k * w + c)]
-        out[k] = acc
+                acc += wfl[_u(lo + r * w + c)] * yr * dx[_u(c)]
+        xy = acc / sk
+        if (x2 * y2 - xy * xy) < 1.0 / 144.0:
+            x2 = x2 + 1.0 / 12.0
+            y2 = y2 + 1.0 / 12.0
+        half = 0.5 * (x2 + y2)
+        hd = 0.5 * (x2 - y2)
+        root = math.sqrt(hd * hd + xy * xy)
+        ok = (sk > 0.0) & ((half - half) == 0.0)
+        va = half + root
+        vb = half - root
+        a[k] = math.sqrt(va if (va >= 0.0 or va != va) else 0.0) if ok else np.nan
+        b[k] = math.sqrt(vb if (vb >= 0.0 or vb != vb) else 0.0) if ok else np.nan
+        p[k] = 2.0 * xy
+        q[k] = x2 - y2
+        nok[k] = not ok
+        err[k] = math.sqrt(var[k])
+        ak = fa[k]
+        bk = fb[k]
+        fwhm[k] = fk * math.sqrt(0.5 * (ak * ak + bk * bk))
+        ell[k] = 1.0 - bk / ak
+        ek = fe[k]
+        snr[k] = fl[k] / ek if ek > 0.0 else np.nan
