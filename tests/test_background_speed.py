@@ -609,3 +609,196 @@ def test_upsample_equals_cv2(ny, nx, box, h, w):
     _close(bgmod._upsample(mesh, (h, w), box), ref, 1e-13)
     floor = float(np.median(ref))
     _close(bgmod._upsample(mesh, (h, w), box, floor), np.maximum(ref, floor), 1e-13)
+
+
+# ------------------------------------------- bit identity with the round-4 start
+#: the commit whose background code the one-call fast paths (sample_runs,
+#: mesh_stats) must reproduce bit for bit
+ROUND4 = "22b7d57"
+
+
+@pytest.fixture(scope="module")
+def round4():
+    """estimate_background of commit ROUND4, running that commit's kernel module
+    (written to a fixed temporary directory, rewritten only when it differs, so
+    numba's on-disk cache of it is reused by later runs)."""
+    import importlib.util
+    import subprocess
+    import sys
+    import tempfile
+    import types
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+
+    def show(path):
+        try:
+            return subprocess.run(
+                ["git", "show", f"{ROUND4}:{path}"],
+                cwd=root,
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout
+        except (OSError, subprocess.CalledProcessError):
+            pytest.skip(f"commit {ROUND4} is not available (shallow clone?)")
+
+    d = Path(tempfile.gettempdir()) / f"spotcli_bg_oracle_{ROUND4}"
+    d.mkdir(exist_ok=True)
+    kpath = d / "bg_oracle_kernels.py"
+    ksrc = show("spotcli/detect/_bg_kernels.py")
+    if not kpath.exists() or kpath.read_text() != ksrc:
+        kpath.write_text(ksrc)
+    spec = importlib.util.spec_from_file_location("bg_oracle_kernels", kpath)
+    k = importlib.util.module_from_spec(spec)
+    sys.modules["bg_oracle_kernels"] = k
+    spec.loader.exec_module(k)
+    src = show("spotcli/detect/background.py")
+    src = src.replace(
+        'jit.kernels("spotcli.detect._bg_kernels")', 'jit.kernels("bg_oracle_kernels")'
+    )
+    assert '"bg_oracle_kernels"' in src
+    g = types.ModuleType("bg_oracle_background")
+    g.__file__ = str(d / "bg_oracle_background.py")
+    sys.modules[g.__name__] = g  # the dataclass looks its module up
+    exec(compile(src, g.__file__, "exec"), g.__dict__)
+    yield g
+    sys.modules.pop("bg_oracle_kernels", None)
+    sys.modules.pop(g.__name__, None)
+
+
+def _bits(x):
+    a = np.asarray(x, dtype=np.float64)
+    return a.shape, a.tobytes()
+
+
+def _identical(a, b):
+    if isinstance(b, str):
+        assert a == b
+        return
+    assert (a.mode, _bits(a.step)) == (b.mode, _bits(b.step))
+    for f in ("global_level", "global_rms", "level", "rms"):
+        assert _bits(getattr(a, f)) == _bits(getattr(b, f)), f
+        assert np.ndim(getattr(a, f)) == np.ndim(getattr(b, f)), f
+
+
+def _extra_frames():
+    """Frames beyond FRAMES for the bit-identity test: the benchmark's kind at full
+    size, -0.0 pixels, values near the one-call histogram's limits (span 2**17,
+    magnitude 2**31), integer data with a bool mask given as uint8, huge and
+    denormal magnitudes, a frame with one non-integer pixel off the sample grid."""
+    rng = np.random.default_rng(77)
+    out = []
+    sh = (1024, 1024)
+    img = expose(100.0 + _spots(sh, 400, rng), Camera(1.0, 5.0, 100.0), rng, bit_depth=16)
+    out.append(("bench_1024", img.astype(np.float64), None))
+    out.append(("bench_1024_uint16", img.astype(np.uint16), None))
+    m = rng.random(sh) < 0.02
+    out.append(("bench_1024_mask", img.astype(np.float64), m))
+    nanimg = img.astype(np.float64)
+    nanimg[rng.random(sh) < 0.01] = np.nan
+    nanimg[5, 7] = np.inf
+    out.append(("bench_1024_nan", nanimg, None))
+    sh = (256, 300)
+    z = np.round(rng.normal(0.0, 2.0, sh))
+    z[z == 0] = -0.0
+    out.append(("negative_zero", z, None))
+    span = np.round(rng.normal(500.0, 4.0, sh))
+    span[0, 0] = 500.0 + 2**17 - 1  # span just below / at the histogram's limit
+    out.append(("span_below", span.copy(), None))
+    span[0, 0] = 500.0 + 2**17
+    out.append(("span_at", span.copy(), None))
+    big = np.round(rng.normal(2.0**31 - 100, 3.0, sh))
+    out.append(("near_2_31", big, None))
+    over = big.copy()
+    over[0, 0] = 2.0**31
+    out.append(("at_2_31", over, None))
+    neg = -np.round(rng.normal(2.0**31 - 100, 3.0, sh))
+    out.append(("near_minus_2_31", neg, None))
+    out.append(("huge", np.round(rng.normal(100, 5, sh)) * 1e300, None))
+    out.append(("denormal", np.round(rng.normal(100, 5, sh)) * 1e-310, None))
+    frac = np.round(rng.normal(100, 5, sh))
+    frac[1, 1] += 0.5  # off the 2-strided sample grid: the mesh falls back to float cells
+    out.append(("one_fraction", frac, None))
+    frac2 = np.round(rng.normal(100, 5, sh))
+    frac2[0, 0] += 0.5  # in the sample: the former path throughout
+    out.append(("fraction_in_sample", frac2, None))
+    out.append(
+        ("mask_uint8", np.round(rng.normal(100, 5, sh)), (rng.random(sh) < 0.1).astype(np.uint8))
+    )
+    out.append(("f_contig_int", np.asfortranarray(np.round(rng.normal(50, 3, sh))), None))
+    allbad = np.round(rng.normal(100, 5, sh))
+    out.append(("all_masked", allbad, np.ones(sh, bool)))
+    out.append(("all_nan", np.full(sh, np.nan), None))
+    out.append(("two_values_int", np.where(rng.random(sh) < 0.3, 10.0, 11.0), None))
+    yy, xx = np.mgrid[0 : sh[0], 0 : sh[1]]
+    g = expose(300.0 + 80.0 * xx / sh[1], Camera(1.0, 3.0, 100.0), rng, bit_depth=16)
+    out.append(("gradient_int_auto", g, None))
+    gb = g.copy()
+    gb[:70, :70] = np.nan  # whole coarse boxes invalid: the fill path after mesh_stats
+    out.append(("gradient_boxes_invalid", gb, None))
+    return out
+
+
+IDENTITY_FRAMES = FRAMES + _extra_frames()
+IDENTITY_CASES = [
+    (name, mode, box, filt)
+    for name, _, _ in IDENTITY_FRAMES
+    for mode, box, filt in (
+        ("global", 64, 3),
+        ("auto", 64, 3),
+        ("auto", 128, 5),
+        ("auto", 64, 1),
+        ("auto", 64, 9),
+        ("mesh", 64, 3),
+        ("auto", 30, 1),
+    )
+]
+
+
+@pytest.mark.parametrize("name,mode,box,filt", IDENTITY_CASES)
+def test_bit_identical_to_round4(round4, name, mode, box, filt):
+    """Every Background field bit for bit as commit ROUND4 computed it."""
+    img, bad = next((i, b) for n, i, b in IDENTITY_FRAMES if n == name)
+    if img.size > 300_000 and (mode, box, filt) not in (("global", 64, 3), ("auto", 64, 3)):
+        pytest.skip("large frame: the default settings only")
+    new = _run(new_estimate_background, img, bad, mode, box, filt)
+    old = _run(round4.estimate_background, img, bad, mode, box, filt)
+    _identical(new, old)
+
+
+def test_fast_paths_taken():
+    """The identity test reaches the one-call paths: sample_runs for integer frames
+    (with and without the coarse keys), mesh_stats for the coarse mesh."""
+    k = bgmod._kernels()
+    calls = []
+    real = bgmod._KERNELS
+
+    class Spy:
+        def __getattr__(self, name):
+            f = getattr(k, name)
+            if callable(f) and name in ("sample_runs", "mesh_stats", "int_runs"):
+
+                def w(*a):
+                    r = f(*a)
+                    calls.append((name, r[{"sample_runs": 0, "mesh_stats": 4}.get(name, 2)]))
+                    return r
+
+                return w
+            return f
+
+    bgmod._KERNELS = Spy()
+    try:
+        img = next(i for n, i, b in IDENTITY_FRAMES if n == "bench_1024")
+        assert new_estimate_background(img, None, "auto").mode == "global"
+        assert calls == [("sample_runs", 1), ("mesh_stats", True)]
+        calls.clear()
+        g = next(i for n, i, b in IDENTITY_FRAMES if n == "gradient_int_auto")
+        assert new_estimate_background(g, None, "auto").mode == "mesh"
+        assert [c[0] for c in calls] == ["sample_runs", "mesh_stats", "mesh_stats"]
+        calls.clear()
+        f = next(i for n, i, b in IDENTITY_FRAMES if n == "fraction_in_sample")
+        new_estimate_background(f, None, "global")
+        assert calls[0] == ("sample_runs", 0)
+    finally:
+        bgmod._KERNELS = real

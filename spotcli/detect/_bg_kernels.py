@@ -573,3 +573,144 @@ def sorted_runs(s):
             c[j] = 0
         c[j] += 1
     return u, c
+
+
+#: integer samples spanning fewer values than this are counted by :func:`sample_runs`
+SPAN = 1 << 17
+
+
+@njit(cache=True)
+def sample_runs(flat, bad, has_bad, hist, tab, sub, sbad, has_sbad, b, ny, nx, keys):
+    """background's global estimate of an integer-valued sample in one call: the
+    finite (and, with ``has_bad``, not ``bad``) values of ``flat`` counted into
+    ``hist`` (SPAN·4 int32, zero on entry and on return; four interleaved counters
+    per value), their runs (those of the former compact + int_runs), quant_step,
+    clip_points and stats_runs. With ``ny`` > 0 also :func:`box_keys` of ``sub``
+    (base: the sample minimum) into ``keys``.
+
+    Returns (status, n, vmin, q, lo, hi, level, sigma, keys_ok); status 1 for that
+    result, 0 when a valid value is not an integer of magnitude < 2**31, the values
+    span >= SPAN or there are < 2 distinct values (then the former path runs)."""
+    m = flat.size
+    cnt = 0
+    fail = 0
+    kmin = np.int64(2**62)
+    kmax = np.int64(-(2**62))
+    for i in range(m):  # branch-free: vectorised
+        x = flat[i]
+        valid = np.isfinite(x) and not (has_bad and bad[i])
+        small = abs(x) < 2.0**31
+        k = np.int64(x if small else 0.0)
+        fail |= valid and (not small or k != x)
+        kmin = min(kmin, k if valid else np.int64(2**62))
+        kmax = max(kmax, k if valid else np.int64(-(2**62)))
+        cnt += valid
+    nan = np.nan
+    if fail or cnt == 0 or kmax - kmin >= SPAN:
+        return 0, cnt, nan, nan, nan, nan, nan, nan, False
+    ku = np.uint64(kmin)
+    four = np.uint64(4)
+    if cnt == m:
+        m4 = m - m % 4
+        for i in range(0, m4, 4):
+            hist[(np.uint64(np.int64(flat[i])) - ku) * four] += 1
+            hist[(np.uint64(np.int64(flat[i + 1])) - ku) * four + np.uint64(1)] += 1
+            hist[(np.uint64(np.int64(flat[i + 2])) - ku) * four + np.uint64(2)] += 1
+            hist[(np.uint64(np.int64(flat[i + 3])) - ku) * four + np.uint64(3)] += 1
+        for i in range(m4, m):
+            hist[(np.uint64(np.int64(flat[i])) - ku) * four] += 1
+    else:
+        j = 0
+        for i in range(m):
+            x = flat[i]
+            if np.isfinite(x) and not (has_bad and bad[i]):
+                hist[(np.uint64(np.int64(x)) - ku) * four + np.uint64(j & 3)] += 1
+                j += 1
+    nb = kmax - kmin + 1
+    u = np.empty(nb)
+    c = np.empty(nb, np.int64)
+    nu = 0
+    for bb in range(nb):
+        o = 4 * bb
+        s = hist[o] + hist[o + 1] + hist[o + 2] + hist[o + 3]
+        hist[o] = 0
+        hist[o + 1] = 0
+        hist[o + 2] = 0
+        hist[o + 3] = 0
+        u[nu] = float(kmin + bb)
+        c[nu] = s
+        nu += s > 0
+    if nu < 2:
+        return 0, cnt, nan, nan, nan, nan, nan, nan, False
+    u = u[:nu]
+    c = c[:nu]
+    q = quant_step(u)
+    lo, hi = -np.inf, np.inf
+    if c[0] > c[1] and c[0] > 0.01 * cnt:
+        lo = u[0]
+    if c[nu - 1] > c[nu - 2] and c[nu - 1] > 0.001 * cnt:
+        hi = u[nu - 1]
+    cum = np.cumsum(c)
+    level, sig = stats_runs(u, c, cum, nu, cnt - 1, q, lo, hi, tab)
+    ok = False
+    if ny > 0:
+        ok = box_keys(sub, sbad, has_sbad, b, ny, nx, u[0], keys)
+    return 1, cnt, u[0], q, lo, hi, level, sig, ok
+
+
+@njit(cache=True)
+def mesh_stats(s, base, q, clip_lo, clip_hi, tab, ny, nx, size, gmed, dev):
+    """:func:`stats_rows_keys` of the row-sorted keys ``s`` as an (ny, nx) mesh and,
+    when every box is valid (finite, σ > 0), the ``size``×``size`` median-filtered
+    mesh (size <= 1: unfiltered) and :func:`smooth_gradient` of it (``dev``: min_dev,
+    fraction, max_dev). Returns (level, σ, filtered level, filtered σ, all valid,
+    gradient); the last three are only meaningful when all boxes are valid."""
+    m, k = s.shape
+    level = np.empty((ny, nx))
+    sig = np.empty((ny, nx))
+    lf = level.reshape(-1)
+    sf = sig.reshape(-1)
+    u = np.empty(k + 1)
+    c = np.empty(k + 1, np.int64)
+    cum = np.empty(k + 1, np.int64)
+    good = True
+    for i in range(m):
+        row = s[i]
+        # valid keys: those before the first INVALID (sorted last)
+        lo = 0
+        nn = k
+        while nn > 1:
+            half = nn >> 1
+            lo = lo + half if row[lo + half - 1] != INVALID else lo
+            nn -= half
+        nv = lo + (1 if (k > 0 and row[lo] != INVALID) else 0)
+        # runs without a branch per sample: slot nu holds the current run's end
+        nu = 0
+        prev = row[0] if nv > 0 else 0
+        for t in range(nv):
+            v = row[t]
+            nu += v != prev
+            u[nu] = v
+            cum[nu] = t + 1
+            prev = v
+        nu += nv > 0
+        p = 0
+        for j in range(nu):
+            u[j] = base + u[j]
+            c[j] = cum[j] - p
+            p = cum[j]
+        a, g = stats_runs(u, c, cum, nu, k - 1, q, clip_lo, clip_hi, tab)
+        lf[i] = a
+        sf[i] = g
+        good = good and np.isfinite(a) and np.isfinite(g) and g > 0
+    grad = False
+    if not good:
+        return level, sig, level, sig, False, False
+    if size > 1:
+        fl = median_nearest(level, size)
+        fs = median_nearest(sig, size)
+    else:
+        fl = level.copy()
+        fs = sig.copy()
+    grad = smooth_gradient(fl, fs, gmed, dev[0], dev[1], dev[2])
+    return level, sig, fl, fs, True, grad

@@ -70,6 +70,7 @@ convention) and frames with 3 % hot/dead pixels.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,6 +78,7 @@ import numpy as np
 MAX_SAMPLES = 1 << 17
 _Z1 = -1.0  # Φ⁻¹(p1) of the unclipped quantile pair
 _MIN_PIX = 16
+_SPAN = 1 << 17  #: _bg_kernels.SPAN (values the one-call histogram counts)
 
 
 @dataclass
@@ -153,7 +155,7 @@ def _kernels():
         k = jit.kernels("spotcli.detect._bg_kernels")
         names = ("compact", "int_runs", "box_cells", "median_nearest", "smooth_gradient")
         names += ("box_keys", "stats_runs", "stats_rows", "stats_rows_keys", "upsample")
-        names += ("quant_step", "sorted_runs")
+        names += ("quant_step", "sorted_runs", "sample_runs", "mesh_stats")
         jit.announce("background", *(getattr(k, n) for n in names))
         _KERNELS = k
     return _KERNELS
@@ -322,23 +324,33 @@ def estimate_background(
     a frame with no usable pixels. ``global_rms == 0`` only for a constant frame."""
     if mode not in ("global", "mesh", "auto"):
         raise ValueError(f"background mode must be 'global', 'mesh' or 'auto', got '{mode}'")
-    vals, vmin, vmax = _subsample(img, bad)
-    if vals.size == 0:
-        raise ValueError("frame has no finite pixels")
-    if vmin == vmax:
-        v = float(vals[0])
-        return Background(v, 0.0, mode, v, 0.0)
-    ok = int_grid = False
-    if vmax - vmin < _MAX_BINS and max(-vmin, vmax) < 2.0**52:
-        # integer data (camera frames): the runs of the sorted sample from a histogram
-        u, c, ok = _kernels().int_runs(vals, vmin, int(vmax - vmin) + 1)
-        int_grid = ok
-    if not ok:  # one sort for the step, the clip points and the quantiles
-        u, c = _kernels().sorted_runs(np.sort(vals))
-    q = quant_step(vals, u)
-    lo, hi = clip_points(vals, (u, c))
-    gmed, grms = _runs_stats(u, c, q, lo, hi)
+    coarse = mode == "auto" and 64 <= box <= max(img.shape) and box % 4 == 0
+    fast = _frame_runs(img, bad, box if coarse else 0)
+    vals = None
+    if fast is not None:  # integer float64 frame: one kernel pass (same runs)
+        vmin, q, lo, hi, gmed, grms, keys4 = fast
+        int_grid = True
+    else:
+        keys4 = None
+        vals, vmin, vmax = _subsample(img, bad)
+        if vals.size == 0:
+            raise ValueError("frame has no finite pixels")
+        if vmin == vmax:
+            v = float(vals[0])
+            return Background(v, 0.0, mode, v, 0.0)
+        ok = int_grid = False
+        if vmax - vmin < _MAX_BINS and max(-vmin, vmax) < 2.0**52:
+            # integer data (camera frames): the runs of the sorted sample from a histogram
+            u, c, ok = _kernels().int_runs(vals, vmin, int(vmax - vmin) + 1)
+            int_grid = ok
+        if not ok:  # one sort for the step, the clip points and the quantiles
+            u, c = _kernels().sorted_runs(np.sort(vals))
+        q = quant_step(vals, u)
+        lo, hi = clip_points(vals, (u, c))
+        gmed, grms = _runs_stats(u, c, q, lo, hi)
     if not np.isfinite(grms) or grms <= 0:
+        if vals is None:
+            vals = _subsample(img, bad)[0]
         grms = float(np.hypot(np.std(vals), q / np.sqrt(12.0)))
         gmed = float(np.mean(vals)) if not np.isfinite(gmed) else gmed
     if mode == "global":
@@ -348,12 +360,22 @@ def estimate_background(
     if box < 4:
         raise ValueError(f"background box size must be at least 4 px, got {box}")
 
-    def mesh(step=None):
-        keys = _box_keys(img, bad, box, step, vmin) if int_grid else None
+    def mesh(step=None, keys=None):
+        """(filtered level mesh, filtered σ mesh, gradient decision or None)."""
+        if keys is None and int_grid:
+            keys = _box_keys(img, bad, box, step, vmin)
         if keys is not None:  # integer data: int32 keys sort faster than float64
             keys, ny, nx = keys
             keys.sort(axis=1)  # invalid last
-            med, sig = _kernels().stats_rows_keys(keys, vmin, q, lo, hi, _tab())
+            if filter_size <= 7:
+                dev = np.array([AUTO_MIN_DEV, AUTO_FRACTION, AUTO_MAX_DEV])
+                med, sig, fmed, fsig, good, grad = _kernels().mesh_stats(
+                    keys, vmin, q, lo, hi, _tab(), ny, nx, int(filter_size), gmed, dev
+                )
+                if good:  # every box valid: nothing to fill, filtered in the kernel
+                    return fmed, fsig, bool(grad)
+            else:
+                med, sig = _kernels().stats_rows_keys(keys, vmin, q, lo, hi, _tab())
         else:
             cells, ny, nx = _box_cells(img, bad, box, step)
             cells.sort(axis=1)  # NaN last
@@ -364,22 +386,71 @@ def estimate_background(
         sig = _fill(sig, ok, grms)
         if filter_size > 1:
             med, sig = _median(med, filter_size), _median(sig, filter_size)
-        return med, sig
+        return med, sig, None
+
+    def gradient(med, sig, grad):
+        return _smooth_gradient(med, sig, gmed) if grad is None else grad
 
     if mode == "auto" and box >= 64 and box % 4 == 0:
         # The choice first on every 4th pixel (256 samples per 64-px box, a quarter
         # of the cost): a flat frame stays global at once; a gradient is confirmed on
         # the full mesh below (so a mesh is only used where it always was).
-        if not _smooth_gradient(*mesh(4), gmed):
+        if not gradient(*mesh(4, keys4)):
             return Background(gmed, grms, "global", gmed, grms, q)
-    med, sig = mesh()
-    if mode == "auto" and not _smooth_gradient(med, sig, gmed):
+    med, sig, grad = mesh()
+    if mode == "auto" and not gradient(med, sig, grad):
         return Background(gmed, grms, "global", gmed, grms, q)
     h, w = img.shape
     level = _upsample(med, (h, w), box)
     floor = max(float(sig.min()), q / np.sqrt(12.0))
     rms = _upsample(sig, (h, w), box, floor)
     return Background(level, rms, "mesh", float(np.median(med)), float(np.median(sig)), q)
+
+
+_LOCAL = threading.local()
+_NO_KEYS = np.zeros((1, 1), np.int32)
+_NO_SUB = np.zeros((1, 1))
+
+
+def _frame_runs(img, bad, box: int):
+    """The global estimate's inputs from one :func:`_bg_kernels.sample_runs` call:
+    (sample minimum, q, clip_lo, clip_hi, level, σ, the coarse mesh's int32 keys
+    (keys, ny, nx) of ``box``-px boxes on every 4th pixel for ``box`` > 0, or None),
+    or None when the kernel does not apply (not integer data spanning < SPAN
+    values, fewer than 2 distinct values): then the former passes run."""
+    if _MAX_BINS < _SPAN or img.ndim != 2:
+        return None
+    hist = getattr(_LOCAL, "hist", None)
+    if hist is None:  # zero between calls: the kernel clears the bins it used
+        hist = _LOCAL.hist = np.zeros(4 * _SPAN, np.int32)
+    step = max(1, int(np.ceil(np.sqrt(img.size / MAX_SAMPLES))))
+    buf, sb = _strided(img, bad, step, "bg_sample")
+    has = sb is not None
+    sub, csb, b, ny, nx = _NO_SUB, None, 0, 0, 0
+    keys = _NO_KEYS
+    if box:
+        from spotcli.detect.components import scratch
+
+        sub, csb, b, ny, nx = _box_grid(img, bad, box, 4)
+        keys = scratch("bg_keys", (ny * nx, b * b), np.int32)
+    hasc = csb is not None
+    st, n, vmin, q, lo, hi, level, sig, kok = _kernels().sample_runs(
+        buf.reshape(-1),
+        sb.reshape(-1) if has else _NO_MASK[0],
+        has,
+        hist,
+        _tab(),
+        sub,
+        csb if hasc else _NO_MASK,
+        hasc,
+        b,
+        ny,
+        nx,
+        keys,
+    )
+    if not st:
+        return None
+    return vmin, q, lo, hi, level, sig, ((keys, ny, nx) if kok else None)
 
 
 #: ``auto``: the mesh is used when more than ``AUTO_FRACTION`` of the boxes deviate
