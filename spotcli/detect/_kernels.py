@@ -156,34 +156,145 @@ _ABS = np.uint64(0x7FFFFFFFFFFFFFFF)
 
 
 @njit(cache=True)
+def _filter_px(a, b, d, lvl, cl, c, cr):
+    """One pixel of :func:`_smooth_row` (columns ``cl``, ``c``, ``cr``): the same
+    products summed in the same order."""
+    k0, k1, k2 = 1.0 / 16.0, 2.0 / 16.0, 4.0 / 16.0
+    return (
+        k0 * (a[cl] - lvl)
+        + k1 * (a[c] - lvl)
+        + k0 * (a[cr] - lvl)
+        + k1 * (b[cl] - lvl)
+        + k2 * (b[c] - lvl)
+        + k1 * (b[cr] - lvl)
+        + k0 * (d[cl] - lvl)
+        + k1 * (d[c] - lvl)
+        + k0 * (d[cr] - lvl)
+    )
+
+
+@njit(cache=True)
+def _row_sums(x, out):
+    """``out[c]`` = x[c-1] + x[c+1] + 2·x[c] (reflected at the ends); returns the
+    largest ``|x|`` bit pattern."""
+    w = x.size
+    xu = x.view(np.uint64)
+    m = max(xu[0] & _ABS, xu[w - 1] & _ABS)
+    if w == 1:
+        out[0] = (x[0] + x[0]) + (x[0] + x[0])
+        return m
+    out[0] = (x[0] + x[1]) + (x[0] + x[0])
+    for c in range(1, w - 1):
+        m = max(m, xu[c] & _ABS)
+        out[c] = (x[c - 1] + x[c + 1]) + (x[c] + x[c])
+    out[w - 1] = (x[w - 2] + x[w - 1]) + (x[w - 1] + x[w - 1])
+    return m
+
+
+@njit(cache=True)
 def smooth_threshold(img, lvl, t, idx, val, raw):
     """:func:`smooth_subtract` and ``> t`` in one pass, without the filtered frame:
     the flat indices (raster order), filtered values and raw values of the pixels
     above ``t`` go to ``idx``, ``val``, ``raw`` (as many as fit). Returns their
     number (all of them, also those that did not fit) and the largest ``|value|``
-    bit pattern of ``img`` (>= 0x7FF0... when a pixel is not finite). Same
-    arithmetic as :func:`smooth_subtract`."""
+    bit pattern of ``img`` (>= 0x7FF0... when a pixel is not finite).
+
+    A cheap bound first: 16× the filter of the raw values as separable sums
+    (row sums, then rows r-1 + r+1 + 2·r); only 8-pixel words with a pixel whose
+    bound reaches ``16(t + lvl)`` minus an error margin (2^-40 of the magnitudes,
+    far above both sums' rounding) get the exact filter, with
+    :func:`smooth_subtract`'s arithmetic. Rows with magnitudes above 1e300 (or not
+    finite) take the exact filter everywhere (docs/detection.md, Speed)."""
     h, w = img.shape
     cap = idx.size
-    row = np.empty(w, np.float64)
+    hr = np.empty((3, w))  # row sums of rows r-1, r, r+1 (ring)
+    rm = np.zeros(3, np.uint64)  # their largest |value| bits
+    bits = np.empty(1, np.uint64)
+    fbits = bits.view(np.float64)
+    nw = (w + 7) // 8
+    flg = np.zeros(8 * nw, np.uint8)
+    fu = flg.view(np.uint64)
+    wl = np.empty(nw, np.int64)
+    ex = np.empty(8)
+    k0, k1, k2 = 1.0 / 16.0, 2.0 / 16.0, 4.0 / 16.0
     n = 0
     mx = np.uint64(0)
+    rm[0] = _row_sums(img[0], hr[0])
     for r in range(h):
-        a = img[r - 1 if r > 0 else 0]
+        rn = r + 1 if r < h - 1 else h - 1
+        ra = r - 1 if r > 0 else 0
+        a = img[ra]
         b = img[r]
-        d = img[r + 1 if r < h - 1 else h - 1]
-        bu = b.view(np.uint64)
-        for c in range(w):
-            x = bu[c] & _ABS
-            mx = max(x, mx)
-        _smooth_row(a, b, d, lvl, row)
-        for c in range(w):
-            if row[c] > t:
-                if n < cap:
-                    idx[n] = r * w + c
-                    val[n] = row[c]
-                    raw[n] = b[c]
-                n += 1
+        d = img[rn]
+        ha, hb, hd = hr[ra % 3], hr[r % 3], hr[rn % 3]
+        mr = rm[r % 3]
+        mx = max(mx, mr)
+        if r < h - 1:
+            du = d.view(np.uint64)
+            m = np.uint64(0)
+            for c in range(w):
+                m = max(m, du[c] & _ABS)
+            rm[rn % 3] = m
+        bits[0] = max(max(rm[ra % 3], mr), rm[rn % 3])
+        lim = fbits[0] + abs(lvl) + abs(t)
+        if lim <= 1e300:
+            t16 = 16.0 * (t + lvl) - 16.0 * (lim * 2.0**-40 + 1e-300)
+            if r < h - 1:  # the next row's sums and this row's bound in one loop
+                if w == 1:
+                    hd[0] = (d[0] + d[0]) + (d[0] + d[0])
+                else:
+                    hd[0] = (d[0] + d[1]) + (d[0] + d[0])
+                    hd[w - 1] = (d[w - 2] + d[w - 1]) + (d[w - 1] + d[w - 1])
+                flg[0] = ((ha[0] + hd[0]) + (hb[0] + hb[0])) > t16
+                flg[w - 1] = ((ha[w - 1] + hd[w - 1]) + (hb[w - 1] + hb[w - 1])) > t16
+                for c in range(1, w - 1):
+                    hv = (d[c - 1] + d[c + 1]) + (d[c] + d[c])
+                    hd[c] = hv
+                    flg[c] = ((ha[c] + hv) + (hb[c] + hb[c])) > t16
+            else:
+                for c in range(w):
+                    flg[c] = ((ha[c] + hd[c]) + (hb[c] + hb[c])) > t16
+        else:
+            if r < h - 1:
+                _row_sums(d, hd)
+            flg[:w] = 1
+        nf = 0
+        for j in range(nw):  # the flagged words, without a branch per word
+            wl[nf] = j
+            nf += fu[j] != 0
+        for q in range(nf):
+            c0 = 8 * wl[q]
+            if c0 >= 1 and c0 + 9 <= w and n + 8 <= cap:
+                for i in range(8):
+                    c = c0 + i
+                    ex[i] = (
+                        k0 * (a[c - 1] - lvl)
+                        + k1 * (a[c] - lvl)
+                        + k0 * (a[c + 1] - lvl)
+                        + k1 * (b[c - 1] - lvl)
+                        + k2 * (b[c] - lvl)
+                        + k1 * (b[c + 1] - lvl)
+                        + k0 * (d[c - 1] - lvl)
+                        + k1 * (d[c] - lvl)
+                        + k0 * (d[c + 1] - lvl)
+                    )
+                for i in range(8):  # written always, kept if above
+                    f = ex[i]
+                    idx[n] = r * w + c0 + i
+                    val[n] = f
+                    raw[n] = b[c0 + i]
+                    n += f > t
+            else:
+                for c in range(c0, min(c0 + 8, w)):
+                    cl = c - 1 if c > 0 else 0
+                    cr = c + 1 if c < w - 1 else w - 1
+                    f = _filter_px(a, b, d, lvl, cl, c, cr)
+                    if f > t:
+                        if n < cap:
+                            idx[n] = r * w + c
+                            val[n] = f
+                            raw[n] = b[c]
+                        n += 1
     return n, mx
 
 
