@@ -292,12 +292,13 @@ def test_kernel_sums_match_numpy():
         d[rng.random(d.shape) < 0.3] = 0.0
         ones = np.ones((m, h, w), bool)
         bg = rng.standard_normal(m)
-        s_out = np.empty_like(d)
-        m_out = np.empty((m, h, w), bool)
+        s_out = np.zeros_like(d)
+        m_out = np.ones((m, h, w), bool)
+        full = np.empty(m, bool)
         tot, colp, rowp = np.empty(m), np.empty((m, w)), np.empty((m, h))
-        k.cg_sums(d, ones, ones, False, bg, s_out, m_out, tot, colp, rowp)
+        k.cg_sums(d, ones, ones, False, bg, s_out, m_out, full, tot, colp, rowp)
+        assert full.all() and not s_out.any()  # full windows: s = d - bg, not stored
         sub = d - bg[:, None, None]
-        same_array(s_out, sub)
         same_array(tot, sub.sum(axis=(1, 2)))
         same_array(colp, sub.sum(axis=1))
         same_array(rowp, sub.sum(axis=2))

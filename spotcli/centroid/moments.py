@@ -119,13 +119,15 @@ def cg(batch):
     has_o = batch.others is not None
     # isolated() and subtracted() in one pass, with the sums below (same values)
     oth = batch.others if has_o else m
-    k.cg_sums(batch.data, batch.mask, oth, has_o, batch.background, s, m, tot, colp, rowp)
+    full = np.empty(n, np.bool_)
+    args = (batch.data, batch.background, full, s, m)
+    k.cg_sums(batch.data, batch.mask, oth, has_o, batch.background, s, m, full, tot, colp, rowp)
     qx = colp @ np.arange(wd, dtype=np.float64)  # numpy's BLAS order, as _cg_numpy
     qy = rowp @ np.arange(h, dtype=np.float64)
     x, y, err_x, err_y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     flag = np.empty(n, np.int64)
     gain = float(batch.camera.gain)
-    k.cg_finish(tot, qx, qy, batch.x0, batch.y0, s, m, batch.noise, gain, x, y, err_x, err_y, flag)
+    k.cg_finish(tot, qx, qy, batch.x0, batch.y0, *args, batch.noise, gain, x, y, err_x, err_y, flag)
     return {"x": x, "y": y, "flag": flag, "flux": tot, "err_x": err_x, "err_y": err_y}
 
 

@@ -439,11 +439,13 @@ def window_pairs(px, py, half):
 
 
 @njit(cache=True, error_model="numpy")
-def cg_sums(data, mask, others, has_others, bg, s_out, m_out, tot, colp, rowp):
+def cg_sums(data, mask, others, has_others, bg, s_out, m_out, full, tot, colp, rowp):
     """The centre of gravity's pass over a batch: ``moments.isolated`` (pixels of
     other spots masked; a masked pixel with >= 3 valid edge neighbours takes their
-    mean) and the background-subtracted pixels ``s_out`` (0 off ``m_out``, the
-    isolated mask), with their sums (:func:`_sums`)."""
+    mean) and the background-subtracted pixels ``s`` (0 off ``m``, the isolated
+    mask), with their sums (:func:`_sums`). ``full[k]``: every pixel of window ``k``
+    valid and its own (``s = data - bg``, ``m`` True); ``s_out``, ``m_out`` are
+    written only for the other windows (less memory traffic)."""
     n, h, w = data.shape
     npx = h * w
     dfl = data.reshape(-1)
@@ -453,20 +455,31 @@ def cg_sums(data, mask, others, has_others, bg, s_out, m_out, tot, colp, rowp):
     vfl = m_out.reshape(-1)
     cfl = colp.reshape(-1)
     rfl = rowp.reshape(-1)
+    sb = np.empty(npx)
     for k in range(n):
         lo = k * npx
         b = bg[k]
-        full = True
+        f = True
+        for i in range(lo, lo + npx):
+            iu = _u(i)
+            v = mfl[iu]
+            if has_others:
+                v = v & (not ofl[iu])
+            f &= v
+        full[k] = f
+        if f:
+            for i in range(npx):
+                sb[_u(i)] = dfl[_u(lo + i)] - b
+            tot[k] = _sums(sb, 0, h, w, cfl, k * w, rfl, k * h)
+            continue
         for i in range(lo, lo + npx):
             iu = _u(i)
             v = mfl[iu]
             if has_others:
                 v = v & (not ofl[iu])
             vfl[iu] = v
-            full &= v
             sfl[iu] = dfl[iu] - b if v else 0.0
-        if not full:
-            _fill(dfl, vfl, ofl, has_others, b, lo, h, w, sfl)
+        _fill(dfl, vfl, ofl, has_others, b, lo, h, w, sfl)
         tot[k] = _sums(sfl, lo, h, w, cfl, k * w, rfl, k * h)
 
 
@@ -508,15 +521,17 @@ def _fill(d, v, o, has_others, b, lo, h, w, s):
 
 
 @njit(cache=True, error_model="numpy")
-def cg_finish(tot, qx, qy, x0, y0, s, m, noise, gain, x, y, ex, ey, flag):
+def cg_finish(tot, qx, qy, x0, y0, data, bg, full, s, m, noise, gain, x, y, ex, ey, flag):
     """The rest of ``moments.cg`` after :func:`cg_sums` and the profiles' dot products
     ``qx = colp @ c``, ``qy = rowp @ r`` (numpy's BLAS, kept in numpy): ``x, y`` (frame
     coordinates, NaN and ``FAILED`` where ``tot <= 0``) and ``err_x, err_y`` =
     ``sqrt(Σ g·dx²)``, ``sqrt(Σ g·dy²)`` (numpy's pairwise order) with
-    ``g = (m · (noise² + max(s, 0) / gain)) / tot²``."""
+    ``g = (m · (noise² + max(s, 0) / gain)) / tot²`` (``s``, ``m`` of :func:`cg_sums`,
+    recomputed as ``data - bg``, True where ``full``)."""
     n, h, w = s.shape
     npx = h * w
     unit = gain == 1.0  # x / 1.0 == x exactly: no division
+    dfl = data.reshape(-1)
     sfl = s.reshape(-1)
     mfl = m.reshape(-1)
     gx = np.empty(npx)
@@ -544,16 +559,28 @@ def cg_finish(tot, qx, qy, x0, y0, s, m, noise, gain, x, y, ex, ey, flag):
         lo = k * npx
         nz2 = noise[k] * noise[k]
         tk = t * t
-        for r in range(h):
-            yr = dyy[_u(r)]
-            for c in range(w):
-                i = r * w + c
-                v = sfl[_u(lo + i)]
-                cl = v if (v > 0.0 or v != v) else 0.0
-                mf = 1.0 if mfl[_u(lo + i)] else 0.0
-                g = (mf * (nz2 + (cl if unit else cl / gain))) / tk
-                gx[_u(i)] = g * dxx[_u(c)]
-                gy[_u(i)] = g * yr
+        if full[k]:
+            b = bg[k]
+            for r in range(h):
+                yr = dyy[_u(r)]
+                for c in range(w):
+                    i = r * w + c
+                    v = dfl[_u(lo + i)] - b
+                    cl = v if (v > 0.0 or v != v) else 0.0
+                    g = (1.0 * (nz2 + (cl if unit else cl / gain))) / tk
+                    gx[_u(i)] = g * dxx[_u(c)]
+                    gy[_u(i)] = g * yr
+        else:
+            for r in range(h):
+                yr = dyy[_u(r)]
+                for c in range(w):
+                    i = r * w + c
+                    v = sfl[_u(lo + i)]
+                    cl = v if (v > 0.0 or v != v) else 0.0
+                    mf = 1.0 if mfl[_u(lo + i)] else 0.0
+                    g = (mf * (nz2 + (cl if unit else cl / gain))) / tk
+                    gx[_u(i)] = g * dxx[_u(c)]
+                    gy[_u(i)] = g * yr
         ex[k] = math.sqrt(0.0 + pairwise(gx, 0, npx))
         ey[k] = math.sqrt(0.0 + pairwise(gy, 0, npx))
 
