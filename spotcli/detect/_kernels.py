@@ -335,14 +335,14 @@ def _find(parent, i):
 
 
 @njit(cache=True)
-def _cmp_row(v32, vi, rstart, rrow, rc0, rc1, k, row, c):
+def _cmp_row(val, vi, rstart, rrow, rc0, rc1, k, row, c):
     """``vi`` >= the float32 values of the pixels in columns c-1..c+1 of row ``row``,
     scanning its runs from ``k`` (no earlier run of that row reaches column c - 1)?"""
     n = rrow.size
     while k < n and rrow[k] == row and rc0[k] <= c + 1:
         if rc1[k] >= c - 1:
             for cc in range(max(c - 1, rc0[k]), min(c + 1, rc1[k]) + 1):
-                if not vi >= v32[rstart[k] + cc - rc0[k]]:
+                if not vi >= np.float32(val[rstart[k] + cc - rc0[k]]):
                     return False
         k += 1
     return True
@@ -361,11 +361,10 @@ def label_list(idx, val, h, w, tlm):
     n = idx.size
     rows = np.empty(n, np.int64)
     cols = np.empty(n, np.int64)
-    rid = np.empty(n, np.int64)
-    rrow = np.empty(n, np.int64)  # per run: row, first and last column, first pixel
+    rrow = np.empty(n + 1, np.int64)  # per run: row, first and last column, first pixel
     rc0 = np.empty(n, np.int64)
     rc1 = np.empty(n, np.int64)
-    rstart = np.empty(n, np.int64)
+    rstart = np.empty(n + 1, np.int64)
     rowbase = 0
     nextrow = 0
     cur_r = 0
@@ -387,8 +386,9 @@ def label_list(idx, val, h, w, tlm):
             rstart[nrun] = i
             nrun += 1
         rc1[nrun - 1] = c
-        rid[i] = nrun - 1
         last = f
+    rstart[nrun] = n
+    rend = rstart[1 : nrun + 1]
     rrow, rc0, rc1, rstart = rrow[:nrun], rc0[:nrun], rc1[:nrun], rstart[:nrun]
     # union-find over the runs: a run touches the runs of the row above that overlap
     # it widened by one column (8-connectivity); parents point to smaller run ids
@@ -436,36 +436,35 @@ def label_list(idx, val, h, w, tlm):
     for t in range(nroot):
         newid[roots[order[t]]] = t + 1
     lab = np.empty(n, np.int64)
-    for i in range(n):
-        lab[i] = newid[parent[rid[i]]]
+    for k in range(nrun):
+        lk = newid[parent[k]]
+        for i in range(rstart[k], rend[k]):
+            lab[i] = lk
     # local maxima: left/right in the run, then the runs of the rows above and below
     lm = np.zeros(n, np.bool_)
     if tlm == np.inf:
         return rows, cols, lab, nroot + 1, lm
-    dn0 = np.empty(nrun, np.int64)  # per run: the first run below that may touch it
     q = 0
     for k in range(nrun):
         r = rrow[k]
         while q < nrun and (rrow[q] <= r or (rrow[q] == r + 1 and rc1[q] < rc0[k] - 1)):
             q += 1
-        dn0[k] = q
-    v32 = val.astype(np.float32)
-    for i in range(n):
-        if not val[i] >= tlm:
-            continue
-        vi = v32[i]
-        k = rid[i]
-        c = cols[i]
-        if c > rc0[k] and not vi >= v32[i - 1]:
-            continue
-        if c < rc1[k] and not vi >= v32[i + 1]:
-            continue
-        r = rows[i]
-        if not _cmp_row(v32, vi, rstart, rrow, rc0, rc1, up0[k], r - 1, c):
-            continue
-        if not _cmp_row(v32, vi, rstart, rrow, rc0, rc1, dn0[k], r + 1, c):
-            continue
-        lm[i] = True
+        dn = q  # the first run below that may touch run k
+        i0, i1 = rstart[k], rend[k]
+        for i in range(i0, i1):
+            if not val[i] >= tlm:
+                continue
+            vi = np.float32(val[i])
+            if i > i0 and not vi >= np.float32(val[i - 1]):
+                continue
+            if i < i1 - 1 and not vi >= np.float32(val[i + 1]):
+                continue
+            c = cols[i]
+            if not _cmp_row(val, vi, rstart, rrow, rc0, rc1, up0[k], r - 1, c):
+                continue
+            if not _cmp_row(val, vi, rstart, rrow, rc0, rc1, dn, r + 1, c):
+                continue
+            lm[i] = True
     return rows, cols, lab, nroot + 1, lm
 
 
