@@ -199,3 +199,103 @@ def test_spot_columns_fresh_float_arrays():
             assert not any(v is o for o in out.values()), k
             ids.add(id(v))
         assert len(ids) == len(cols)
+
+
+# ------------------------------------------- apply_scan against commit 22b7d57
+def _round4_darkflat():
+    """DarkFlat of commit 22b7d57 (the sum-of-squares scan) with its kernel module."""
+    import importlib.util
+    import subprocess
+    import sys
+    import tempfile
+    import types
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+
+    def show(path):
+        try:
+            return subprocess.run(
+                ["git", "show", f"22b7d57:{path}"],
+                cwd=root,
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout
+        except (OSError, subprocess.CalledProcessError):
+            pytest.skip("commit 22b7d57 is not available (shallow clone?)")
+
+    d = Path(tempfile.gettempdir()) / "spotcli_scan_oracle_22b7d57"
+    d.mkdir(exist_ok=True)
+    kpath = d / "scan_oracle_kernels.py"
+    ksrc = show("spotcli/io/_scan_kernels.py")
+    if not kpath.exists() or kpath.read_text() != ksrc:
+        kpath.write_text(ksrc)
+    spec = importlib.util.spec_from_file_location("scan_oracle_kernels", kpath)
+    k = importlib.util.module_from_spec(spec)
+    sys.modules["scan_oracle_kernels"] = k
+    spec.loader.exec_module(k)
+    src = show("spotcli/io/darkflat.py")
+    src = src.replace('"spotcli.io._scan_kernels"', '"scan_oracle_kernels"')
+    assert '"scan_oracle_kernels"' in src
+    g = types.ModuleType("scan_oracle_darkflat")
+    g.__file__ = str(d / "scan_oracle_darkflat.py")
+    sys.modules[g.__name__] = g
+    exec(compile(src, g.__file__, "exec"), g.__dict__)
+    return g
+
+
+def _scan_frames():
+    rng = np.random.default_rng(11)
+    base = _frame()
+    out = dict(_cases())
+    for e in (-61, -60, 59, 60, 61):  # largest |value| around the magnitude limits
+        for f in (np.nextafter(1.0, 0.0), 1.0, np.nextafter(1.0, 2.0)):
+            a = rng.normal(0, 0.1, (16, 24)) * 2.0**e
+            a[3, 4] = -f * 2.0**e  # the largest magnitude is negative
+            out[f"edge_{e}_{f!r}"] = a
+    out["zeros"] = np.zeros((8, 8))
+    out["neg_zeros"] = np.full((8, 8), -0.0)
+    out["neg_inf"] = base.copy()
+    out["neg_inf"][-1, -1] = -np.inf
+    out["neg_nan"] = base.copy()
+    out["neg_nan"][0, 0] = -np.nan
+    out["all_nan"] = np.full((6, 5), np.nan)
+    out["max_float"] = np.full((4, 4), np.finfo(np.float64).max)
+    out["negative"] = -base
+    out["tiny_denormal_mix"] = np.r_[np.full(10, 5e-324), np.ones(6)].reshape(4, 4)
+    out["odd_1x1"] = np.array([[3.0]])
+    out["big_sum_overflow"] = np.full((64, 64), 1e306)  # finite, the sum overflows
+    return out
+
+
+@pytest.mark.parametrize("name", list(_scan_frames()))
+def test_apply_scan_decisions_equal_round4(name):
+    """apply_scan returns the same data object and bad mask as 22b7d57's, and the
+    scale detection uses (apply_scan's, else magnitude_scale's) is the same; the
+    new scan only claims 1.0 where magnitude_scale gives 1.0."""
+    old = _round4_darkflat()
+    data = _scan_frames()[name]
+    for finite in (False, True):
+        frame = io.Frame(data, "mem", 0, 0, {}, 65535.0, finite=finite and np.isfinite(data).all())
+        with np.errstate(all="ignore"):
+            d0, b0, s0 = old.DarkFlat.load().apply_scan(frame)
+            d1, b1, s1 = io.DarkFlat.load().apply_scan(frame)
+        assert d0 is d1
+        assert (b0 is None) == (b1 is None)
+        if b0 is not None:
+            assert np.array_equal(b0, b1)
+        with np.errstate(all="ignore"):
+            ms = magnitude_scale(data)
+        assert (s0 if s0 is not None else ms) == (s1 if s1 is not None else ms)
+        assert s1 in (None, 1.0) and (s1 is None or ms == 1.0)
+
+
+def test_scan_limits_follow_frame():
+    """The scan's magnitude limits are frame.LIMIT_EXP's."""
+    from spotcli.detect import frame
+    from spotcli.io import darkflat
+
+    lo = np.float64(2.0**-frame.LIMIT_EXP).view(np.int64)
+    hi = np.float64(2.0**frame.LIMIT_EXP).view(np.int64)
+    assert (darkflat._LO_BITS, darkflat._HI_BITS) == (lo, hi)

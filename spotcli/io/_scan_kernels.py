@@ -1,21 +1,23 @@
 """numba kernel for one pass over a calibrated frame: whether every pixel is
-finite and its sum of squares (what ``DarkFlat.apply``'s finiteness test and
+finite and its largest magnitude (what ``DarkFlat.apply``'s finiteness test and
 ``detect_frame``'s ``magnitude_scale`` each used to learn in a full pass)."""
 
 from __future__ import annotations
 
+import numpy as np
 from numba import njit
 
+#: the sign bit cleared: ``bits & ABS`` is the bit pattern of ``|value|``
+ABS = np.int64(0x7FFFFFFFFFFFFFFF)
 
-# reassoc only (the sums may be vectorised in any order): NaN/inf semantics kept
-@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz"})
-def finite_sumsq(flat):
-    """(sum of ``v * 0.0``, sum of ``v * v``) of a 1-d float64 array: the first is
-    0.0 exactly when every value is finite (NaN otherwise, in any order)."""
-    z = 0.0
-    ss = 0.0
-    for i in range(flat.size):
-        v = flat[i]
-        z += v * 0.0
-        ss += v * v
-    return z, ss
+
+@njit(cache=True, nogil=True)
+def max_abs_bits(bits):
+    """Largest ``bits[i] & ABS`` of the int64 view of a 1-d float64 array: the bit
+    pattern of its largest ``|value|``, since for non-negative doubles the integer
+    order of the patterns is their numeric order, with inf above every finite value
+    and NaN above inf. An integer max reduction: vectorised, no float semantics."""
+    m = np.int64(0)
+    for i in range(bits.size):
+        m = max(m, bits[i] & ABS)
+    return m

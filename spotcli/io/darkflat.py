@@ -109,11 +109,12 @@ class DarkFlat:
                 raise InputError(
                     frame.file, f"frame is {describe_shape(data)} but {opt} is {describe_shape(a)}"
                 )
-        with np.errstate(invalid="ignore", over="ignore"):
-            if self.dark is not None:
-                data = data - self.dark
-            if self.flat is not None:
-                data = data / self.flat
+        if self.dark is not None or self.flat is not None:
+            with np.errstate(invalid="ignore", over="ignore"):
+                if self.dark is not None:
+                    data = data - self.dark
+                if self.flat is not None:
+                    data = data / self.flat
         finite = None  # unknown
         if self.bad is None:
             finite, ordinary = _scan(data)
@@ -134,8 +135,12 @@ def _scan(data) -> tuple[bool | None, bool]:
     """(every pixel of ``data`` finite, its magnitude surely ordinary:
     ``detect_frame``'s ``magnitude_scale`` is 1.0) from one numba pass; (None, False)
     for data the kernel does not take (then the caller's usual passes run).
-    The sum of squares must lie inside magnitude_scale's own range by a factor 2,
-    so the summation order cannot change the answer."""
+
+    The pass is the largest bit pattern of ``|value|`` (:mod:`spotcli.io._scan_kernels`):
+    at least that of inf exactly when a pixel is NaN or inf; otherwise the largest
+    ``|value|`` itself, and magnitude_scale returns 1.0 whenever that is 0 or within
+    ``[2**-LIMIT_EXP, 2**LIMIT_EXP]`` (its own fallback test, which its
+    sum-of-squares shortcut only anticipates)."""
     if data.dtype != np.float64 or data.ndim != 2 or not data.flags.c_contiguous:
         return None, False
     global _KERNELS
@@ -143,13 +148,17 @@ def _scan(data) -> tuple[bool | None, bool]:
         from spotcli import jit
 
         _KERNELS = jit.kernels("spotcli.io._scan_kernels")
-    from spotcli.detect.frame import LIMIT_EXP
-
-    z, ss = _KERNELS.finite_sumsq(data.reshape(-1))
-    lo, hi = 2.0 * data.size * 2.0 ** (-2 * LIMIT_EXP), 0.5 * 2.0 ** (2 * LIMIT_EXP)
-    return z == 0.0, bool(lo <= ss <= hi)
+    m = _KERNELS.max_abs_bits(data.reshape(-1).view(np.int64))
+    return m < _INF_BITS, m == 0 or _LO_BITS <= m <= _HI_BITS
 
 
+def _bits(x: float) -> int:
+    return int(np.float64(x).view(np.int64))
+
+
+_INF_BITS = _bits(np.inf)
+_LO_BITS = _bits(2.0**-60)  # frame.LIMIT_EXP (test_glue_speed checks they agree)
+_HI_BITS = _bits(2.0**60)
 _KERNELS = None
 
 
