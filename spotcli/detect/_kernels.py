@@ -490,11 +490,11 @@ def local_max_image(det, rows, cols):
 
 
 @njit(cache=True)
-def clean_moments(rows, cols, lab, v, nlab):
+def clean_moments(rows, cols, lab, v, nlab, sel):
     """_clean's per-label weighted centre and second moments (weights max(v, 0)),
-    summed in list order as np.bincount does; and each label's brightest pixel
-    (:func:`label_argmax`). Sums run in registers along each run of equal labels
-    (the same additions in the same order)."""
+    summed in list order as np.bincount does, for the labels with ``sel`` (0 for the
+    others); and each label's brightest pixel (:func:`label_argmax`). Sums run in
+    registers along each run of equal labels (the same additions in the same order)."""
     m0 = np.zeros(nlab)
     sx = np.zeros(nlab)
     sy = np.zeros(nlab)
@@ -504,22 +504,29 @@ def clean_moments(rows, cols, lab, v, nlab):
     i = 0
     while i < n:
         lb = lab[i]
-        a0, a1, a2 = m0[lb], sx[lb], sy[lb]
         if not seen[lb]:
             seen[lb] = True
             best[lb] = i
         be = best[lb]
         bv = v[be]
-        while i < n and lab[i] == lb:
-            wv = max(v[i], 0.0)
-            a0 += wv
-            a1 += wv * cols[i]
-            a2 += wv * rows[i]
-            if v[i] > bv:
-                be = i
-                bv = v[i]
-            i += 1
-        m0[lb], sx[lb], sy[lb] = a0, a1, a2
+        if sel[lb]:
+            a0, a1, a2 = m0[lb], sx[lb], sy[lb]
+            while i < n and lab[i] == lb:
+                wv = max(v[i], 0.0)
+                a0 += wv
+                a1 += wv * cols[i]
+                a2 += wv * rows[i]
+                if v[i] > bv:
+                    be = i
+                    bv = v[i]
+                i += 1
+            m0[lb], sx[lb], sy[lb] = a0, a1, a2
+        else:
+            while i < n and lab[i] == lb:
+                if v[i] > bv:
+                    be = i
+                    bv = v[i]
+                i += 1
         best[lb] = be
     mx = np.empty(nlab)
     my = np.empty(nlab)
@@ -533,6 +540,10 @@ def clean_moments(rows, cols, lab, v, nlab):
     i = 0
     while i < n:
         lb = lab[i]
+        if not sel[lb]:
+            while i < n and lab[i] == lb:
+                i += 1
+            continue
         a0, a1, a2 = sxx[lb], syy[lb], sxy[lb]
         cx, cy = mx[lb], my[lb]
         while i < n and lab[i] == lb:
@@ -580,14 +591,18 @@ def ball_pairs(cx, cy, reach, px, py):
 
 
 @njit(cache=True)
-def object_stats(rows, cols, lab, v, ok, nlab):
+def object_stats(rows, cols, lab, v, ok, nlab, flat, out):
     """components._objects in one kernel: per label area, bbox (as
     :func:`list_bbox`), brightest valid pixel (index into the list) and flux (valid
     pixels, list order). The brightest pixel: the first in list order, or where
     several tie (a saturated plateau) the tied pixel nearest their mean position
     (ties again: the first), as the numpy code before (bincount means, a stable
     argsort of the squared distances). Sums run in registers along each run of
-    equal labels (same additions, same order)."""
+    equal labels (same additions, same order). With a non-empty ``out`` (the flat
+    label image) also ``out[flat] = lab``."""
+    if out.size:
+        for i in range(lab.size):
+            out[flat[i]] = lab[i]
     area = np.zeros(nlab, np.int64)
     flux = np.zeros(nlab)
     best = np.zeros(nlab, np.int64)

@@ -186,11 +186,16 @@ def detection_image(img, level, bad=None, smooth=True, out=None) -> np.ndarray:
     return sub
 
 
-def _objects(pix, nlab: int, v: np.ndarray, ok: np.ndarray):
+_NO_FILL = (np.empty(0, np.int64), np.empty(0, np.int32))
+
+
+def _objects(pix, nlab: int, v: np.ndarray, ok: np.ndarray, fill=_NO_FILL):
     """Per-label (0..nlab-1) area, bbox, brightest valid pixel (row, col) and flux of the
-    labelled pixels ``pix = (rows, cols, label)`` (raster order) with values ``v``."""
+    labelled pixels ``pix = (rows, cols, label)`` (raster order) with values ``v``.
+    ``fill``: (flat indices of the pixels, flat int32 label image) to write the
+    labels to, or empty arrays."""
     rows, cols, lab = pix
-    area, bbox, first, flux = kernels().object_stats(rows, cols, lab, v, ok, nlab)
+    area, bbox, first, flux = kernels().object_stats(rows, cols, lab, v, ok, nlab, *fill)
     if not lab.size:  # np.bincount's dtype for an empty list, as before
         flux = np.bincount(lab, weights=np.where(ok, v, 0.0), minlength=nlab)
     pr = rows[first] if lab.size else np.zeros(nlab, np.int64)
@@ -390,7 +395,9 @@ def _clean(dv, nlab, ids, area, t, pix) -> np.ndarray:
     K = kernels()
     rows, cols, lab = pix
     v = dv
-    mx, my, sxx, syy, sxy, first = K.clean_moments(rows, cols, lab, v, nlab)
+    sel = np.zeros(nlab, bool)
+    sel[big] = True  # moments of the big components only
+    mx, my, sxx, syy, sxy, first = K.clean_moments(rows, cols, lab, v, nlab, sel)
     first = first[1:]  # each label's brightest pixel
     pr, pc = rows[first], cols[first]
     pk = np.concatenate([[-np.inf], v[first]])
@@ -455,6 +462,22 @@ def _gather(a: np.ndarray, flat: np.ndarray) -> np.ndarray:
     if a.flags.c_contiguous:
         return a.reshape(-1)[flat]
     return a[np.divmod(flat, a.shape[1])]
+
+
+def _siblings(r: np.ndarray):
+    """Per object, the index of the first object with the same root ``r`` and whether
+    it has siblings (np.unique's answer; ``r`` is sorted, as detect makes it)."""
+    if r.size == 0 or np.any(r[1:] < r[:-1]):
+        _, first_idx, inv = np.unique(r, return_index=True, return_inverse=True)
+        return first_idx[inv].astype(np.int64), np.bincount(inv)[inv] > 1
+    same = r[1:] == r[:-1]
+    parent = np.arange(r.size, dtype=np.int64)
+    parent[1:][same] = 0
+    np.maximum.accumulate(parent, out=parent)
+    deblended = np.zeros(r.size, bool)
+    deblended[1:] = same
+    deblended[:-1] |= same
+    return parent, deblended
 
 
 def detect(
@@ -549,22 +572,19 @@ def detect(
         nobj = nlab
         obj = ids
     labels = np.zeros((h, w), np.int32)
-    labels.reshape(-1)[flat] = keepl
-    # Objects over the whole list: the dropped pixels (id 0) only feed label 0's
-    # entries, which no object reads (each label's reductions run in list order).
-    lab = keepl.astype(np.int64)
+    # Objects over the whole list (the kernel also fills ``labels``): the dropped
+    # pixels (id 0) only feed label 0's entries, which no object reads (each label's
+    # reductions run in list order).
     lv = level if np.ndim(level) == 0 else level[prow, pcol]
     okv = np.isfinite(iv) if bad is None else np.isfinite(iv) & ~bad[prow, pcol]
-    oarea, bbox, pr, pc, flux = _objects((prow, pcol, lab), nobj, iv - lv, okv)
+    fill = (flat, labels.reshape(-1))
+    oarea, bbox, pr, pc, flux = _objects((prow, pcol, keepl), nobj, iv - lv, okv, fill)
     if not keepl.any():  # no kept pixel: np.bincount's empty dtype, as before
         flux = np.zeros(nobj, np.int64)
     bbox = bbox[obj].astype(np.int64)
     r = root[obj]
     # siblings: the first object of each component is the parent of all
-    _, first_idx, inv = np.unique(r, return_index=True, return_inverse=True)
-    parent = first_idx[inv].astype(np.int64)
-    sizes = np.bincount(inv)
-    deblended = sizes[inv] > 1
+    parent, deblended = _siblings(r)
     border = (bbox[:, 0] == 0) | (bbox[:, 1] == 0) | (bbox[:, 0] + bbox[:, 2] == w)
     border |= bbox[:, 1] + bbox[:, 3] == h
     flag = np.where(border, int(Flag.BORDER), 0) | np.where(deblended, int(Flag.DEBLENDED), 0)
