@@ -254,23 +254,43 @@ def test_window_sizes_and_neighbours_identical(old):
     """window_sizes / neighbor_peaks on crowded peaks, incl. duplicate peaks and
     neighbours at equal distances (the k-d tree order decides those)."""
     rng = np.random.default_rng(7)
-    for trial in range(40):
-        n = int(rng.integers(3, 120))
+    ties = 0
+    for trial in range(80):
+        n = int(rng.integers(1, 4)) if trial % 11 == 0 else int(rng.integers(3, 120))
         px = rng.integers(0, 60 if trial % 2 else 300, n)
         py = rng.integers(0, 60, n)
-        if trial % 5 == 0:  # symmetric neighbours: ties in distance
+        if trial % 5 == 0 and n >= 3:  # symmetric neighbours: ties in distance
             px[:3] = [30, 27, 33]
             py[:3] = [30, 30, 30]
-        if trial % 7 == 0:
+        if trial % 7 == 0 and n >= 2:
             px[1], py[1] = px[0], py[0]  # duplicate peak
         bbox = np.c_[px, py, rng.integers(1, 12, n), rng.integers(1, 12, n)]
         det = types.SimpleNamespace(n=n, peak_x=px.astype(np.int64), peak_y=py.astype(np.int64))
         det.bbox = bbox.astype(np.int64)
-        for window, margin, scale in (("auto", 2, 1.0), ("auto", 0, 6.0), (7, 2, 1.0)):
+        for window, margin, scale in (
+            ("auto", 2, 1.0),
+            ("auto", 0, 6.0),
+            ("auto", 5, 2.5),
+            ("auto", 1, 0.7),
+            (7, 2, 1.0),
+            (3, 2, 1.0),
+            (15, 2, 1.0),
+        ):
             a = cutouts.window_sizes(det, window, margin, scale)
             b = old.cutouts.window_sizes(det, window, margin, scale)
             same_array(a, b, "sizes")
-            same_array(cutouts.neighbor_peaks(det, a), old.cutouts.neighbor_peaks(det, b), "nb")
+            nb = old.cutouts.neighbor_peaks(det, b)
+            same_array(cutouts.neighbor_peaks(det, a), nb, "nb")
+            # the one-kernel plan cut_batches uses (the tree where distances tie)
+            sizes, table = cutouts._plan(det, window, margin, scale)
+            same_array(sizes, b, "plan sizes")
+            same_array(table, nb, "plan nb")
+            if n >= 2:
+                w, h = (np.ascontiguousarray(det.bbox[:, c]) for c in (2, 3))
+                fixed = 0 if window == "auto" else window
+                args = (w, h, det.peak_x, det.peak_y, window == "auto", fixed, scale, margin)
+                ties += cutouts.kernels().window_plan(*args)[2]
+    assert ties > 0  # the tree fallback was taken
 
 
 # ------------------------------------------------------------------ kernels vs numpy

@@ -378,10 +378,14 @@ def _cut_clipped(
 def nearest_chebyshev(px, py):
     """Chebyshev (max-norm) distance of each point to its nearest other point
     (integer coordinates, n >= 2); 0 for a duplicate."""
-    n = px.size
     order = np.argsort(px)
-    xs = px[order]
-    ys = py[order]
+    return _nearest(order, px[order], py[order])
+
+
+@njit(cache=True, error_model="numpy")
+def _nearest(order, xs, ys):
+    """:func:`nearest_chebyshev` of the points sorted by x (``order``)."""
+    n = xs.size
     out = np.empty(n, np.int64)
     for a in range(n):
         best = np.int64(1) << 62
@@ -433,6 +437,82 @@ def window_pairs(px, py, half):
     jj = np.empty(cnt, np.int64)
     _scan_pairs(px, py, half, order, xs, ii, jj, True)
     return ii, jj
+
+
+@njit(cache=True, error_model="numpy")
+def window_plan(bw, bh, px, py, auto, fixed, scale, margin):
+    """``cutouts.window_sizes`` and ``cutouts.neighbor_peaks`` in one call (integer
+    peaks and boxes): the window sides (``auto``: box × ``scale`` + 2·``margin``, odd,
+    >= 5, grown to a neighbour peak <= 3 px beyond; else ``fixed``), the (n, K, 2)
+    neighbour table and whether two neighbours of one spot are equally far (then the
+    caller takes the k-d tree's order). Neighbours are ordered by squared distance:
+    for integer offsets the same order as ``hypot``, whose values differ exactly when
+    the squares do."""
+    n = px.size
+    side = np.empty(n, np.int64)
+    for i in range(n):
+        if auto:
+            v = np.int64(math.ceil(max(bw[i], bh[i]) * scale)) + 2 * margin
+            v = max(v, 5)
+            side[i] = v + 1 if v % 2 == 0 else v
+        else:
+            side[i] = fixed
+    order = np.argsort(px)
+    xs = px[order]
+    if auto and n > 1:
+        dn = _nearest(order, xs, py[order])
+        for i in range(n):
+            half = side[i] // 2
+            if dn[i] > half and dn[i] <= half + 3:
+                half = min(dn[i] + 1, 2 * half)
+            side[i] = 2 * half + 1
+    if n < 2:
+        return side, np.full((n, 1, 2), np.nan), False
+    cnt = np.zeros(n, np.int64)
+    for a in range(n):
+        i = order[a]
+        hf = side[i] // 2
+        for step in (1, -1):
+            b = a + step
+            while b >= 0 and b < n and abs(xs[b] - xs[a]) <= hf:
+                if abs(py[order[b]] - py[i]) <= hf:
+                    cnt[i] += 1
+                b += step
+    kmax = max(cnt.max(), 1)
+    out = np.full((n, kmax, 2), np.nan)
+    jb = np.empty(kmax, np.int64)
+    db = np.empty(kmax, np.int64)
+    for a in range(n):
+        i = order[a]
+        if cnt[i] == 0:
+            continue
+        hf = side[i] // 2
+        m = 0
+        for step in (1, -1):
+            b = a + step
+            while b >= 0 and b < n and abs(xs[b] - xs[a]) <= hf:
+                j = order[b]
+                dy = py[j] - py[i]
+                if abs(dy) <= hf:
+                    dx = px[j] - px[i]
+                    d2 = dx * dx + dy * dy
+                    q = m  # insertion by squared distance
+                    while q > 0 and db[q - 1] > d2:
+                        db[q] = db[q - 1]
+                        jb[q] = jb[q - 1]
+                        q -= 1
+                    if q > 0 and db[q - 1] == d2:
+                        return side, out, True
+                    db[q] = d2
+                    jb[q] = j
+                    m += 1
+                b += step
+        ox = float(px[i] - hf)
+        oy = float(py[i] - hf)
+        for r in range(m):
+            out[i, r, 0] = float(px[jb[r]]) - ox
+            out[i, r, 1] = float(py[jb[r]]) - oy
+    return side, out, False
 
 
 # ------------------------------------------------------------------ moment sums

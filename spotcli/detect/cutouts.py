@@ -19,7 +19,7 @@ def kernels():
         from spotcli import jit
 
         k = jit.kernels("spotcli.detect._cut_kernels")
-        names = ("cut_windows", "nearest_chebyshev", "window_pairs", "cg_sums")
+        names = ("cut_windows", "window_plan", "nearest_chebyshev", "window_pairs", "cg_sums")
         names += ("cg_finish", "shape_sums", "shape_finish")
         jit.announce("cutouts", *(getattr(k, n) for n in names))
         _KERNELS = k
@@ -95,9 +95,8 @@ def cut_batches(
     ``footprint`` (the spot's own pixels in ``det.labels``), ``others`` (pixels of
     other detected objects, incl. deblended siblings) and ``neighbors`` (cutout
     x, y of the other objects' peak pixels inside the window, NaN-padded)."""
-    sizes = window_sizes(det, window, margin, window_scale)
+    sizes, neighbours = _plan(det, window, margin, window_scale)
     lvl_peak, rms_peak = background.at(det.peak_y, det.peak_x)
-    neighbours = neighbor_peaks(det, sizes)
     fast = _fast(img, det, background, bad, hot)
     out = []
     for n in np.unique(sizes):
@@ -107,6 +106,32 @@ def cut_batches(
         batch = _cut_numba(*args, **kw) if fast else _cut_numpy(*args, **kw)
         out.append((idx, batch))
     return out
+
+
+def _plan(det: Detection, window, margin, scale) -> tuple[np.ndarray, np.ndarray]:
+    """``window_sizes`` and ``neighbor_peaks`` (same arrays), in one numba call
+    (``_cut_kernels.window_plan``) for integer peaks and boxes."""
+    auto = window == "auto"
+    if not auto:
+        window_sizes(det, window)  # the check of a fixed window
+    px, py, bbox = det.peak_x, det.peak_y, det.bbox
+    if not (
+        all(type(a) is np.ndarray and a.dtype == np.int64 for a in (px, py, bbox))
+        and px.ndim == 1
+        and px.shape == py.shape
+        and bbox.shape == (px.size, 4)
+        and type(margin) is int
+        and isinstance(scale, (int, float))
+    ):
+        sizes = window_sizes(det, window, margin, scale)
+        return sizes, neighbor_peaks(det, sizes)
+    w, h = (np.ascontiguousarray(bbox[:, c]) for c in (2, 3))
+    px, py = np.ascontiguousarray(px), np.ascontiguousarray(py)
+    fixed = 0 if auto else int(window)
+    sizes, table, ties = kernels().window_plan(w, h, px, py, auto, fixed, float(scale), margin)
+    if ties:  # neighbours at equal distances: the k-d tree's order decides
+        return sizes, _neighbor_peaks_tree(det, sizes)
+    return sizes, table
 
 
 def _fast(img, det, background, bad, hot) -> bool:
