@@ -389,8 +389,12 @@ def _clean(dv, nlab, ids, area, t, pix) -> np.ndarray:
     """Drop faint components explained by the wing of a large one (module docstring).
     ``dv``: detection-image values of the labelled pixels ``pix``."""
     big = ids[area[ids - 1] >= CLEAN_AREA]
-    small = ids  # any component 10x smaller and fainter than a big one nearby
     if big.size == 0 or ids.size < 2:
+        return ids
+    # any component 10x smaller and fainter than a big one nearby: only those with
+    # at most a tenth of the largest big area can be dropped
+    small = ids[area[ids - 1] * 10 <= area[big - 1].max()]
+    if small.size == 0:
         return ids
     K = kernels()
     rows, cols, lab = pix
