@@ -106,31 +106,48 @@ def _test(v, a0, a1, a2, a3, a4, a5, a6, a7, a8, fl, lv, s2, k, g, rho, dr):
     return 1, m
 
 
+@njit(cache=True, inline="always")
+def _fv(img, bad, hasbad, lvl, lmap, lv0, j, c):
+    """The filled float32 value of pixel (j, c): the level where NaN/inf/--mask."""
+    x = img[j, c]
+    ok = x - x == 0.0
+    if hasbad:
+        ok = ok and not bad[j, c]
+    if ok:
+        return np.float32(x)
+    return lvl[j, c] if lmap else lv0
+
+
 @njit(cache=True)
 def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
-    """Both passes of the reference test; sets ``out``. Rows are streamed: the
-    filled rows and their band excursions live in 3-row rings, the first pass
-    judges, row by row, only the pixels that can fail (see the module docstring:
-    scalar level/floor: a value outside the band or >= 5 of the 9 values of the
-    3×3, with reflect-101 repeats, above the band, or >= 5 below; maps: any of
-    the 9 outside the pixel's own band). ``mark``: (H, W) uint8, all zero, left
-    so, rows padded to whole words; ``refv``: (H, W) float32, ``l1``: (H·W,) int32
-    work space (the first pass's outliers). Returns
-    -1 for the inputs left to the reference code, else the number of first-pass
-    outliers."""
+    """Both passes of the reference test; sets ``out``. The first pass streams the
+    rows: band codes of the scalar case straight from the float64 values (3-row
+    ring), 3×3 counts eight columns at a time; the map case's filled rows and their
+    3×3 max/min in 3-row rings. Only the pixels that can fail are judged, their 3×3
+    read from ``img`` (see the module docstring). ``mark``: (H, W) uint8, all zero,
+    left so, rows padded to whole words; ``refv``: (H, W) float32, ``l1``: (H·W,)
+    int32 work space (the first pass's outliers). Returns -1 for the inputs left to
+    the reference code, else the number of first-pass outliers."""
     h, w = img.shape
     lmap = lvl.shape[0] > 1
     fmap = floor.shape[0] > 1
     smap = rms2.shape[0] > 1
     scal = not lmap and not fmap
+    hasbad = bad.shape[0] > 1
+    lv0 = lvl[0, 0]
+    # scalar case: the float32 band |fv - lv| < tau (tau <= floor/2, float32) holds
+    # for every float64 value in [lo, hi] (slack > the float32 rounding of fv and of
+    # fv - lv); codes 1 above hi, 16 below lo. A degenerate band judges every pixel.
     big = 0.5 * np.float64(floor[0, 0])
-    # band test in float32 for the scalar case: d32 = fv - lv rounded, an excursion
-    # when |d32| >= tau with float32 tau <= floor/2: rounding is monotone, so a pixel
-    # left out has |fv - lv| < tau <= floor/2 exactly
     tau = np.float32(big)
     if np.float64(tau) > big:
         tau = np.nextafter(tau, np.float32(-np.inf))
-    ntau = -tau
+    t8 = np.float64(tau)
+    l8 = np.float64(lv0)
+    sl = _SLACK * (abs(l8) + t8) + 1e-30
+    hi = l8 + t8 - sl
+    lo = l8 - t8 + sl
+    allc = not (t8 > 1e-30 and lo < hi and abs(l8) + t8 < 1e38)
     wp = ((w + 7) // 8) * 8
     F = np.empty((3, w), np.float32)
     # E: 1 above the band, 16 below, per byte; column w mirrors w - 2 (reflect-101)
@@ -154,47 +171,34 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
     z64 = np.uint64(0)
     one = np.uint64(1)
     udb = np.uint64(_DB)
+    kpos = k >= 0
     nf = 0
-    hasbad = bad.shape[0] > 1
-    lv0 = lvl[0, 0]
     for r in range(h):
         for j in range(0 if r == 0 else r + 1, min(r + 2, h)):
             s = j % 3
-            nbadv = 0
-            if scal and not hasbad:
+            if scal:
                 for c in range(w):  # branch-free: vectorises
                     x = img[j, c]
-                    fv = np.float32(x) if x - x == 0.0 else lv0
-                    nbadv += not fv - fv == 0.0
-                    d = fv - lv0
-                    F[s, c] = fv
-                    E[s, c] = (d >= tau) + 16 * (d <= ntau)
-            elif scal:
-                for c in range(w):
-                    x = img[j, c]
-                    fv = np.float32(x) if (x - x == 0.0) & (not bad[j, c]) else lv0
-                    nbadv += not fv - fv == 0.0
-                    d = fv - lv0
-                    F[s, c] = fv
-                    E[s, c] = (d >= tau) + 16 * (d <= ntau)
-            else:
-                for c in range(w):
-                    x = img[j, c]
-                    lq = lvl[j, c] if lmap else lv0
-                    fq = floor[j, c] if fmap else floor[0, 0]
-                    okx = x - x == 0.0
-                    if hasbad:
-                        okx = okx and not bad[j, c]
-                    fv = np.float32(x) if okx else lq
-                    nbadv += not (fv - fv == 0.0 and lq - lq == 0.0 and fq - fq == 0.0)
-                    F[s, c] = fv
-                for c in range(w):
-                    a = F[s, c - 1 if c > 0 else 1]
-                    b = F[s, c]
-                    d = F[s, c + 1 if c < w - 1 else w - 2]
-                    MX[s, c] = max(max(a, b), d)
-                    MN[s, c] = min(min(a, b), d)
-            E[s, w] = E[s, w - 2]
+                    E[s, c] = (x > hi) + 16 * (x < lo)
+                E[s, w] = E[s, w - 2]
+                continue
+            nbadv = 0
+            for c in range(w):
+                x = img[j, c]
+                lq = lvl[j, c] if lmap else lv0
+                fq = floor[j, c] if fmap else floor[0, 0]
+                okx = x - x == 0.0
+                if hasbad:
+                    okx = okx and not bad[j, c]
+                fv = np.float32(x) if okx else lq
+                nbadv += not (fv - fv == 0.0 and lq - lq == 0.0 and fq - fq == 0.0)
+                F[s, c] = fv
+            for c in range(w):
+                a = F[s, c - 1 if c > 0 else 1]
+                b = F[s, c]
+                d = F[s, c + 1 if c < w - 1 else w - 2]
+                MX[s, c] = max(max(a, b), d)
+                MN[s, c] = min(min(a, b), d)
             if nbadv:
                 for i in range(nf):  # leave mark all zero
                     q = l1[i]
@@ -206,8 +210,8 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
         if scal:
             # SWAR over 8 columns: vertical then horizontal sums of the codes (a
             # nibble each: <= 9), candidates where a nibble reaches 5 or E != 0
-            for c in range(8 * nw):  # vertical sums, bytewise (<= 48): vectorises
-                V[c + 8] = E[sm, c] + E[s0, c] + E[sp, c]
+            for jw in range(nw):  # vertical sums, bytewise (<= 48): vectorises
+                VW[jw + 1] = EW[sm, jw] + EW[s0, jw] + EW[sp, jw]
             V[7] = V[9]  # column -1 is column 1 (column w mirrors w - 2 in E)
             e0 = EW[s0]
             for jw in range(nw):  # no carried state: vectorises
@@ -218,14 +222,20 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
                 lo4 = nn & n0f
                 hi4 = (nn >> u4) & n0f
                 cw[jw] = e0[jw] | ((lo4 + n03) & n08) | ((hi4 + n03) & n08)
+            if allc:
+                for jw in range(nw):
+                    cw[jw] = b1
         else:
             for c in range(w):
-                hi = np.float64(max(max(MX[sm, c], MX[s0, c]), MX[sp, c]))
-                lo = np.float64(min(min(MN[sm, c], MN[s0, c]), MN[sp, c]))
+                hq = np.float64(max(max(MX[sm, c], MX[s0, c]), MX[sp, c]))
+                lw = np.float64(min(min(MN[sm, c], MN[s0, c]), MN[sp, c]))
                 lq = np.float64(lvl[r, c] if lmap else lv0)
                 bq = 0.5 * np.float64(floor[r, c] if fmap else floor[0, 0])
                 tq = bq - _SLACK * (abs(lq) + bq)
-                cand[c] = (hi - lq > tq) | (lq - lo > tq)
+                cand[c] = (hq - lq > tq) | (lq - lw > tq)
+        rm = r - 1 if r > 0 else 1
+        rp = r + 1 if r < h - 1 else h - 2
+        Im, I0, Ip = img[rm], img[r], img[rp]
         for jw in range(nw):
             x = cw[jw]
             while x:
@@ -238,11 +248,53 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
                 cm = c - 1 if c > 0 else 1
                 cp = c + 1 if c < w - 1 else w - 2
                 fl = floor[r, c] if fmap else floor[0, 0]
+                if not hasbad and fl > 0:
+                    # _test's count on the raw values, its slack doubled (> the
+                    # float32 rounding of the 9 values): no NaN/inf among them, so
+                    # the filled values are their float32 roundings
+                    x0, x1, x2 = Im[cm], Im[c], Im[cp]
+                    x3, x4, x5 = I0[cm], I0[c], I0[cp]
+                    x6, x7, x8 = Ip[cm], Ip[c], Ip[cp]
+                    sx = ((x0 + x1) + (x2 + x3)) + ((x4 + x5) + (x6 + x7)) + x8
+                    v8 = np.float64(np.float32(x4))
+                    if sx - sx == 0.0 and v8 - v8 == 0.0:
+                        f8 = np.float64(fl)
+                        sl = 2.0 * _SLACK * (abs(v8) + f8) + 1e-38
+                        lo8 = v8 - f8 + sl
+                        hi8 = v8 + f8 - sl
+                        nlo = (x0 <= lo8) + (x1 <= lo8) + (x2 <= lo8) + (x3 <= lo8) + (x4 <= lo8)
+                        nlo += (x5 <= lo8) + (x6 <= lo8) + (x7 <= lo8) + (x8 <= lo8)
+                        nhi = (x0 >= hi8) + (x1 >= hi8) + (x2 >= hi8) + (x3 >= hi8) + (x4 >= hi8)
+                        nhi += (x5 >= hi8) + (x6 >= hi8) + (x7 >= hi8) + (x8 >= hi8)
+                        if kpos:
+                            # an outlier is hot (the 3×3 maximum, nlo >= 5) or dead
+                            # (m > v + floor: nhi >= 5), see the module docstring
+                            hv = v8 + sl
+                            mx = max(max(max(x0, x1), max(x2, x3)), max(max(x5, x6), max(x7, x8)))
+                            if (nlo < 5 or mx > hv) and nhi < 5:
+                                continue
+                        elif nlo < 5 and nhi < 5:
+                            continue
+                v = _fv(img, bad, hasbad, lvl, lmap, lv0, r, c)
+                if not v - v == 0.0:  # beyond float32
+                    for i in range(nf):  # leave mark all zero
+                        q = l1[i]
+                        mark[q // w, q % w] = 0
+                    return -1
                 lq = lvl[r, c] if lmap else lv0
                 s2 = rms2[r, c] if smap else rms2[0, 0]
                 st, m = _test(
-                    F[s0, c], F[sm, cm], F[sm, c], F[sm, cp], F[s0, cm], F[s0, c], F[s0, cp],
-                    F[sp, cm], F[sp, c], F[sp, cp], fl, lq, s2, k, g, rho, dr,
+                    v,
+                    _fv(img, bad, hasbad, lvl, lmap, lv0, rm, cm),
+                    _fv(img, bad, hasbad, lvl, lmap, lv0, rm, c),
+                    _fv(img, bad, hasbad, lvl, lmap, lv0, rm, cp),
+                    _fv(img, bad, hasbad, lvl, lmap, lv0, r, cm),
+                    v,
+                    _fv(img, bad, hasbad, lvl, lmap, lv0, r, cp),
+                    _fv(img, bad, hasbad, lvl, lmap, lv0, rp, cm),
+                    _fv(img, bad, hasbad, lvl, lmap, lv0, rp, c),
+                    _fv(img, bad, hasbad, lvl, lmap, lv0, rp, cp),
+                    fl, lq, s2, k, g, rho, dr,
                 )  # fmt: skip
                 if st == 2:
                     l1[nf] = r * w + c
@@ -254,7 +306,8 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
     # second pass: a pixel without a first-pass outlier in its 3×3 sees the same
     # neighbourhood and value as in the first, so it is an outlier again only if it
     # was one, and then an outlier is in its 3×3 (itself): only the outliers' 3×3
-    # need judging (marked LISTED2; rows with marks in ``act``)
+    # need judging (marked LISTED2; rows with marks in ``act``), against the
+    # cleaned values (outliers replaced by their first-pass medians)
     act = np.zeros(h, np.bool_)
     for i in range(nf):
         q = l1[i]
