@@ -179,13 +179,17 @@ def _first_run(u, nu, x, strict):
         return 0
     base = 0
     n = nu
+    if strict:
+        while n > 1:
+            half = n >> 1
+            base += half * np.int64(u[base + half - 1] < x)  # no branch: cmov
+            n -= half
+        return base + np.int64(u[base] < x)
     while n > 1:
         half = n >> 1
-        v = u[base + half - 1]
-        base = base + half if ((v < x) if strict else (v <= x)) else base
+        base += half * np.int64(u[base + half - 1] <= x)
         n -= half
-    v = u[base]
-    return base + (1 if ((v < x) if strict else (v <= x)) else 0)
+    return base + np.int64(u[base] <= x)
 
 
 @njit(cache=True)
@@ -204,9 +208,9 @@ def _run_of(cum, nu, t):
     n = nu
     while n > 1:
         half = n >> 1
-        base = base + half if cum[base + half - 1] <= t else base
+        base += half * np.int64(cum[base + half - 1] <= t)  # no branch: cmov
         n -= half
-    return base + (1 if cum[base] <= t else 0)
+    return base + np.int64(cum[base] <= t)
 
 
 @njit(cache=True)
@@ -268,15 +272,16 @@ def _window_moments(u, c, cum, nu, start, stop, centre, half, tight):
 
 
 @njit(cache=True)
-def _pz(z_lo, z_hi, f_lo, f_hi, n, tab, r):
-    """(p1, z1, p2, z2, usable) of one round: ``tab[r]`` holds scipy's ndtr(z_lo),
-    ndtri of it, ndtr(max(z1 + 1, z_hi)) and ndtri of that, used whenever the
-    clipped fractions leave those values unchanged (unclipped data)."""
-    nd_lo = tab[r, 0]
+def _pz(z_lo, z_hi, f_lo, f_hi, n, t0, t1, t2, t3):
+    """(p1, z1, p2, z2, usable) of one round: ``t0..t3`` (a row of the table) hold
+    scipy's ndtr(z_lo), ndtri of it, ndtr(max(z1 + 1, z_hi)) and ndtri of that, used
+    whenever the clipped fractions leave those values unchanged (unclipped data).
+    Scalars, not the table: an array argument costs a reference count per call."""
+    nd_lo = t0
     p1 = max(nd_lo, f_lo + 0.02)
     if p1 == nd_lo and p1 <= 0.999:
-        z1 = tab[r, 1]
-        nd2 = tab[r, 2]
+        z1 = t1
+        nd2 = t2
     else:
         z1 = ndtri(min(p1, 0.999))
         nd2 = ndtr(max(z1 + 1.0, z_hi))
@@ -285,8 +290,8 @@ def _pz(z_lo, z_hi, f_lo, f_hi, n, tab, r):
     if not usable:
         p2 = min(p1 + 0.1, 0.999)
         z2 = ndtri(p2)
-    elif p2 == tab[r, 2] and z1 == tab[r, 1]:
-        z2 = tab[r, 3]
+    elif p2 == t2 and z1 == t1:
+        z2 = t3
     else:
         z2 = ndtri(p2)
     return p1, z1, p2, z2, usable
@@ -295,26 +300,74 @@ def _pz(z_lo, z_hi, f_lo, f_hi, n, tab, r):
 @njit(cache=True)
 def stats_runs(u, c, cum, nu, kmax, q, clip_lo, clip_hi, tab):
     """Level and σ of one sample given as runs (background.robust_stats for one row;
-    ``kmax``: the row length - 1, where the former quantile index was capped)."""
+    ``kmax``: the row length - 1, where the former quantile index was capped).
+
+    The counts below a value (_count_below) and the quantiles (_quantile) are
+    written out here, not called: each call of a kernel with array arguments costs
+    reference counting, most of the former time of a 256-sample box."""
     n_fin = cum[nu - 1] if nu > 0 else 0
-    below_clip = _count_below(u, cum, nu, clip_lo, False)
-    below_sat = _count_below(u, cum, nu, clip_hi, True)
+    below_clip = 0
+    below_sat = 0
+    for side in range(2):  # _count_below(clip_lo, False), _count_below(clip_hi, True)
+        x = clip_lo if side == 0 else clip_hi
+        base = 0
+        if nu > 0:
+            m = nu
+            if side == 1:
+                while m > 1:
+                    half = m >> 1
+                    base += half * np.int64(u[base + half - 1] < x)
+                    m -= half
+                base += np.int64(u[base] < x)
+            else:
+                while m > 1:
+                    half = m >> 1
+                    base += half * np.int64(u[base + half - 1] <= x)
+                    m -= half
+                base += np.int64(u[base] <= x)
+        cnt = cum[base - 1] if base > 0 else 0
+        if side == 0:
+            below_clip = cnt
+        else:
+            below_sat = cnt
     start = 0
     stop = n_fin
     level = np.nan
     sig = np.nan
     qfloor = q / math.sqrt(12.0)
-    prev = (-1, -1)
+    prev0 = -1
+    prev1 = -1
     for it in range(4):
         if it:
             ok = np.isfinite(level) and sig > 0
             lo = level - 3 * sig if ok else -np.inf
             hi = level + 3 * sig if ok else np.inf
-            start = _count_below(u, cum, nu, lo, True)
-            stop = _count_below(u, cum, nu, hi, False)
-            if it >= 2 and (start, stop) == prev:
+            for side in range(2):  # _count_below(lo, True), _count_below(hi, False)
+                x = lo if side == 0 else hi
+                base = 0
+                if nu > 0:
+                    m = nu
+                    if side == 0:
+                        while m > 1:
+                            half = m >> 1
+                            base += half * np.int64(u[base + half - 1] < x)
+                            m -= half
+                        base += np.int64(u[base] < x)
+                    else:
+                        while m > 1:
+                            half = m >> 1
+                            base += half * np.int64(u[base + half - 1] <= x)
+                            m -= half
+                        base += np.int64(u[base] <= x)
+                cnt = cum[base - 1] if base > 0 else 0
+                if side == 0:
+                    start = cnt
+                else:
+                    stop = cnt
+            if it >= 2 and start == prev0 and stop == prev1:
                 break  # rounds >= 1 are a function of the window alone: converged
-            prev = (start, stop)
+            prev0 = start
+            prev1 = stop
         n = max(stop - start, 0)
         nn = max(n, 1)
         f_lo = max(below_clip - start, 0) / nn
@@ -323,14 +376,61 @@ def stats_runs(u, c, cum, nu, kmax, q, clip_lo, clip_hi, tab):
         # when unclipped), which survives sources covering up to half the sample (a
         # laser beam); later rounds, with the sources clipped, the symmetric pair.
         if it == 0:
-            p1, z1, p2, z2, usable = _pz(-1.5, -np.inf, f_lo, f_hi, n, tab, 0)
+            p1, z1, p2, z2, usable = _pz(
+                -1.5, -np.inf, f_lo, f_hi, n, tab[0, 0], tab[0, 1], tab[0, 2], tab[0, 3]
+            )
         else:
-            p1, z1, p2, z2, usable = _pz(-1.0, 1.0, f_lo, f_hi, n, tab, 1)
+            p1, z1, p2, z2, usable = _pz(
+                -1.0, 1.0, f_lo, f_hi, n, tab[1, 0], tab[1, 1], tab[1, 2], tab[1, 3]
+            )
         sg = np.nan
         lv = np.nan
         if usable:
-            q1 = _quantile(u, c, cum, nu, q, n, p1, start, kmax)
-            q2 = _quantile(u, c, cum, nu, q, n, p2, start, kmax)
+            q1 = 0.0
+            q2 = 0.0
+            for k in range(2):  # _quantile(p1), _quantile(p2)
+                pos = (p1 if k == 0 else p2) * (n - 1)
+                top = max(n - 1, 0)
+                if pos < 0:
+                    pos = 0.0
+                if pos > top:
+                    pos = float(top)
+                i0 = np.int64(math.floor(pos))
+                i1 = min(i0 + 1, top)
+                t = pos - i0
+                t0 = min(start + i0, kmax)
+                t1 = min(start + i1, kmax)
+                vals = (0.0, 0.0)
+                a0 = 0
+                for e in range(2):  # _run_of(t0), _run_of(t1) (the same run if it holds t1)
+                    tt = t0 if e == 0 else t1
+                    if e == 1 and (a0 >= nu or cum[a0] > t1):
+                        a = a0
+                    else:
+                        a = 0
+                        if nu > 0:
+                            m = nu
+                            while m > 1:
+                                half = m >> 1
+                                a += half * np.int64(cum[a + half - 1] <= tt)
+                                m -= half
+                            a += np.int64(cum[a] <= tt)
+                    if e == 0:
+                        a0 = a
+                    # _deq_at: the dequantised sorted value at index tt of run a
+                    if a >= nu:
+                        dv = np.nan
+                    elif q <= 0:
+                        dv = u[a]
+                    else:
+                        j = cum[a - 1] if a > 0 else 0
+                        dv = u[a] + q * ((tt - j + 0.5) / c[a] - 0.5)
+                    vals = (dv, vals[1]) if e == 0 else (vals[0], dv)
+                qv = vals[0] * (1 - t) + vals[1] * t
+                if k == 0:
+                    q1 = qv
+                else:
+                    q2 = qv
             sg = (q2 - q1) / (z2 - z1)
             lv = q1 - sg * z1
         # Fallback: clipped on both sides, or a degenerate quantile pair.
