@@ -802,3 +802,21 @@ def test_fast_paths_taken():
         assert calls[0] == ("sample_runs", 0)
     finally:
         bgmod._KERNELS = real
+
+
+def test_median3_equals_median_nearest():
+    """mesh_stats' rank-based 3x3 median picks the element the insertion sort of
+    median_nearest picks (bit for bit: equal values, signed zeros, edges)."""
+    k = bgmod._kernels()
+    rng = np.random.default_rng(9)
+    for sh in [(1, 1), (1, 5), (2, 2), (3, 7), (16, 16), (5, 1), (13, 11)]:
+        for kind in range(4):
+            if kind == 0:
+                a = rng.normal(size=sh)
+            elif kind == 1:
+                a = rng.integers(0, 3, sh).astype(float)
+            elif kind == 2:
+                a = np.where(rng.random(sh) < 0.5, 0.0, -0.0)
+            else:
+                a = np.round(rng.normal(size=sh), 1)
+            assert k._median3(a).tobytes() == k.median_nearest(a, 3).tobytes(), (sh, kind)

@@ -759,6 +759,37 @@ def sample_runs(flat, bad, has_bad, hist, tab, sub, sbad, has_sbad, b, ny, nx, k
 
 
 @njit(cache=True)
+def _median3(a):
+    """:func:`median_nearest` for size 3: the window element a stable sort puts at
+    index 4, found by its rank (values below it, plus equal ones before it in the
+    window) instead of an insertion sort: the same element, without branches."""
+    h, w = a.shape
+    out = np.empty_like(a)
+    win = np.empty(9)
+    for r in range(h):
+        r0 = max(r - 1, 0)
+        r2 = min(r + 1, h - 1)
+        for c in range(w):
+            c0 = max(c - 1, 0)
+            c2 = min(c + 1, w - 1)
+            k = 0
+            for rr in (r0, r, r2):
+                for cc in (c0, c, c2):
+                    win[k] = a[rr, cc]
+                    k += 1
+            pick = win[0]
+            for i in range(9):
+                v = win[i]
+                rank = 0
+                for j in range(9):
+                    x = win[j]
+                    rank += (x < v) or (j < i and x == v)
+                pick = v if rank == 4 else pick
+            out[r, c] = pick
+    return out
+
+
+@njit(cache=True)
 def mesh_stats(s, base, q, clip_lo, clip_hi, tab, ny, nx, size, gmed, dev):
     """:func:`stats_rows_keys` of the row-sorted keys ``s`` as an (ny, nx) mesh and,
     when every box is valid (finite, σ > 0), the ``size``×``size`` median-filtered
@@ -806,7 +837,10 @@ def mesh_stats(s, base, q, clip_lo, clip_hi, tab, ny, nx, size, gmed, dev):
     grad = False
     if not good:
         return level, sig, level, sig, False, False
-    if size > 1:
+    if size == 3:
+        fl = _median3(level)
+        fs = _median3(sig)
+    elif size > 1:
         fl = median_nearest(level, size)
         fs = median_nearest(sig, size)
     else:
