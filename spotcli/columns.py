@@ -109,16 +109,40 @@ def _fast_columns(batch, out: dict, want) -> tuple[dict, np.ndarray]:
     bit for bit the numpy expressions) around numpy's dot products and ``arctan2``."""
     from spotcli.detect.cutouts import kernels
 
-    k = kernels()
     n, h, wd = batch.data.shape
-    s, flux, var = np.empty(n), np.empty(n), np.empty(n)
-    wx, wy, wts = np.empty((n, wd)), np.empty((n, h)), np.empty((n, h, wd))
+    sums = _empty_sums(n, h, wd)
+    kernels().shape_sums(*_pixels(batch), *sums)
+    return _finish(batch, out, want, sums), sums[3]
+
+
+def _pixels(batch) -> tuple:
+    """The batch arguments of ``_cut_kernels.shape_sums`` (before its outputs)."""
     fp, oth, mask = batch.footprint, batch.others, batch.mask
-    k.shape_sums(
+    return (
         batch.data, mask, batch.background, batch.noise, float(batch.camera.gain),
         mask if fp is None else fp, fp is not None, mask if oth is None else oth,
-        oth is not None, FALLBACK_K * batch.noise, s, wx, wy, flux, var, wts,
+        oth is not None, FALLBACK_K * batch.noise,
     )  # fmt: skip
+
+
+def _empty_sums(n: int, h: int, wd: int) -> tuple:
+    """The output arrays of ``_cut_kernels.shape_sums``: Σw, wx, wy, flux, var, weights."""
+    return (
+        np.empty(n),
+        np.empty((n, wd)),
+        np.empty((n, h)),
+        np.empty(n),
+        np.empty(n),
+        np.empty((n, h, wd)),
+    )
+
+
+def _finish(batch, out: dict, want, sums: tuple) -> dict:
+    """:func:`spot_columns` from the sums of ``_cut_kernels.shape_sums`` (``_empty_sums``)."""
+    from spotcli.detect.cutouts import kernels
+
+    s, wx, wy, flux, var, wts = sums
+    n, h, wd = wts.shape
     qx = wx @ np.arange(wd, dtype=np.float64)
     qy = wy @ np.arange(h, dtype=np.float64)
     a, b, p, q, err = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
@@ -127,7 +151,7 @@ def _fast_columns(batch, out: dict, want) -> tuple[dict, np.ndarray]:
     fb = _vec(out["b"], n) if "b" in out else b
     fl = _vec(out["flux"], n) if "flux" in out else flux
     fe = _vec(out["flux_err"], n) if "flux_err" in out else err
-    k.shape_finish(
+    kernels().shape_finish(
         s, wx, wy, qx, qy, wts, var, fa, fb, fl, fe, FWHM_PER_SIGMA,
         a, b, p, q, nok, err, fwhm, ell, snr,
     )  # fmt: skip
@@ -140,7 +164,7 @@ def _fast_columns(batch, out: dict, want) -> tuple[dict, np.ndarray]:
         np.add(theta, 180.0, out=theta, where=theta <= -90.0)
         np.copyto(theta, np.nan, where=nok)
         cols["theta"] = theta
-    return {c: cols[c] for c in _ORDER if c in want}, flux
+    return {c: cols[c] for c in _ORDER if c in want}
 
 
 def _shape(batch, sums: dict) -> dict[str, np.ndarray]:

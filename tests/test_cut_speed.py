@@ -404,3 +404,80 @@ def test_non_contiguous_frame_is_cut_like_its_copy():
     assert got.skip is None and got.n == ref.n == 3
     for k, v in ref.cols.items():
         np.testing.assert_array_equal(got.cols[k], v, err_msg=k)
+
+
+# ------------------------------------------------------------------ fused cg + columns
+
+#: pipeline.centroid_frame's loop with ``moments.cg_columns`` (the change proposed for
+#: pipeline.py: cg's run and spot_columns from one pass)
+_FUSED_OLD = """        cols["flag"][idx] = batch.flag
+        if method is None:"""
+_FUSED_NEW = """        cols["flag"][idx] = batch.flag
+        fused = None
+        if method == "cg" and not params and not settings.crlb and spot_columns is not None:
+            from spotcli.centroid.moments import cg_columns
+
+            fused = cg_columns(batch)  # run + spot_columns in one pass (the same arrays)
+        if fused is not None:
+            for part in fused:
+                for k, v in part.items():
+                    put(k, v, idx)
+            continue
+        if method is None:"""
+
+
+def _fused_centroid_frame():
+    import inspect
+
+    src = inspect.getsource(pipeline.centroid_frame)
+    if _FUSED_NEW in src:
+        return pipeline.centroid_frame  # already applied
+    assert _FUSED_OLD in src
+    ns = dict(pipeline.__dict__)
+    exec(compile(src.replace(_FUSED_OLD, _FUSED_NEW), "<fused centroid_frame>", "exec"), ns)
+    return ns["centroid_frame"]
+
+
+def _run_and_columns(b):
+    from spotcli import columns
+
+    out = registry.run("cg", b)
+    return out, columns.spot_columns(b, dict(out))
+
+
+@pytest.mark.parametrize("name", list(SCENARIOS))
+def test_cg_columns_identical(old, name):
+    """moments.cg_columns == run("cg") + spot_columns per batch, and the frame's columns
+    through the fused centroid_frame == the oracle's."""
+    s, det, batches, args = _detect(name)
+    for _, b in batches:
+        got, ref = moments.cg_columns(b), _run_and_columns(b)
+        for u, v in zip(got, ref, strict=True):
+            same_columns(u, v)
+    ref_batches = old.cutouts.cut_batches(*args, hot=det.hot)
+    new = _fused_centroid_frame()(batches, det, "cg", {}, s)
+    with _oracle_methods(old):
+        ref = pipeline.centroid_frame(ref_batches, det, "cg", {}, s)
+    same_columns(new, ref)
+
+
+@pytest.mark.parametrize("footprint", [True, False])
+@pytest.mark.parametrize("others", [True, False])
+def test_cg_columns_random_batches(old, footprint, others):
+    """cg_columns on random batches (masked pixels, neighbours, noise 0, gain != 1,
+    FAILED spots) == run + spot_columns == the oracle's cg and columns."""
+    rng = np.random.default_rng(21)
+    for h, w in [(3, 3), (5, 9), (13, 13), (17, 15), (31, 31)]:
+        b = _random_batch(rng, 29, h, w, footprint, others)
+        b.flag[::4] = 16  # FAILED from detection: NaN x, y
+        b.data[3] = 0.0  # no flux: FAILED
+        got = moments.cg_columns(b)
+        ref = _run_and_columns(b)
+        for u, v in zip(got, ref, strict=True):
+            same_columns(u, v)
+        o = dict(old.moments.cg(b))
+        same_columns(got[1], old.columns.spot_columns(b, dict(ref[0])))
+        for k in ("flux", "err_x", "err_y"):
+            same_array(got[0][k], o[k], k)
+    b = _random_batch(rng, 5, 2, 7, False, False)
+    assert moments.cg_columns(b) is None  # layouts the kernels do not take

@@ -111,24 +111,56 @@ def cg(batch):
         return _cg_numpy(batch)
     from spotcli.detect.cutouts import kernels
 
-    k = kernels()
     n, h, wd = batch.data.shape
-    s = np.empty((n, h, wd))
-    m = np.empty((n, h, wd), bool)
-    tot, colp, rowp = np.empty(n), np.empty((n, wd)), np.empty((n, h))
-    has_o = batch.others is not None
-    # isolated() and subtracted() in one pass, with the sums below (same values)
-    oth = batch.others if has_o else m
-    full = np.empty(n, np.bool_)
-    args = (batch.data, batch.background, full, s, m)
-    k.cg_sums(batch.data, batch.mask, oth, has_o, batch.background, s, m, full, tot, colp, rowp)
+    sums = _cg_empty(n, h, wd)
+    oth = batch.others if batch.others is not None else batch.mask
+    args = (batch.data, batch.mask, oth, batch.others is not None, batch.background)
+    kernels().cg_sums(*args, *sums)
+    return _cg_finish(batch, sums)
+
+
+def _cg_empty(n: int, h: int, wd: int) -> tuple:
+    """The outputs of ``_cut_kernels.cg_sums``: s, m, full, tot, colp, rowp."""
+    s, m = np.empty((n, h, wd)), np.empty((n, h, wd), np.bool_)
+    return s, m, np.empty(n, np.bool_), np.empty(n), np.empty((n, wd)), np.empty((n, h))
+
+
+def _cg_finish(batch, sums: tuple) -> dict:
+    """:func:`cg` from the sums of ``_cut_kernels.cg_sums`` (``_cg_empty``)."""
+    from spotcli.detect.cutouts import kernels
+
+    s, m, full, tot, colp, rowp = sums
+    n, h, wd = s.shape
     qx = colp @ np.arange(wd, dtype=np.float64)  # numpy's BLAS order, as _cg_numpy
     qy = rowp @ np.arange(h, dtype=np.float64)
     x, y, err_x, err_y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     flag = np.empty(n, np.int64)
+    args = (tot, qx, qy, batch.x0, batch.y0, batch.data, batch.background, full, s, m)
     gain = float(batch.camera.gain)
-    k.cg_finish(tot, qx, qy, batch.x0, batch.y0, *args, batch.noise, gain, x, y, err_x, err_y, flag)
+    kernels().cg_finish(*args, batch.noise, gain, x, y, err_x, err_y, flag)
     return {"x": x, "y": y, "flag": flag, "flux": tot, "err_x": err_x, "err_y": err_y}
+
+
+def cg_columns(batch):
+    """``registry.run("cg", batch)`` and ``columns.spot_columns(batch, <that>)`` as
+    ``(out, columns)``, the same arrays from one pass over the pixels
+    (``_cut_kernels.cg_shape_sums``); None for a batch the kernels do not take."""
+    from spotcli.centroid.registry import CHUNK, contract
+
+    if not fast_batch(batch) or batch.n > CHUNK:  # run() cuts larger batches in chunks
+        return None
+    from spotcli import columns
+    from spotcli.detect.cutouts import kernels
+
+    n, h, wd = batch.data.shape
+    cgs = _cg_empty(n, h, wd)
+    sums = columns._empty_sums(n, h, wd)
+    data, mask, bg, noise, gain, sel, has_sel, oth, has_o, kn = columns._pixels(batch)
+    args = (data, mask, oth, has_o, bg, *cgs, noise, gain, sel, has_sel, kn)
+    kernels().cg_shape_sums(*args, *sums)
+    out = contract("cg", batch, _cg_finish(batch, cgs))
+    want = [c for c in columns.COLUMNS if c not in out]
+    return out, columns._finish(batch, out, want, sums)
 
 
 def fast_batch(batch) -> bool:

@@ -251,6 +251,13 @@ def run(name: str, batch, **params) -> dict[str, np.ndarray]:
                 k: np.concatenate([np.broadcast_to(p[k], (len(p["x"]),)) for p in parts])
                 for k in parts[0]
             }
+    return contract(name, batch, out)
+
+
+def contract(name: str, batch, out: dict) -> dict[str, np.ndarray]:
+    """:func:`run`'s output contract applied to method ``name``'s output ``out`` (a
+    dict of its own, updated and returned)."""
+    n = batch.n
     x = np.asarray(out["x"], dtype=np.float64).copy()
     y = np.asarray(out["y"], dtype=np.float64).copy()
     flag = np.asarray(out.get("flag", 0), dtype=np.int64) | batch.flag  # a new array

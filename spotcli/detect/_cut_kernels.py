@@ -539,28 +539,44 @@ def cg_sums(data, mask, others, has_others, bg, s_out, m_out, full, tot, colp, r
     for k in range(n):
         lo = k * npx
         b = bg[k]
-        f = True
-        for i in range(lo, lo + npx):
-            iu = _u(i)
-            v = mfl[iu]
-            if has_others:
-                v = v & (not ofl[iu])
-            f &= v
+        f = _full(mfl, ofl, has_others, lo, npx)
         full[k] = f
         if f:
             for i in range(npx):
                 sb[_u(i)] = dfl[_u(lo + i)] - b
             tot[k] = _sums(sb, 0, h, w, cfl, k * w, rfl, k * h)
-            continue
-        for i in range(lo, lo + npx):
-            iu = _u(i)
-            v = mfl[iu]
-            if has_others:
-                v = v & (not ofl[iu])
-            vfl[iu] = v
-            sfl[iu] = dfl[iu] - b if v else 0.0
-        _fill(dfl, vfl, ofl, has_others, b, lo, h, w, sfl)
-        tot[k] = _sums(sfl, lo, h, w, cfl, k * w, rfl, k * h)
+        else:
+            tot[k] = _cg_partial(dfl, mfl, ofl, has_others, b, k, h, w, sfl, vfl, cfl, rfl)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _full(mfl, ofl, has_others, lo, npx):
+    """Whether every pixel of the window at ``lo`` is valid and not another spot's."""
+    f = True
+    for i in range(lo, lo + npx):
+        iu = _u(i)
+        v = mfl[iu]
+        if has_others:
+            v = v & (not ofl[iu])
+        f &= v
+    return f
+
+
+@njit(cache=True, error_model="numpy")
+def _cg_partial(dfl, mfl, ofl, has_others, b, k, h, w, sfl, vfl, cfl, rfl):
+    """:func:`cg_sums` of a window that is not full: ``s``, ``m`` stored, then
+    ``moments.isolated``'s fill; returns the total."""
+    npx = h * w
+    lo = k * npx
+    for i in range(lo, lo + npx):
+        iu = _u(i)
+        v = mfl[iu]
+        if has_others:
+            v = v & (not ofl[iu])
+        vfl[iu] = v
+        sfl[iu] = dfl[iu] - b if v else 0.0
+    _fill(dfl, vfl, ofl, has_others, b, lo, h, w, sfl)
+    return _sums(sfl, lo, h, w, cfl, k * w, rfl, k * h)
 
 
 @njit(cache=True, error_model="numpy")
@@ -687,27 +703,76 @@ def shape_sums(
     sb = np.empty(npx)
     vb = np.empty(npx)
     for k in range(n):
-        lo = k * npx
+        tot[k], flux[k], var[k] = _shape_spot(
+            dfl, mfl, pfl, has_sel, ofl, has_others, k, h, w, bg[k], kn[k], noise[k],
+            unit, gain, wfl, cfl, rfl, sb, vb,
+        )  # fmt: skip
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _shape_spot(
+    dfl, mfl, pfl, has_sel, ofl, has_others, k, h, w, b, t, noise, unit, gain, wfl, cfl, rfl,
+    sb, vb,
+):  # fmt: skip
+    """:func:`shape_sums` of spot ``k``: returns ``(Σ w, flux, var)``; ``sb`` holds its
+    ``sub`` after the call."""
+    npx = h * w
+    lo = k * npx
+    nz2 = noise * noise
+    for i in range(npx):
+        iu = _u(lo + i)
+        m = mfl[iu]
+        v = dfl[iu] - b if m else 0.0
+        if has_sel:
+            p = pfl[iu] & m
+        else:
+            p = m & (v > t)
+            if has_others:
+                p = p & (not ofl[iu])
+        sb[_u(i)] = v
+        wfl[iu] = v * (1.0 if p else 0.0)
+        cl = v if (v > 0.0 or v != v) else 0.0
+        vb[_u(i)] = (nz2 + (cl if unit else cl / gain)) * (1.0 if m else 0.0)
+    tot = _sums(wfl, lo, h, w, cfl, k * w, rfl, k * h)
+    return tot, 0.0 + pairwise(sb, 0, npx), 0.0 + pairwise(vb, 0, npx)
+
+
+@njit(cache=True, error_model="numpy")
+def cg_shape_sums(
+    data, mask, others, has_others, bg, s_out, m_out, full, tot, colp, rowp,
+    noise, gain, sel, has_sel, kn, stot, wx, wy, flux, var, wts,
+):  # fmt: skip
+    """:func:`cg_sums` and :func:`shape_sums` of one batch in one pass (the same
+    outputs; ``sel``/``has_sel`` as in shape_sums, ``others`` shared): a full window's
+    ``s`` is shape's ``sub``."""
+    n, h, w = data.shape
+    npx = h * w
+    unit = gain == 1.0
+    dfl = data.reshape(-1)
+    mfl = mask.reshape(-1)
+    ofl = others.reshape(-1)
+    pfl = sel.reshape(-1)
+    wfl = wts.reshape(-1)
+    xfl = wx.reshape(-1)
+    yfl = wy.reshape(-1)
+    sfl = s_out.reshape(-1)
+    vfl = m_out.reshape(-1)
+    cfl = colp.reshape(-1)
+    rfl = rowp.reshape(-1)
+    sb = np.empty(npx)
+    vb = np.empty(npx)
+    for k in range(n):
         b = bg[k]
-        t = kn[k]
-        nz2 = noise[k] * noise[k]
-        for i in range(npx):
-            iu = _u(lo + i)
-            m = mfl[iu]
-            v = dfl[iu] - b if m else 0.0
-            if has_sel:
-                p = pfl[iu] & m
-            else:
-                p = m & (v > t)
-                if has_others:
-                    p = p & (not ofl[iu])
-            sb[_u(i)] = v
-            wfl[iu] = v * (1.0 if p else 0.0)
-            cl = v if (v > 0.0 or v != v) else 0.0
-            vb[_u(i)] = (nz2 + (cl if unit else cl / gain)) * (1.0 if m else 0.0)
-        tot[k] = _sums(wfl, lo, h, w, cfl, k * w, rfl, k * h)
-        flux[k] = 0.0 + pairwise(sb, 0, npx)
-        var[k] = 0.0 + pairwise(vb, 0, npx)
+        stot[k], flux[k], var[k] = _shape_spot(
+            dfl, mfl, pfl, has_sel, ofl, has_others, k, h, w, b, kn[k], noise[k],
+            unit, gain, wfl, xfl, yfl, sb, vb,
+        )  # fmt: skip
+        f = _full(mfl, ofl, has_others, k * npx, npx)
+        full[k] = f
+        if f:  # mask all True: sub = data - bg = s
+            tot[k] = _sums(sb, 0, h, w, cfl, k * w, rfl, k * h)
+        else:
+            tot[k] = _cg_partial(dfl, mfl, ofl, has_others, b, k, h, w, sfl, vfl, cfl, rfl)
 
 
 @njit(cache=True, error_model="numpy")
