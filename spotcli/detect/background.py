@@ -60,7 +60,10 @@ samples are sorted as int32 keys; continuous ones through one np.sort. Same
 results as the former numpy code up to float rounding (tests/test_background_speed.py
 keeps it as the oracle). 1024² uint16 frames with 400 spots, CPU time of one
 core, A/B in one process: global 1.36 -> 0.26 ms, auto (flat) 2.7 -> 0.8 ms,
-mesh 8.1 -> 2.7 ms.
+mesh 8.1 -> 2.7 ms. Round 4: an integer frame's global estimate (and the coarse
+mesh's int32 keys) is one kernel call (``sample_runs``), the coarse mesh's stats,
+median filter and decision another (``mesh_stats``), bit-identical to 22b7d57:
+auto 0.57 -> 0.42 ms standalone, 0.96 -> 0.69 ms (median) inside process_frame.
 
 Measured (benchmarks/detection.py, 1024² frames): σ within 2 % of the truth
 for 16-bit with offset, 8-bit with black level 0 (where the MAD σ was 0.4×
@@ -418,7 +421,7 @@ def _frame_runs(img, bad, box: int):
     (keys, ny, nx) of ``box``-px boxes on every 4th pixel for ``box`` > 0, or None),
     or None when the kernel does not apply (not integer data spanning < SPAN
     values, fewer than 2 distinct values): then the former passes run."""
-    if _MAX_BINS < _SPAN or img.ndim != 2:
+    if _MAX_BINS < _SPAN or img.ndim != 2 or (bad is not None and bad.shape != img.shape):
         return None
     hist = getattr(_LOCAL, "hist", None)
     if hist is None:  # zero between calls: the kernel clears the bins it used
