@@ -317,52 +317,82 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
             act[rr] = True
             for cc in range(max(c - 1, 0), min(c + 2, w)):
                 mark[rr, cc] |= LISTED2
-    # streamed like the first: filled rows F and cleaned rows R (outliers replaced by
-    # their first-pass medians) in 3-row rings, filled only around the marked rows;
-    # mark rows are cleared once judged (every mark is in a marked row)
+    # judged against the cleaned values (outliers replaced by their first-pass
+    # medians): a row with many marks from whole filled rows F and cleaned rows R
+    # in 3-row rings (built once per row), the others read from the frame, mark
+    # and refv around each marked pixel
     R = MX  # the map path's row maxima are not needed any more
     l2 = b1 * np.uint64(LISTED2)
+    T9 = np.empty(9, np.float32)
     have = np.full(3, -1, np.int64)
     for r in range(h):
         if not act[r]:
             continue
-        sm = (r - 1 if r > 0 else 1) % 3
-        s0 = r % 3
-        sp = (r + 1 if r < h - 1 else h - 2) % 3
-        for j in (r - 1 if r > 0 else 1, r, r + 1 if r < h - 1 else h - 2):
-            s = j % 3
-            if have[s] == j:
-                continue
-            have[s] = j
-            for c in range(w):
-                x = img[j, c]
-                okx = x - x == 0.0
-                if hasbad:
-                    okx = okx and not bad[j, c]
-                fv = np.float32(x) if okx else (lvl[j, c] if lmap else lv0)
-                F[s, c] = fv
-                R[s, c] = refv[j, c] if mark[j, c] & OUTLIER else fv
+        rm = r - 1 if r > 0 else 1
+        rp = r + 1 if r < h - 1 else h - 2
         mw = mark[r].view(np.uint64)
+        nmw = 0
+        for jw in range(mw.size):
+            nmw += mw[jw] != z64
+        dense = 8 * nmw > mw.size
+        if dense:
+            for j in (rm, r, rp):
+                s = j % 3
+                if have[s] == j:
+                    continue
+                have[s] = j
+                for c in range(w):
+                    x = img[j, c]
+                    okx = x - x == 0.0
+                    if hasbad:
+                        okx = okx and not bad[j, c]
+                    fv = np.float32(x) if okx else (lvl[j, c] if lmap else lv0)
+                    F[s, c] = fv
+                    R[s, c] = refv[j, c] if mark[j, c] & OUTLIER else fv
         for jw in range(mw.size):
             x = mw[jw] & l2
-            if not mw[jw]:
-                continue
-            mw[jw] = z64
             while x:
                 b = _DBT[((x & (~x + one)) * udb) >> u58] >> 3
                 x &= ~(np.uint64(255) << np.uint64(8 * b))
                 c = 8 * jw + b
                 cm = c - 1 if c > 0 else 1
                 cp = c + 1 if c < w - 1 else w - 2
-                fl = floor[r, c] if fmap else floor[0, 0]
+                xx = img[r, c]
+                okc = xx - xx == 0.0 and not (hasbad and bad[r, c])
                 lq = lvl[r, c] if lmap else lv0
+                fl = floor[r, c] if fmap else floor[0, 0]
                 s2 = rms2[r, c] if smap else rms2[0, 0]
-                st, _ = _test(
-                    F[s0, c], R[sm, cm], R[sm, c], R[sm, cp], R[s0, cm], R[s0, c], R[s0, cp],
-                    R[sp, cm], R[sp, c], R[sp, cp], fl, lq, s2, k, g, rho, dr,
-                )  # fmt: skip
+                if dense:
+                    sm, s0, sp = rm % 3, r % 3, rp % 3
+                    st, _ = _test(
+                        F[s0, c], R[sm, cm], R[sm, c], R[sm, cp], R[s0, cm], R[s0, c],
+                        R[s0, cp], R[sp, cm], R[sp, c], R[sp, cp], fl, lq, s2, k, g, rho, dr,
+                    )  # fmt: skip
+                else:
+                    i = 0
+                    for jj in (rm, r, rp):
+                        for cc in (cm, c, cp):
+                            xj = img[jj, cc]
+                            if mark[jj, cc] & OUTLIER:
+                                a = refv[jj, cc]
+                            elif xj - xj == 0.0 and not (hasbad and bad[jj, cc]):
+                                a = np.float32(xj)
+                            else:
+                                a = lvl[jj, cc] if lmap else lv0
+                            T9[i] = a
+                            i += 1
+                    st, _ = _test(
+                        np.float32(xx) if okc else lq, T9[0], T9[1], T9[2], T9[3], T9[4],
+                        T9[5], T9[6], T9[7], T9[8], fl, lq, s2, k, g, rho, dr,
+                    )  # fmt: skip
                 # NaN/--mask pixels are not tested (nor values beyond float32)
-                if st == 2 and np.isfinite(np.float32(img[r, c])):
-                    if not (hasbad and bad[r, c]):
-                        out[r, c] = True
+                if st == 2 and okc and np.isfinite(np.float32(xx)):
+                    out[r, c] = True
+    for i in range(nf):  # every mark is in an outlier's 3×3: leave mark all zero
+        q = l1[i]
+        r = q // w
+        c = q - r * w
+        for rr in range(max(r - 1, 0), min(r + 2, h)):
+            for cc in range(max(c - 1, 0), min(c + 2, w)):
+                mark[rr, cc] = 0
     return nf
