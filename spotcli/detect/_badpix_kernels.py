@@ -10,17 +10,26 @@ difference does). With the band ``|value - b| <= F/2`` around the level ``b``:
 * scalar level and noise: if ``v`` is in the band and at most 4 of the 9 values
   (reflected repeats counted) are above it and at most 4 below, ``m`` is in the
   band too and ``|v - m| <= F``. Each row gets a byte code per pixel (1 above,
-  16 below, from a float32 test that can only over-report), summed over the 3×3
-  eight columns at a time (SWAR); only the pixels with a code or a count >= 5
-  are judged.
+  16 below), straight from the float64 frame: a value in ``[lo, hi]`` (the band
+  narrowed by a slack > the float32 rounding of the value and of ``value - b``)
+  is in the float32 band, so the codes can only over-report (NaN, inf, --mask:
+  whatever they get, their filled value is the level). The codes are summed over
+  the 3×3 eight columns at a time (SWAR); only the pixels with a code or a count
+  >= 5 are judged. A degenerate band (tiny ``F`` beside the level) judges all.
 * level or noise maps: a pixel is judged when any of its 9 values leaves its own
   band (3×3 max/min).
 
-A judged pixel first needs 5 of its 9 values below ``v - F`` (or above ``v + F``),
-a cheap count, before the median network and the hot/dead tests. The second pass
-judges only the 3×3 of the first pass's outliers: elsewhere the neighbourhood and
-the value are the first pass's, and so is the outcome (not an outlier). Both
-passes stream the rows through 3-row rings (no full-frame temporaries).
+A judged pixel is first tested on its raw (float64) values: with none of its 9
+NaN/inf (and no --mask), ``F > 0``, ``k >= 0``: an outlier is hot, so the 3×3 maximum
+(``v >= nbmax``) with ``v - m > F``: 5 values ``a <= v - F``; or dead, so
+``m - v > F``: 5 values ``a >= v + F`` (``k·σ >= 0`` forces the sign of
+``v - m``). The counts use the float32 slack of the median test, doubled to cover
+the float32 rounding of the raw values. Only the pixels passing (spot peaks,
+spikes) have their filled 3×3, median network and hot/dead tests computed.
+The second pass judges only the 3×3 of the first pass's outliers: elsewhere the
+neighbourhood and the value are the first pass's, and so is the outcome (not an
+outlier); a row with few marks reads them from the frame, a row with many from
+3-row rings of filled and cleaned rows. No full-frame temporaries.
 
 Import through :func:`spotcli.jit.kernels` (cache set-up)."""
 
