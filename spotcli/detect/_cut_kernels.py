@@ -208,15 +208,36 @@ def _pw_deep(a, lo, n):
 def _sums(buf, lo, h, w, colp, cl, rowp, rl):
     """numpy's ``.sum(axis=(1, 2))`` (returned), ``.sum(axis=1)`` (into
     ``colp[cl:cl + w]``) and ``.sum(axis=2)`` (into ``rowp[rl:rl + h]``) of one (h, w)
-    cutout held flat in ``buf[lo:lo + h·w]``."""
+    cutout held flat in ``buf[lo:lo + h·w]``. Three functions that LLVM keeps apart:
+    with the pairwise sums inlined into one loop body the same sums took 2.2x as long."""
+    _colsum(buf, lo, h, w, colp, cl)
+    _rowsum(buf, lo, h, w, rowp, rl)
+    return _total(buf, lo, h * w)
+
+
+@njit(cache=True, error_model="numpy")
+def _colsum(buf, lo, h, w, colp, cl):
+    """``colp[cl:cl + w]`` = the column sums (rows added in order to 0)."""
     for c in range(cl, cl + w):
         colp[_u(c)] = 0.0
     for r in range(h):
         q = lo + r * w
         for c in range(w):
             colp[_u(cl + c)] += buf[_u(q + c)]
-        rowp[_u(rl + r)] = 0.0 + pairwise(buf, q, w)
-    return 0.0 + pairwise(buf, lo, h * w)
+
+
+@njit(cache=True, error_model="numpy")
+def _rowsum(buf, lo, h, w, rowp, rl):
+    """``rowp[rl:rl + h]`` = ``0.0 +`` the pairwise row sums."""
+    for r in range(h):
+        rowp[_u(rl + r)] = 0.0 + pairwise(buf, lo + r * w, w)
+
+
+@njit(cache=True, error_model="numpy")
+def _total(buf, lo, n):
+    """``0.0 +`` the pairwise sum of ``buf[lo:lo + n]`` (a function of its own: see
+    :func:`_sums`)."""
+    return 0.0 + pairwise(buf, lo, n)
 
 
 # ------------------------------------------------------------------ cutouts
@@ -549,7 +570,7 @@ def cg_sums(data, mask, others, has_others, bg, s_out, m_out, full, tot, colp, r
             tot[k] = _cg_partial(dfl, mfl, ofl, has_others, b, k, h, w, sfl, vfl, cfl, rfl)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _full(mfl, ofl, has_others, lo, npx):
     """Whether every pixel of the window at ``lo`` is valid and not another spot's."""
     f = True
@@ -677,8 +698,8 @@ def cg_finish(tot, qx, qy, x0, y0, data, bg, full, s, m, noise, gain, x, y, ex, 
                     g = (mf * (nz2 + (cl if unit else cl / gain))) / tk
                     gx[_u(i)] = g * dxx[_u(c)]
                     gy[_u(i)] = g * yr
-        ex[k] = math.sqrt(0.0 + pairwise(gx, 0, npx))
-        ey[k] = math.sqrt(0.0 + pairwise(gy, 0, npx))
+        ex[k] = math.sqrt(_total(gx, 0, npx))
+        ey[k] = math.sqrt(_total(gy, 0, npx))
 
 
 @njit(cache=True, error_model="numpy")
@@ -709,7 +730,7 @@ def shape_sums(
         )  # fmt: skip
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _shape_spot(
     dfl, mfl, pfl, has_sel, ofl, has_others, k, h, w, b, t, noise, unit, gain, wfl, cfl, rfl,
     sb, vb,
@@ -734,7 +755,7 @@ def _shape_spot(
         cl = v if (v > 0.0 or v != v) else 0.0
         vb[_u(i)] = (nz2 + (cl if unit else cl / gain)) * (1.0 if m else 0.0)
     tot = _sums(wfl, lo, h, w, cfl, k * w, rfl, k * h)
-    return tot, 0.0 + pairwise(sb, 0, npx), 0.0 + pairwise(vb, 0, npx)
+    return tot, _total(sb, 0, npx), _total(vb, 0, npx)
 
 
 @njit(cache=True, error_model="numpy")
@@ -803,12 +824,12 @@ def shape_finish(
             d = c - xm
             dx[_u(c)] = d
             tmp[_u(c)] = (xfl[_u(k * w + c)] * d) * d
-        x2 = (0.0 + pairwise(tmp, 0, w)) / sk
+        x2 = _total(tmp, 0, w) / sk
         for r in range(h):
             d = r - ym
             dy[_u(r)] = d
             tmp[_u(r)] = (yfl[_u(k * h + r)] * d) * d
-        y2 = (0.0 + pairwise(tmp, 0, h)) / sk
+        y2 = _total(tmp, 0, h) / sk
         lo = k * npx
         acc = 0.0
         for r in range(h):
