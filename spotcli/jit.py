@@ -12,7 +12,7 @@ cached and every run compiles again.
   ``~/Library/Caches`` on macOS, ``%LOCALAPPDATA%`` on Windows) when the package
   directory is not writable. An explicit ``NUMBA_CACHE_DIR`` is respected.
 * :func:`announce` is called with the dispatchers a method is about to run:
-  when one of them has no valid cache entry it prints, once per process and
+  when none of them has a valid cache entry it prints, once per process and
   method, ``note: compiling numba kernels for <method> (first run only, ~10 s)``
   to the notify callback (:func:`set_notify`; default one stderr line).
 """
@@ -92,10 +92,12 @@ def _cached(dispatcher) -> bool:
 
 
 def announce(method: str, *dispatchers) -> None:
-    """Say once per process that ``method``'s kernels compile now, if they do."""
+    """Say once per process that ``method``'s kernels compile now: none of them is cached."""
     if method in _said:
         return
-    if all(_cached(d) for d in dispatchers):
+    # any kernel of the group cached: not a first run (a kernel these frames never
+    # needed has no cache entry, and would otherwise bring the note on every run)
+    if not dispatchers or any(_cached(d) for d in dispatchers):
         _said.add(method)
         return
     _said.add(method)

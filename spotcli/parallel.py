@@ -167,6 +167,7 @@ def _pool_map(job, units, sources, names, offsets, jobs: int, signals=None):
             if nxt is not None:
                 pending.append((nxt, ex.submit(_pool_unit, nxt)))
             yield res
+            res = None  # not held while waiting for the next unit
         ok = True
     except BrokenProcessPool:
         from spotcli.errors import SpotcliError
@@ -281,6 +282,7 @@ def _dask_map(job, units, sources, names, offsets, jobs: int, scheduler: str, si
             if nxt is not None:
                 pending.append((nxt, client.submit(_dask_unit, ctx, nxt, pure=False)))
             yield res
+            res = None
         done = True
     finally:
         wait = 5 if done else 1  # an interrupt must end within a second or two

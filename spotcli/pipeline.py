@@ -174,6 +174,9 @@ class Job:
     wcs: bool = True
     frame_rate: float | None = None
     window_scale: float = 1.0
+    #: format the rows as CSV where they are computed (:func:`run_unit`), so the main
+    #: process only writes bytes (set by :func:`execute` for a plain CSV output)
+    csv: bool = False
 
 
 @dataclass
@@ -190,6 +193,8 @@ class FrameOut:
     warning: str | None = None
     wcs_warning: str | None = None  #: "<file>: unusable celestial WCS ..."
     wcs: dict | None = None
+    failed: int = 0  #: rows flagged FAILED
+    span: tuple | None = None  #: (start, stop) of its rows in ``UnitOut.csv`` (cols dropped)
 
 
 def frame_batches(
@@ -311,6 +316,8 @@ def process_frame(frame, job: Job) -> FrameOut:
     allcols = {**head, **cols, **extra}
     out.n = n
     out.cols = conform(allcols, job.schema, n) if job.schema else allcols
+    if n:
+        out.failed = int(np.count_nonzero(out.cols["flag"] & int(Flag.FAILED)))
     out.stats = {
         "frame": frame.index,
         "file": frame.file,
@@ -547,6 +554,8 @@ def read_segment(source, name: str, start: int, stop, offset: int, s: Settings, 
 class UnitOut:
     frames: list  #: FrameOut and spotcli.io.Skipped, in order
     notices: list
+    #: with ``job.csv``: the CSV rows of its frames, each frame's ``span`` in it
+    csv: bytes | None = None
 
 
 def run_unit(job: Job, unit: list, sources: list, names: list, offsets: list) -> UnitOut:
@@ -563,7 +572,39 @@ def run_unit(job: Job, unit: list, sources: list, names: list, offsets: list) ->
                 got.append(item)
             else:
                 got.append(process_frame(item, job))
-    return UnitOut(got, notices)
+    out = UnitOut(got, notices)
+    if job.csv:
+        _format_rows(out, job.schema)
+    return out
+
+
+def _format_rows(out: UnitOut, schema: dict) -> None:
+    """The unit's rows as CSV text (``out.csv``; each frame's ``span``, its ``cols``
+    dropped), unless a string needs quotes: then the columns stay (the writer decides
+    quoting per chunk, and the main process may drop the frames of a failed file)."""
+    from spotcli.io.tables import csv_rows
+
+    rows = [fo for fo in out.frames if isinstance(fo, FrameOut) and fo.n and fo.cols]
+    if not rows:
+        return
+    first = rows[0].cols
+    cols = {k: np.concatenate([r.cols[k] for r in rows]) for k in schema if k in first}
+    for r in rows:  # (memory: one copy of the rows at a time)
+        r.cols = None
+    bounds = np.concatenate([[0], np.cumsum([r.n for r in rows])])
+    text = csv_rows(cols)
+    ends = None
+    if text is not None:
+        ends = np.flatnonzero(np.frombuffer(text, dtype=np.uint8) == 10) + 1  # a line a row
+    if ends is None or len(ends) != bounds[-1]:  # quoting needed: the columns go back
+        for r, a, b in zip(rows, bounds[:-1], bounds[1:], strict=True):
+            r.cols = {k: v[a:b] for k, v in cols.items()}
+        return
+    start = 0
+    for fo, b in zip(rows, bounds[1:], strict=True):
+        stop = int(ends[b - 1])
+        fo.span, start = (start, stop), stop
+    out.csv = text
 
 
 # ------------------------------------------------------------------ tuning
@@ -920,6 +961,14 @@ def execute(
             raise ParameterError("regions", "region files need spotcli.io.regions") from None
         regw = RegionWriter(regions)
 
+    # a plain CSV table: the rows are formatted where they are computed (workers)
+    job.csv = bool(
+        writer is not None
+        and writer.fmt == "csv"
+        and not writer.append
+        and calibration is None
+        and regw is None
+    )
     units = make_units(counts, unit_frames(job.shape))
     chunks: list = []  # kept only when output is None (the API)
     dead: set[str] = set()
@@ -940,6 +989,7 @@ def execute(
                     if notify is not None:
                         notify(msg)
                 rows = []
+                spans = []
                 for fo in unit_out.frames:
                     if isinstance(fo, io.Skipped):
                         if fo.file not in dead:
@@ -965,8 +1015,11 @@ def execute(
                     result.frames += 1
                     result.spots += fo.n
                     if fo.n:
-                        result.failed += int(np.count_nonzero(fo.cols["flag"] & int(Flag.FAILED)))
-                        rows.append(fo.cols)
+                        result.failed += fo.failed
+                        if fo.span is not None:
+                            spans.append((fo.span, fo.n))
+                        else:
+                            rows.append(fo.cols)
                     result.frame_stats.append(fo.stats)
                     result.last_frame = {
                         "frame": fo.index,
@@ -974,6 +1027,13 @@ def execute(
                         "frame_in_file": fo.frame_in_file,
                     }
                     done += 1
+                if spans:
+                    writer.write_rows(
+                        _kept(unit_out.csv, spans), sum(n for _, n in spans), job.schema
+                    )
+                    if writer.broken_pipe:
+                        result.broken_pipe = True
+                        break
                 if rows:
                     chunk = {
                         k: np.concatenate([r[k] for r in rows]) for k in job.schema if k in rows[0]
@@ -991,6 +1051,8 @@ def execute(
                         regw.add(_frame_df(chunk))
                 if progress:
                     progress(done, total)
+                # (memory: the unit's rows are not held while the next one is computed)
+                unit_out = rows = spans = chunk = None
     except KeyboardInterrupt:
         result.interrupted = True
         stack.close()
@@ -1031,6 +1093,15 @@ def execute(
     else:
         result.table = _table(chunks, job.schema, calibration is not None)
     return result
+
+
+def _kept(text: bytes, spans: list):
+    """The rows of the frames kept (``spans``: ((start, stop), n)) out of a unit's CSV."""
+    if all(spans[i][0][1] == spans[i + 1][0][0] for i in range(len(spans) - 1)):
+        start, stop = spans[0][0][0], spans[-1][0][1]
+        return text if start == 0 and stop == len(text) else memoryview(text)[start:stop]
+    view = memoryview(text)
+    return b"".join(view[a:b] for (a, b), _ in spans)
 
 
 def resolve_settings(m, settings: dict, explicit=None) -> Settings:

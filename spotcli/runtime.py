@@ -14,6 +14,16 @@ would start threads of its own is held to one per process:
   frame). A high mmap/trim threshold keeps freed memory in the heap for the
   next frame.
 
+* **numba's optional extras**: at its first kernel load numba sets up CFFI support
+  (``cffi.FFI()`` builds a C parser, ~70 ms) and checks for SciPy's BLAS by importing
+  ``scipy.linalg`` (~90 ms). No spotcli kernel calls a CFFI function or numba's BLAS
+  (``np.dot``/``np.linalg`` in a kernel), so in the CLI those two imports are
+  refused when (and only when) numba's own module set-up asks for them
+  (:class:`_NumbaExtras`); every other import of them works as usual, and so does
+  a later kernel that needs the BLAS (numba imports it again then). Its one
+  effect: numba's ``np.correlate``/``np.convolve`` would use its own loop, which no
+  spotcli kernel calls. ``SPOTCLI_NUMBA_EXTRAS=1`` turns this off.
+
 Environment variables the user set are respected (``setdefault``); the malloc
 tuning is skipped where there is no glibc. Only the command line calls
 :func:`configure`: the Python API leaves its host process alone.
@@ -21,6 +31,7 @@ tuning is skipped where there is no glibc. Only the command line calls
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 
@@ -49,6 +60,38 @@ def configure() -> None:
     for var in THREAD_VARS:
         os.environ.setdefault(var, "1")
     _tune_malloc()
+    if not os.environ.get("SPOTCLI_NUMBA_EXTRAS") and "numba" not in sys.modules:
+        sys.meta_path.insert(0, _NumbaExtras())
+
+
+class _NumbaExtras:
+    """A meta-path finder refusing ``cffi`` and ``scipy.linalg`` to numba's module-level
+    set-up (``numba.core.typing.cffi_utils``, ``numba.np.arraymath``); it removes
+    itself once both were refused."""
+
+    #: module -> the numba module whose set-up (module code) may not import it
+    REFUSE = {"cffi": "numba.core.typing.cffi_utils", "scipy.linalg": "numba.np.arraymath"}
+
+    def __init__(self):
+        self.left = dict(self.REFUSE)
+
+    def find_spec(self, name, path=None, target=None):
+        who = self.left.get(name)
+        if who is None:
+            return None
+        f = sys._getframe(1)
+        while f is not None:
+            if f.f_code.co_name == "<module>" and f.f_globals.get("__name__") == who:
+                del self.left[name]
+                if not self.left:
+                    with contextlib.suppress(ValueError):
+                        sys.meta_path.remove(self)
+                raise ImportError(f"{name} is not loaded for numba by spotcli (unused)")
+            f = f.f_back
+        return None
+
+    def find_module(self, name, path=None):  # pragma: no cover - Python < 3.4 protocol
+        return None
 
 
 def _tune_malloc() -> None:

@@ -124,18 +124,20 @@ def _umask() -> int:
 # ---------------------------------------------------------------- CSV formatting
 
 
-def _arrow_table(df):
-    """A pyarrow table of a DataFrame or a dict of columns; NaN stays NaN (not null)."""
+def _arrow_table(df, texts: list | None = None):
+    """A pyarrow table of a DataFrame or a dict of columns; NaN stays NaN (not null).
+    ``texts``: gets the distinct strings of the text columns (``None`` for a column
+    given as a pyarrow array), for the CSV quoting check."""
     import pyarrow as pa
 
     if isinstance(df, dict):
         items = list(df.items())
     else:
         items = [(str(c), df[c].to_numpy()) for c in df.columns]
-    return pa.table({k: _arrow_col(v) for k, v in items})
+    return pa.table({k: _arrow_col(v, texts) for k, v in items})
 
 
-def _arrow_col(v):
+def _arrow_col(v, texts: list | None = None):
     """One column as a pyarrow array, built from the numpy buffers (``pa.array`` on a
     numpy array imports pandas, 0.4 s). NaN stays NaN; in text columns ``None`` and
     a float NaN become null and anything else ``str(x)``. Constant runs (the
@@ -143,6 +145,8 @@ def _arrow_col(v):
     import pyarrow as pa
 
     if isinstance(v, pa.Array | pa.ChunkedArray):
+        if texts is not None and (pa.types.is_string(v.type) or pa.types.is_large_string(v.type)):
+            texts.append(None)
         return v
     v = np.asarray(v)
     kind = v.dtype.kind
@@ -155,8 +159,11 @@ def _arrow_col(v):
     if v.dtype == object or kind in "UST":
         if v.ndim == 1 and (kind in "US" or set(map(type, v)) <= {str, type(None)}):
             with contextlib.suppress(UnicodeError):  # (lone surrogates: pyarrow says why)
-                return _text_runs(v)
-        return pa.array([_text(x) for x in v.ravel()], type=pa.string())
+                return _text_runs(v, texts)
+        values = [_text(x) for x in v.ravel()]
+        if texts is not None:
+            texts.append(values)
+        return pa.array(values, type=pa.string())
     return pa.array(v, from_pandas=False)
 
 
@@ -164,40 +171,41 @@ def _text(x):
     return None if x is None or (isinstance(x, float) and x != x) else str(x)
 
 
-def _text_runs(v: np.ndarray):
+def _text_runs(v: np.ndarray, texts: list | None = None):
     """A column of str / None (or a numpy text array) as a plain pyarrow string array,
-    converted once per run of equal values."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
+    converted once per run of equal values (its buffers built with numpy)."""
     n = len(v)
     if n == 0:
-        return _strings([])
+        return _strings([], np.zeros(0, dtype=np.int64))
     change = np.empty(n, dtype=bool)
     change[0] = True
     np.not_equal(v[1:], v[:-1], out=change[1:], dtype=bool)
     starts = np.flatnonzero(change)
     values = [_text(v[i]) for i in starts]
-    lengths = np.diff(np.append(starts, n))
-    index = np.repeat(np.arange(len(starts), dtype=np.int32), lengths)
-    idx = pa.Array.from_buffers(pa.int32(), n, [None, pa.py_buffer(index)])
-    return pc.take(_strings(values), idx)
+    if texts is not None:
+        texts.append(values)
+    return _strings(values, np.diff(np.append(starts, n)))
 
 
-def _strings(values: list):
-    """A pyarrow string array of a few Python strings (or None), from buffers."""
+def _strings(values: list, repeats: np.ndarray):
+    """A pyarrow string array of a few Python strings (or None), each repeated
+    ``repeats[i]`` times, from buffers."""
     import pyarrow as pa
 
     data = [b"" if x is None else x.encode("utf-8") for x in values]
-    offsets = np.zeros(len(data) + 1, dtype=np.int32)
-    np.cumsum([len(b) for b in data], out=offsets[1:])
+    n = int(repeats.sum())
+    sizes = np.repeat(np.array([len(b) for b in data], dtype=np.int64), repeats)
+    ends = np.cumsum(sizes)
+    if n and ends[-1] >= 2**31:  # pragma: no cover - over 2 GiB of text in one chunk
+        return pa.array([x for x, r in zip(values, repeats, strict=True) for _ in range(r)])
+    offsets = np.zeros(n + 1, dtype=np.int32)
+    offsets[1:] = ends
     valid = None
     if any(x is None for x in values):
-        bits = np.packbits(np.array([x is not None for x in values]), bitorder="little")
-        valid = pa.py_buffer(bits)
-    return pa.Array.from_buffers(
-        pa.string(), len(data), [valid, pa.py_buffer(offsets), pa.py_buffer(b"".join(data))]
-    )
+        ok = np.repeat(np.array([x is not None for x in values]), repeats)
+        valid = pa.py_buffer(np.packbits(ok, bitorder="little"))
+    body = b"".join(b * int(r) for b, r in zip(data, repeats, strict=True))
+    return pa.Array.from_buffers(pa.string(), n, [valid, pa.py_buffer(offsets), pa.py_buffer(body)])
 
 
 def _needs_quotes(s: str) -> bool:
@@ -212,19 +220,30 @@ def _csv_header(names) -> bytes:
     return (",".join(out) + "\n").encode()
 
 
-def _csv_bytes(table) -> bytes:
-    """Rows of a pyarrow table as CSV text (no header), strings quoted only if needed."""
+def _quoting(table, texts: list | None = None) -> str:
+    """``"needed"`` if a string of ``table`` must be quoted (then pyarrow quotes every
+    string of the chunk), else ``"none"``. ``texts``: the distinct strings of its
+    text columns as :func:`_arrow_table` listed them (no pyarrow.compute then)."""
+    if texts is not None and all(t is not None for t in texts):
+        return "needed" if any(_needs_quotes(u) for t in texts for u in t if u) else "none"
     import pyarrow as pa
     import pyarrow.compute as pc
-    import pyarrow.csv as pcsv
 
-    quote = "none"
     for col in table.columns:
         if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
             uniq = pc.unique(col).to_pylist()
             if any(u is not None and _needs_quotes(u) for u in uniq):
-                quote = "needed"
-                break
+                return "needed"
+    return "none"
+
+
+def _csv_bytes(table, quote: str | None = None) -> bytes:
+    """Rows of a pyarrow table as CSV text (no header), strings quoted only if needed."""
+    import pyarrow as pa
+    import pyarrow.csv as pcsv
+
+    if quote is None:
+        quote = _quoting(table)
     buf = pa.BufferOutputStream()
     opts = pcsv.WriteOptions(include_header=False, quoting_style=quote, delimiter=",")
     pcsv.write_csv(table, buf, opts)
@@ -233,9 +252,23 @@ def _csv_bytes(table) -> bytes:
 
 def format_csv(df, header: bool = True) -> bytes:
     """A DataFrame (or dict of columns) as CSV bytes (round-trip floats, ``nan``)."""
-    t = _arrow_table(df)
-    body = _csv_bytes(t) if t.num_rows else b""
+    texts: list = []
+    t = _arrow_table(df, texts)
+    body = _csv_bytes(t, _quoting(t, texts)) if t.num_rows else b""
     return (_csv_header(t.column_names) if header else b"") + body
+
+
+def csv_rows(cols: dict) -> bytes | None:
+    """The CSV rows (no header) of a dict of columns when none of its strings needs
+    quotes, else ``None``. Such rows are formatted one by one (a row's text does not
+    depend on the others), so the rows of any subset of frames are the matching
+    lines: what lets a worker format its frames and the main process only write them
+    (:meth:`TableWriter.write_rows`), with the bytes :meth:`TableWriter.write` gives."""
+    texts: list = []
+    t = _arrow_table(cols, texts)
+    if _quoting(t, texts) != "none":
+        return None
+    return _csv_bytes(t, "none") if t.num_rows else b""
 
 
 # ---------------------------------------------------------------- reading
@@ -532,7 +565,8 @@ class TableWriter:
         """Append rows (a DataFrame or a dict of equal-length columns)."""
         if self.closed or self.broken_pipe:
             return
-        t = _arrow_table(df)
+        texts: list = []
+        t = _arrow_table(df, texts)
         if self._names is None:
             self._names = list(t.column_names)
             header = True
@@ -541,15 +575,14 @@ class TableWriter:
         else:
             if list(t.column_names) != self._names:
                 t = _reorder(t, self._names)
+                texts = None  # columns dropped: the quoting check reads the table
             header = False
         try:
             if self.fmt == "csv":
                 data = (_csv_header(self._names) if header else b"") + (
-                    _csv_bytes(t) if t.num_rows else b""
+                    _csv_bytes(t, _quoting(t, texts)) if t.num_rows else b""
                 )
-                self._fh.write(data)
-                if self.path == "-" or self.append:
-                    self._fh.flush()
+                self._put(data)
             elif self.fmt == "parquet":
                 import pyarrow.parquet as pq
 
@@ -563,15 +596,47 @@ class TableWriter:
             else:
                 self._pending.append(t)
         except BrokenPipeError as exc:
-            if self.path != "-":  # a FIFO whose reader went away: an output error
-                self.abort()
-                raise _output_error(self.path, exc) from None
-            self._pipe_closed()
+            self._broken(exc)
             return
         except OSError as exc:
             self.abort()
             raise _output_error(self.path, exc) from None
         self.rows += t.num_rows
+
+    def write_rows(self, data: bytes, nrows: int, names) -> None:
+        """Append CSV rows already formatted by :func:`csv_rows` (columns ``names``,
+        the header first if nothing was written yet); the same bytes as
+        :meth:`write` of those rows."""
+        if self.closed or self.broken_pipe:
+            return
+        if self.fmt != "csv":
+            raise ValueError(f"formatted CSV rows cannot go into a {self.fmt} table")
+        head = b""
+        if self._names is None:
+            self._names = list(names)
+            head = _csv_header(self._names)
+        elif nrows == 0:
+            return
+        try:
+            self._put(head + data if head else data)
+        except BrokenPipeError as exc:
+            self._broken(exc)
+            return
+        except OSError as exc:
+            self.abort()
+            raise _output_error(self.path, exc) from None
+        self.rows += nrows
+
+    def _put(self, data) -> None:
+        self._fh.write(data)
+        if self.path == "-" or self.append:
+            self._fh.flush()
+
+    def _broken(self, exc) -> None:
+        if self.path != "-":  # a FIFO whose reader went away: an output error
+            self.abort()
+            raise _output_error(self.path, exc) from None
+        self._pipe_closed()
 
     def _spool_rows(self, t) -> None:
         import pyarrow as pa
