@@ -279,3 +279,15 @@ def test_tiny_odd_and_8bit_frames(old):
     both(old, flat, estimate_background(flat, None, "global"))
     noise = rng.normal(0, 1, (300, 300))  # a noise flood (the warning)
     both(old, noise, Background(0.0, 0.3, "global", 0.0, 0.3))
+
+
+def test_siblings_equal_np_unique():
+    rng = np.random.default_rng(9)
+    cases = [np.empty(0, np.int64), np.array([3]), np.array([1, 1, 2, 5, 5, 5, 9])]
+    cases += [np.sort(rng.integers(0, 30, 50)), rng.integers(0, 30, 50)]  # unsorted too
+    for r in cases:
+        _, first_idx, inv = np.unique(r, return_index=True, return_inverse=True)
+        parent, deblended = components._siblings(r)
+        assert parent.dtype == np.int64 and deblended.dtype == bool
+        np.testing.assert_array_equal(parent, first_idx[inv])
+        np.testing.assert_array_equal(deblended, np.bincount(inv)[inv] > 1)
