@@ -125,8 +125,9 @@ def _cg_empty(n: int, h: int, wd: int) -> tuple:
     return s, m, np.empty(n, np.bool_), np.empty(n), np.empty((n, wd)), np.empty((n, h))
 
 
-def _cg_finish(batch, sums: tuple) -> dict:
-    """:func:`cg` from the sums of ``_cut_kernels.cg_sums`` (``_cg_empty``)."""
+def _cg_finish(batch, sums: tuple, contract: bool = False) -> dict:
+    """:func:`cg` from the sums of ``_cut_kernels.cg_sums`` (``_cg_empty``); ``contract``:
+    with ``registry.contract`` applied (the kernel does it)."""
     from spotcli.detect.cutouts import kernels
 
     s, m, full, tot, colp, rowp = sums
@@ -137,7 +138,8 @@ def _cg_finish(batch, sums: tuple) -> dict:
     flag = np.empty(n, np.int64)
     args = (tot, qx, qy, batch.x0, batch.y0, batch.data, batch.background, full, s, m)
     gain = float(batch.camera.gain)
-    kernels().cg_finish(*args, batch.noise, gain, x, y, err_x, err_y, flag)
+    args += (batch.noise, gain, batch.flag if contract else flag, contract)
+    kernels().cg_finish(*args, x, y, err_x, err_y, flag)
     return {"x": x, "y": y, "flag": flag, "flux": tot, "err_x": err_x, "err_y": err_y}
 
 
@@ -158,7 +160,11 @@ def cg_columns(batch):
     data, mask, bg, noise, gain, sel, has_sel, oth, has_o, kn = columns._pixels(batch)
     args = (data, mask, oth, has_o, bg, *cgs, noise, gain, sel, has_sel, kn)
     kernels().cg_shape_sums(*args, *sums)
-    out = contract("cg", batch, _cg_finish(batch, cgs))
+    bf = batch.flag
+    if isinstance(bf, np.ndarray) and bf.dtype == np.int64 and bf.shape == (n,):
+        out = _cg_finish(batch, cgs, contract=True)
+    else:
+        out = contract("cg", batch, _cg_finish(batch, cgs))
     want = [c for c in columns.COLUMNS if c not in out]
     return out, columns._finish(batch, out, want, sums)
 

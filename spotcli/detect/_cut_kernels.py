@@ -638,13 +638,16 @@ def _fill(d, v, o, has_others, b, lo, h, w, s):
 
 
 @njit(cache=True, error_model="numpy")
-def cg_finish(tot, qx, qy, x0, y0, data, bg, full, s, m, noise, gain, x, y, ex, ey, flag):
+def cg_finish(
+    tot, qx, qy, x0, y0, data, bg, full, s, m, noise, gain, bflag, contract, x, y, ex, ey, flag
+):
     """The rest of ``moments.cg`` after :func:`cg_sums` and the profiles' dot products
     ``qx = colp @ c``, ``qy = rowp @ r`` (numpy's BLAS, kept in numpy): ``x, y`` (frame
     coordinates, NaN and ``FAILED`` where ``tot <= 0``) and ``err_x, err_y`` =
     ``sqrt(Σ g·dx²)``, ``sqrt(Σ g·dy²)`` (numpy's pairwise order) with
     ``g = (m · (noise² + max(s, 0) / gain)) / tot²`` (``s``, ``m`` of :func:`cg_sums`,
-    recomputed as ``data - bg``, True where ``full``)."""
+    recomputed as ``data - bg``, True where ``full``). ``contract``: ``x, y, flag`` as
+    ``registry.contract`` makes them (``bflag``: the batch's flags)."""
     n, h, w = s.shape
     npx = h * w
     unit = gain == 1.0  # x / 1.0 == x exactly: no division
@@ -662,11 +665,18 @@ def cg_finish(tot, qx, qy, x0, y0, data, bg, full, s, m, noise, gain, x, y, ex, 
         fy = float(y0[k])
         xv = (qx[k] / t if ok else np.nan) + fx
         yv = (qy[k] / t if ok else np.nan) + fy
-        x[k] = xv
-        y[k] = yv
-        flag[k] = 0 if ok else _FAILED
+        f = 0 if ok else _FAILED
         xl = xv - fx
         yl = yv - fy
+        if contract:  # registry.contract: detection flags in, NaN x, y where FAILED
+            f |= bflag[k]
+            if (xv - xv) != 0.0 or (yv - yv) != 0.0 or (f & _FAILED) != 0:
+                xv = np.nan
+                yv = np.nan
+                f |= _FAILED
+        x[k] = xv
+        y[k] = yv
+        flag[k] = f
         for c in range(w):
             d = c - xl
             dxx[_u(c)] = d * d
