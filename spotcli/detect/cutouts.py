@@ -20,7 +20,7 @@ def kernels():
 
         k = jit.kernels("spotcli.detect._cut_kernels")
         names = ("cut_windows", "window_plan", "nearest_chebyshev", "window_pairs", "cg_sums")
-        names += ("cg_finish", "shape_sums", "shape_finish")
+        names += ("cg_finish", "shape_sums", "shape_finish", "cg_shape_sums")
         jit.announce("cutouts", *(getattr(k, n) for n in names))
         _KERNELS = k
     return _KERNELS
