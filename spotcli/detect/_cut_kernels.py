@@ -267,8 +267,8 @@ def cut_windows(
     """Fill the (m, n, n) windows with origins ``(y0, x0)``: ``data`` (0 off the
     mask; a mesh level flattened as ``(raw - level) + lvl_peak``), ``mask`` (in the
     frame, finite, not ``bad``, finite after the flattening), ``foot`` (label
-    ``own``), ``oth`` (another label) and the flag bits of the window in ``flags``
-    (as ``cutouts.cut_batches`` defines them). C-contiguous frames.
+    ``own``), ``oth`` (another label) and the flag bits of the window OR-ed into
+    ``flags`` (as ``cutouts.cut_batches`` defines them). C-contiguous frames.
 
     Windows inside the frame: the rows are gathered first, then one loop over the
     window's pixels. Clipped windows: :func:`_cut_clipped`, pixel by pixel."""
@@ -342,7 +342,7 @@ def cut_windows(
             else:
                 dfl[ju] = raw if g else 0.0
             mfl[ju] = g
-        flags[k] = (
+        flags[k] |= (
             (_MASKED if any_b else 0)
             | (_BAD_PIXEL if any_h else 0)
             | (_NEIGHBOR if any_o else 0)
@@ -392,7 +392,7 @@ def _cut_clipped(
                 good = good and math.isfinite(v)
             data[r, c] = v if good else 0.0
             mask[r, c] = good
-    flags[k] = bits
+    flags[k] |= bits
 
 
 @njit(cache=True, error_model="numpy")

@@ -172,19 +172,20 @@ def _cut_numba(img, det, background, bad, n, idx, lvl_peak, rms_peak, saturation
     mask = np.empty((m, n, n), bool)
     foot = np.empty((m, n, n), bool)
     oth = np.empty((m, n, n), bool)
-    bits = np.empty(m, np.int64)
+    flag = det.flag[idx]  # a new array: the kernel ORs the window's bits in
     mesh = np.ndim(background.level) != 0
-    none = np.zeros((1, 1), bool)
+    lp = np.asarray(lvl_peak[idx], dtype=np.float64)
+    hot = kw["hot"]
     kernels().cut_windows(
         img,
-        none if bad is None else bad,
+        _NO_PLANE if bad is None else bad,
         bad is not None,
-        none if kw["hot"] is None else kw["hot"],
-        kw["hot"] is not None,
+        _NO_PLANE if hot is None else hot,
+        hot is not None,
         det.labels,
-        background.level if mesh else np.zeros((1, 1)),
+        background.level if mesh else _NO_LEVEL,
         mesh,
-        np.asarray(lvl_peak[idx], dtype=np.float64),
+        lp,
         y0,
         x0,
         det.label[idx],
@@ -193,24 +194,30 @@ def _cut_numba(img, det, background, bad, n, idx, lvl_peak, rms_peak, saturation
         mask,
         foot,
         oth,
-        bits,
+        flag,
     )
     return SpotBatch.trusted(
         data=data,
         x0=x0,
         y0=y0,
         mask=mask,
-        background=np.asarray(lvl_peak[idx], dtype=np.float64),
+        background=lp,
         noise=np.asarray(rms_peak[idx], dtype=np.float64),
         peak=np.asarray(det.peak[idx], dtype=np.float64),
         npix=np.asarray(det.npix[idx], dtype=np.int64),
-        flag=det.flag[idx] | bits,
+        flag=flag,
         saturation=saturation,
         camera=kw["camera"],
         footprint=foot,
         others=oth,
         neighbors=kw["neighbors"],
     )
+
+
+#: stand-ins for an absent bad/hot plane or mesh level (the kernel neither reads nor
+#: writes them; writeable, or numba would compile a read-only variant)
+_NO_PLANE = np.zeros((1, 1), bool)
+_NO_LEVEL = np.zeros((1, 1))
 
 
 def _cut_numpy(img, det, background, bad, n, idx, lvl_peak, rms_peak, saturation, **kw):
