@@ -243,6 +243,16 @@ def centroid_frame(batches, det, method: str | None, params: dict, settings: Set
     for idx, batch in batches:
         cols["background"][idx] = batch.background
         cols["flag"][idx] = batch.flag
+        fused = None
+        if method == "cg" and not params and not settings.crlb and spot_columns is not None:
+            from spotcli.centroid.moments import cg_columns
+
+            fused = cg_columns(batch)  # run + spot_columns in one pass (the same arrays)
+        if fused is not None:
+            for part in fused:
+                for k, v in part.items():
+                    put(k, v, idx)
+            continue
         if method is None:
             out = {}
         else:

@@ -820,3 +820,25 @@ def test_median3_equals_median_nearest():
             else:
                 a = np.round(rng.normal(size=sh), 1)
             assert k._median3(a).tobytes() == k.median_nearest(a, 3).tobytes(), (sh, kind)
+
+
+def test_quantile_table_literal_equals_scipy():
+    """The clipping rounds' quantile table is written out (no scipy.special import
+    on a plain run); it must be scipy's values bit for bit, and a plain run must not
+    import scipy.special for it."""
+    import subprocess
+    import sys
+
+    from spotcli.detect import background as bgm
+
+    assert bgm._TAB.tobytes() == bgm.quantile_table().tobytes()
+    probe = (
+        "import sys, numpy as np\n"
+        "from spotcli.detect.background import estimate_background\n"
+        "img = np.random.default_rng(0).poisson(100.0, (64, 64)).astype(float)\n"
+        "estimate_background(img, None, 'auto', 64, 3)\n"
+        "print('scipy.special' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False"]

@@ -146,7 +146,6 @@ def clip_points(values: np.ndarray, uc=None) -> tuple[float, float]:
 
 
 _KERNELS = None
-_TAB = None
 
 
 def _kernels():
@@ -164,19 +163,37 @@ def _kernels():
     return _KERNELS
 
 
+#: scipy's ndtr/ndtri at the unclipped quantile pairs of round 0 and of the later
+#: rounds: (ndtr(z_lo), z1 = ndtri of it, ndtr(max(z1 + 1, z_hi)), ndtri of that),
+#: written out (:func:`quantile_table` computes them; importing scipy.special for
+#: eight numbers cost a third of a plain run's start-up)
+_TAB = np.array(
+    [
+        [float.fromhex(v) for v in row]
+        for row in (
+            ("0x1.11a46d89647efp-4", "-0x1.8000000000002p+0", "0x1.3bf143b9aa70fp-2",
+             "-0x1.0000000000005p-1"),
+            ("0x1.44ed0bb7cb20cp-3", "-0x1.0000000000000p+0", "0x1.aec4bd120d37dp-1",
+             "0x1.0000000000000p+0"),
+        )
+    ]
+)  # fmt: skip
+
+
 def _tab() -> np.ndarray:
-    """scipy's ndtr/ndtri at the unclipped quantile pairs of round 0 and of the later
-    rounds: (ndtr(z_lo), z1 = ndtri of it, ndtr(max(z1 + 1, z_hi)), ndtri of that)."""
-    global _TAB
-    if _TAB is None:
-        tab = np.empty((2, 4))
-        for r, (z_lo, z_hi) in enumerate(((-1.5, -np.inf), (_Z1, 1.0))):
-            p1 = float(_ndtr(z_lo))
-            z1 = float(_ndtri(min(p1, 0.999)))
-            p2 = float(_ndtr(max(z1 + 1.0, z_hi)))
-            tab[r] = p1, z1, p2, float(_ndtri(p2))
-        _TAB = tab
+    """The quantile table the clipping rounds use (:data:`_TAB`)."""
     return _TAB
+
+
+def quantile_table() -> np.ndarray:
+    """:data:`_TAB` computed with scipy (what the literal was written from)."""
+    tab = np.empty((2, 4))
+    for r, (z_lo, z_hi) in enumerate(((-1.5, -np.inf), (_Z1, 1.0))):
+        p1 = float(_ndtr(z_lo))
+        z1 = float(_ndtri(min(p1, 0.999)))
+        p2 = float(_ndtr(max(z1 + 1.0, z_hi)))
+        tab[r] = p1, z1, p2, float(_ndtri(p2))
+    return tab
 
 
 def robust_stats(
