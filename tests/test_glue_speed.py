@@ -299,3 +299,89 @@ def test_scan_limits_follow_frame():
     lo = np.float64(2.0**-frame.LIMIT_EXP).view(np.int64)
     hi = np.float64(2.0**frame.LIMIT_EXP).view(np.int64)
     assert (darkflat._LO_BITS, darkflat._HI_BITS) == (lo, hi)
+
+
+def _fits_raw(path, stored, bzero=None, bscale=None, blank=None):
+    """A FITS file of ``stored`` (a numpy array) with the given scaling keywords,
+    written with astropy (no spotcli writer in the loop)."""
+    from astropy.io import fits
+
+    hdu = fits.PrimaryHDU(stored)
+    hdu.header["BITPIX"] = hdu.header["BITPIX"]
+    for k, v in (("BZERO", bzero), ("BSCALE", bscale), ("BLANK", blank)):
+        if v is not None:
+            hdu.header[k] = v
+    hdu.writeto(path)  # data stored as given: astropy leaves BZERO/BSCALE cards alone
+
+
+@pytest.mark.parametrize(
+    "name, kw, expect",
+    [
+        ("uint16", {"dtype": np.uint16}, True),  # int16 + BZERO 32768 (write_frames)
+        ("uint8", {"dtype": np.uint8}, True),
+        ("int16", {"dtype": np.int16}, True),
+        ("int32", {"dtype": np.int32}, True),
+        ("float32", {"dtype": np.float32}, False),
+        ("int16 BZERO 0.5", {"raw": np.int16, "bzero": 0.5}, False),
+        ("int16 BSCALE 2", {"raw": np.int16, "bscale": 2.0}, False),
+        ("int16 BSCALE 1e300", {"raw": np.int16, "bscale": 1e300}, False),
+        ("int16 BLANK", {"raw": np.int16, "blank": -32768}, False),
+        ("int16 BZERO 7", {"raw": np.int16, "bzero": 7.0}, True),
+    ],
+)
+def test_ordinary_frames_skip_the_scan(tmp_path, name, kw, expect):
+    """A frame whose stored type makes every pixel an integer below 2**60
+    (Frame.ordinary) gets apply_scan's answer without the pass: the same data, mask
+    and scale as the scan gives, for every kind the readers produce; scaled, BLANK
+    and float files are not ordinary and still scanned."""
+    import dataclasses
+
+    from spotcli.io.darkflat import DarkFlat
+    from spotcli.io.writers import write_frames
+    from spotcli.pipeline import read_segment
+    from spotcli.settings import Settings
+
+    img = _frame(3, (40, 56))
+    img[5, 7] = 0.0
+    path = str(tmp_path / "f.fits")
+    if "dtype" in kw:
+        write_frames(
+            path,
+            np.clip(img, 0, np.iinfo(np.int8).max if kw["dtype"] == np.uint8 else 3e4).astype(
+                kw["dtype"]
+            ),
+        )
+    else:
+        stored = np.clip(img, -3e4, 3e4).astype(kw["raw"])
+        stored[0, 0] = -32768  # a BLANK pixel where BLANK is set
+        _fits_raw(path, stored, kw.get("bzero"), kw.get("bscale"), kw.get("blank"))
+    (fr,) = list(read_segment(path, "f", 0, None, 0, Settings(), []))
+    assert fr.ordinary is expect
+    cal = DarkFlat(None, None, None)
+    got = cal.apply_scan(fr)
+    ref = cal.apply_scan(dataclasses.replace(fr, ordinary=False))
+    assert got[0] is fr.data and ref[0] is fr.data
+    assert (got[1] is None) == (ref[1] is None)
+    if ref[1] is not None:
+        assert np.array_equal(got[1], ref[1])
+    assert got[2] == ref[2]
+    if expect:
+        assert got[2] == 1.0 and magnitude_scale(fr.data) == 1.0
+
+
+def test_inverted_and_calibrated_frames_are_scanned(tmp_path):
+    """--invert makes values full_scale - v: not marked ordinary; a dark, flat or
+    mask always takes the scan (the corrected values are new numbers)."""
+    from spotcli.io.darkflat import DarkFlat
+    from spotcli.io.writers import write_frames
+    from spotcli.pipeline import read_segment
+    from spotcli.settings import Settings
+
+    path = str(tmp_path / "f.fits")
+    write_frames(path, _frame(4, (32, 32)).astype(np.uint16))
+    (plain,) = list(read_segment(path, "f", 0, None, 0, Settings(), []))
+    (inv,) = list(read_segment(path, "f", 0, None, 0, Settings(invert=True), []))
+    assert plain.ordinary and not inv.ordinary
+    dark = np.full((32, 32), np.nan)
+    data, bad, scale = DarkFlat(dark, None, None).apply_scan(plain)
+    assert bad is not None and bad.all() and scale is None

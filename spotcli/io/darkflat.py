@@ -104,6 +104,9 @@ class DarkFlat:
         Raises :class:`InputError` naming ``frame.file`` when shapes differ.
         """
         data = frame.data
+        if frame.ordinary and self.dark is None and self.flat is None and self.bad is None:
+            # integers below 2**60: finite, and magnitude_scale is 1.0 (0 or >= 1)
+            return data, None, 1.0
         for a, opt in ((self.dark, "--dark"), (self.flat, "--flat"), (self.bad, "--mask")):
             if a is not None and a.shape != data.shape:
                 raise InputError(

@@ -27,6 +27,10 @@ class Frame:
     #: every pixel is known finite from the stored type (integers without BLANK or an
     #: overflowing scale), so no pass over the pixels needs to check
     finite: bool = False
+    #: every pixel is an integer of magnitude below 2**60 by the stored type (camera
+    #: integers, FITS integers with BSCALE 1 and an integer BZERO): finite, and
+    #: detection's magnitude_scale is 1.0, so the calibration scan is not needed
+    ordinary: bool = False
 
 
 @dataclass

@@ -67,14 +67,18 @@ def _frame(plane: Plane, name: str, index: int, invert: bool, tell) -> Frame:
             f"image is {w}x{h} pixels: too small for spot detection "
             f"(needs at least {MIN_SIDE}x{MIN_SIDE})"
         )
-    finite = bool(plane.finite) or np.asarray(plane.data).dtype.kind in "iub"
+    dt = np.asarray(plane.data).dtype
+    finite = bool(plane.finite) or dt.kind in "iub"
+    ordinary = not invert and (bool(plane.ordinary) or (dt.kind in "iub" and dt.itemsize <= 4))
     data = _to_float(plane.data)
     tell(plane.notice)
     if invert:
         if not np.isfinite(plane.full_scale):
             tell(INVERT_FLOAT_NOTICE)
         data = _invert(data, plane.full_scale)
-    return Frame(data, name, plane.index, index, plane.meta, float(plane.full_scale), finite)
+    return Frame(
+        data, name, plane.index, index, plane.meta, float(plane.full_scale), finite, ordinary
+    )
 
 
 def iter_frames(

@@ -48,6 +48,7 @@ class Plane:
     meta: dict = field(default_factory=dict)
     notice: str | None = None  #: one-time notice (e.g. colour converted)
     finite: bool = False  #: every value is finite by construction (see Frame.finite)
+    ordinary: bool = False  #: every value an integer below 2**60 in magnitude (Frame.ordinary)
 
 
 @dataclass

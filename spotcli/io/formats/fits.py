@@ -420,6 +420,7 @@ def _fast_load(path: str, hdu) -> Opened | None:
     meta.update(extras, hdu=0, dtype=dtype, bit_depth=bits, header=hdr)
     scaled = bscale != 1.0 or bzero != 0.0
     finite = _finite(bitpix, blank, bscale, bzero)
+    ordinary = _ordinary(bitpix, blank, bscale, bzero)
     fh = open(path, "rb")
     kernel = _kernel(bitpix, blank, scaled)
     if kernel is not None:
@@ -437,13 +438,13 @@ def _fast_load(path: str, hdu) -> Opened | None:
                     raise ReadError(f"truncated or corrupt FITS data in plane {i}")
                 data = np.empty(shape[-2:], np.float64)
                 kernel(buf.view(native), mode, has_blank, blank or 0, bscale, bzero, data.ravel())
-                yield Plane(i, data, full, dict(meta), finite=finite)
+                yield Plane(i, data, full, dict(meta), finite=finite, ordinary=ordinary)
                 continue
             raw = np.fromfile(fh, dtype=stored, count=plane)
             if raw.size < plane:
                 raise ReadError(f"truncated or corrupt FITS data in plane {i}")
             data = _physical(raw.reshape(shape[-2:]), blank, scaled, bscale, bzero)
-            yield Plane(i, data, full, dict(meta), finite=finite)
+            yield Plane(i, data, full, dict(meta), finite=finite, ordinary=ordinary)
 
     return Opened(count, planes, fh.close)
 
@@ -518,6 +519,19 @@ def _finite(bitpix: int, blank, bscale: float, bzero: float) -> bool:
         return bool(np.isfinite(abs(bscale) * 2.0**bitpix + abs(bzero)))
 
 
+def _ordinary(bitpix: int, blank, bscale: float, bzero: float) -> bool:
+    """Integer data without BLANK whose physical values are integers of magnitude
+    below 2**60: BSCALE 1, an integer BZERO, ``2**bits + |BZERO| <= 2**60``
+    (Frame.ordinary)."""
+    return (
+        0 < bitpix <= 32
+        and blank is None
+        and bscale == 1.0
+        and float(bzero).is_integer()
+        and 2.0**bitpix + abs(bzero) <= 2.0**60
+    )
+
+
 def load(path: str, hdu=None) -> Opened:
     fast = _fast_load(path, hdu)
     if fast is not None:
@@ -550,6 +564,7 @@ def load(path: str, hdu=None) -> Opened:
         raise
     scaled = bscale != 1.0 or bzero != 0.0
     finite = _finite(int(hdr["BITPIX"]), blank, bscale, bzero)
+    ordinary = _ordinary(int(hdr["BITPIX"]), blank, bscale, bzero)
     frame_axis = None if len(sq) == 2 else next(k for k, s in enumerate(shape) if s != 1)
 
     def planes(start: int = 0) -> Iterator[Plane]:
@@ -568,6 +583,6 @@ def load(path: str, hdu=None) -> Opened:
                 ) from None
             check_dtype(raw.dtype)
             data = _physical(raw, blank, scaled, bscale, bzero)
-            yield Plane(i, data, full, dict(meta), finite=finite)
+            yield Plane(i, data, full, dict(meta), finite=finite, ordinary=ordinary)
 
     return Opened(count, planes, hdul.close)
