@@ -2,18 +2,23 @@
 
 1024x1024 uint16 frames with 400 spots (sigma 1.2), one FITS file per frame.
 
-- SEP (Background + extract, in-process, one core) on the same frames: the peer.
+- SEP (Background + extract, in-process, one core) on the same frames: the peer,
+  timed at the start and again at the end; ratios use the faster of the two.
 - In-process detect + cg on one core (``pipeline.process_frame``), with the
   default detection settings and with each default (matched filter, deblending,
-  hot-pixel rejection) turned off, to give what each costs.
+  hot-pixel rejection) turned off, to give what each costs. Like SEP's, the
+  uint16 -> float64 conversion of each frame is inside the timing.
 - The CLI end to end (a fresh process, imports and start-up included) with
   ``--jobs 1``, ``2``, ``auto`` and ``--scheduler local``; gf too.
+- A long run (``--long`` frames, the same files again through symbolic links) with
+  ``--jobs 1`` and ``2``: its wall time, and the rate once start-up is paid,
+  ``(N_long - N) / (t_long - t_N)``.
 - Peak memory (max RSS of the run, workers included) against the run's length.
 
 In-process figures use CPU time (``time.process_time``), so other load on the
 machine disturbs them less; CLI figures are wall-clock, best of ``--repeat``.
 
-    python benchmarks/bench_scale.py [--frames 200] [--repeat 2]
+    python benchmarks/bench_scale.py [--frames 200] [--repeat 2] [--long 2000]
 
 Prints a markdown table and writes results/bench_scale.csv and .md.
 """
@@ -109,16 +114,19 @@ def inprocess_fps(frames, method="cg", repeat=3, **settings):
     from spotcli.settings import Settings
 
     s = Settings(**settings)
-    fr = [io.Frame(f.astype(np.float64), "mem", 0, i, {}, 65535.0) for i, f in enumerate(frames)]
     job = Job(s, method, {}, io.Calibration.load(), None, {}, False, None, 1.0)
     job.schema = _probe_schema(job, None)
-    process_frame(fr[0], job)
+
+    def one(i, f):  # the float64 conversion inside the timing, as SEP's is
+        return process_frame(io.Frame(f.astype(np.float64), "mem", 0, i, {}, 65535.0), job).n
+
+    one(0, frames[0])
     best, n = np.inf, 0
     for _ in range(repeat):
         t = time.process_time()
-        n = sum(process_frame(f, job).n for f in fr)
+        n = sum(one(i, f) for i, f in enumerate(frames))
         best = min(best, time.process_time() - t)
-    return len(fr) / best, n / len(fr)
+    return len(frames) / best, n / len(frames)
 
 
 def cli_run(folder, out, *args, repeat=1):
@@ -146,6 +154,7 @@ def main():
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--no-dask", action="store_true")
+    ap.add_argument("--long", type=int, default=2000, help="frames of the long run (0: none)")
     a = ap.parse_args()
     from spotcli.parallel import usable_cores
 
@@ -226,6 +235,35 @@ def main():
                     "worker_rss_mb": rss[1],
                 }
             )
+        if a.long > a.frames:
+            # a long run (the same files again, by symbolic links): its wall time, and
+            # the rate once start-up is paid, (N_long - N) / (t_long - t_N) against
+            # the --frames run of the same --jobs
+            longdir = os.path.join(tmp, "long")
+            os.makedirs(longdir)
+            for i in range(a.long):
+                src = os.path.join(folder, f"f{i % a.frames:05d}.fits")
+                os.symlink(src, os.path.join(longdir, f"l{i:05d}.fits"))
+            for jobs in ("1", "2"):
+                short = next(r for r in rows if r["run"] == f"CLI --jobs {jobs}")
+                dt, rss = cli_run(longdir, out, "--jobs", jobs, repeat=a.repeat)
+                t_short = a.frames / short["frames_per_s"]
+                rows.append(
+                    {
+                        "run": f"CLI --jobs {jobs}, {a.long} frames",
+                        "frames_per_s": a.long / dt,
+                        "cpu_s": sum(rss[2]),
+                        "main_cpu_s": rss[2][0],
+                        "peak_rss_mb": rss[0],
+                        "worker_rss_mb": rss[1],
+                    }
+                )
+                rows.append(
+                    {
+                        "run": f"CLI --jobs {jobs}, after start-up ({a.long} - {a.frames} frames)",
+                        "frames_per_s": (a.long - a.frames) / (dt - t_short),
+                    }
+                )
         # memory against run length: 256x256 frames with 50 spots, one cube
         for n in (300, 3000):
             d = os.path.join(tmp, f"mem{n}")
@@ -241,10 +279,13 @@ def main():
                     }
                 )
             shutil.rmtree(d)
+        sep_end = sep_fps(frames)  # SEP again: the machine's speed drifts over a run
+        rows.insert(1, {"run": "SEP again, at the end of the run", "frames_per_s": sep_end})
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     import pandas as pd
 
+    sep = max(sep, sep_end)  # ratios against the faster of the two SEP figures
     df = pd.DataFrame(rows)
     df["x_SEP"] = df["frames_per_s"] / sep
     res = os.path.join(HERE, "results")
@@ -258,7 +299,7 @@ def main():
     with open(os.path.join(res, "bench_scale.md"), "w") as fh:
         fh.write(md + "\n")
     print(md)
-    print(json.dumps({"sep_fps": sep}))
+    print(json.dumps({"sep_fps": sep, "sep_fps_end": sep_end}))
 
 
 if __name__ == "__main__":
