@@ -471,7 +471,7 @@ def _gather(a: np.ndarray, flat: np.ndarray) -> np.ndarray:
 def _siblings(r: np.ndarray):
     """Per object, the index of the first object with the same root ``r`` and whether
     it has siblings (np.unique's answer; ``r`` is sorted, as detect makes it)."""
-    if r.size == 0 or np.any(r[1:] < r[:-1]):
+    if r.size == 0 or (r[1:] < r[:-1]).any():
         _, first_idx, inv = np.unique(r, return_index=True, return_inverse=True)
         return first_idx[inv].astype(np.int64), np.bincount(inv)[inv] > 1
     same = r[1:] == r[:-1]
@@ -537,9 +537,9 @@ def detect(
     keep = area >= min_area
     if max_area is not None:
         keep &= area <= max_area
-    ids = np.nonzero(keep)[0] + 1
+    ids = np.flatnonzero(keep) + 1
     warning = None
-    tiny = int((area < max(min_area, 5)).sum())
+    tiny = np.count_nonzero(area < max(min_area, 5))
     mpx = img.size / 1e6
     if tiny > FLOOD_PER_MPX * mpx and tiny > FLOOD_FRACTION * area.size:
         warning = (
@@ -581,27 +581,29 @@ def detect(
     # reductions run in list order).
     lv = level if np.ndim(level) == 0 else level[prow, pcol]
     okv = np.isfinite(iv) if bad is None else np.isfinite(iv) & ~bad[prow, pcol]
-    fill = (flat, labels.reshape(-1))
-    oarea, bbox, pr, pc, flux = _objects((prow, pcol, keepl), nobj, iv - lv, okv, fill)
-    if not keepl.any():  # no kept pixel: np.bincount's empty dtype, as before
+    oarea, bbox, first, flux = K.object_stats(
+        prow, pcol, keepl, iv - lv, okv, nobj, flat, labels.reshape(-1)
+    )
+    if oarea[0] == keepl.size:  # no kept pixel: np.bincount's empty dtype, as before
         flux = np.zeros(nobj, np.int64)
-    bbox = bbox[obj].astype(np.int64)
+    bbox = bbox[obj]
+    fo = first[obj]  # each object's brightest valid pixel (index into the list)
     r = root[obj]
     # siblings: the first object of each component is the parent of all
     parent, deblended = _siblings(r)
-    border = (bbox[:, 0] == 0) | (bbox[:, 1] == 0) | (bbox[:, 0] + bbox[:, 2] == w)
-    border |= bbox[:, 1] + bbox[:, 3] == h
+    x0, y0 = bbox[:, 0], bbox[:, 1]
+    border = (x0 == 0) | (y0 == 0) | (x0 + bbox[:, 2] == w) | (y0 + bbox[:, 3] == h)
     flag = np.where(border, int(Flag.BORDER), 0) | np.where(deblended, int(Flag.DEBLENDED), 0)
     return Detection(
         labels=labels,
-        label=obj.astype(np.int64),
-        peak_x=pc[obj],
-        peak_y=pr[obj],
-        peak=img[pr[obj], pc[obj]],
-        npix=oarea[obj].astype(np.int64),
+        label=obj if obj.dtype == np.int64 else obj.astype(np.int64),
+        peak_x=pcol[fo],
+        peak_y=prow[fo],
+        peak=iv[fo],  # = img at (peak_y, peak_x): iv lists img's values
+        npix=oarea[obj],
         bbox=bbox,
         flux=flux[obj],
-        flag=flag.astype(np.int64),
+        flag=flag if flag.dtype == np.int64 else flag.astype(np.int64),
         threshold=float(t) if np.ndim(t) == 0 else threshold * background.global_rms,
         parent=parent,
         warning=warning,
