@@ -724,7 +724,8 @@ def test_label_list_matches_opencv_and_the_dilate_local_maxima(smooth):
             flat = np.flatnonzero(above)
             dv = det.ravel()[flat]
             tlm = t + PROMINENCE * (KERNEL_NOISE if smooth else 1.0) * bg.rms
-            rows, cols, lab, nlab, lm = K.label_list(flat, dv, *img.shape, float(tlm))
+            rows, cols, lab, nlab, lm, area = K.label_list(flat, dv, *img.shape, float(tlm))
+            assert np.array_equal(area, np.bincount(lab, minlength=nlab))
             n, ref = cv2.connectedComponents(above.view(np.uint8), connectivity=8, ltype=cv2.CV_32S)
             assert nlab == n
             np.testing.assert_array_equal(lab, ref.ravel()[flat])
@@ -739,7 +740,9 @@ def test_label_list_matches_opencv_and_the_dilate_local_maxima(smooth):
                         old &= v32 >= det[rr, np.clip(cols + dc, 0, w - 1)].astype(np.float32)
             old &= dv >= tlm
             np.testing.assert_array_equal(lm, old)
-            assert not K.label_list(flat, dv, h, w, np.inf)[4].any()
+            plain = K.label_list(flat, dv, h, w, np.inf)
+            assert not plain[4].any()
+            np.testing.assert_array_equal(plain[5], area)
 
 
 def test_an_interrupt_inside_a_numba_call_stays_an_interrupt(monkeypatch):

@@ -354,7 +354,8 @@ def label_list(idx, val, h, w, tlm):
     an (h, w) frame): runs of consecutive pixels, union-find over the runs. Labels
     1..nlab-1 are numbered as cv2.connectedComponents numbers them (by each
     component's first 2×2 block in raster order of the blocks). Returns
-    ``(rows, cols, lab, nlab, lm)``: ``lm`` tells the pixels with ``val >= tlm``
+    ``(rows, cols, lab, nlab, lm, area)`` (``area``: pixels per label, label 0's
+    is 0, as np.bincount(lab, minlength=nlab)): ``lm`` tells the pixels with ``val >= tlm``
     whose float32 value is >= every 8-neighbour's in the list (a pixel not in the
     list is below the threshold, hence below every listed one); no pixel with
     ``tlm`` = +inf."""
@@ -436,14 +437,16 @@ def label_list(idx, val, h, w, tlm):
     for t in range(nroot):
         newid[roots[order[t]]] = t + 1
     lab = np.empty(n, np.int64)
+    area = np.zeros(nroot + 1, np.int64)
     for k in range(nrun):
         lk = newid[parent[k]]
+        area[lk] += rend[k] - rstart[k]
         for i in range(rstart[k], rend[k]):
             lab[i] = lk
     # local maxima: left/right in the run, then the runs of the rows above and below
     lm = np.zeros(n, np.bool_)
     if tlm == np.inf:
-        return rows, cols, lab, nroot + 1, lm
+        return rows, cols, lab, nroot + 1, lm, area
     q = 0
     for k in range(nrun):
         r = rrow[k]
@@ -465,7 +468,7 @@ def label_list(idx, val, h, w, tlm):
             if not _cmp_row(val, vi, rstart, rrow, rc0, rc1, dn, r + 1, c):
                 continue
             lm[i] = True
-    return rows, cols, lab, nroot + 1, lm
+    return rows, cols, lab, nroot + 1, lm, area
 
 
 @njit(cache=True)

@@ -321,12 +321,11 @@ def _deblend_lists(shape, pix, nlab, dv, lm, ids, thresh, noise, nthresh, cont, 
             on[:] = False
             on[o[act]] = True
             rl = np.flatnonzero(on)
-            _, _, lab_rl, ns, _ = K.label_list(rflat[rl], dv_c[rl], hh, ww, np.inf)
+            _, _, lab_rl, ns, _, area = K.label_list(rflat[rl], dv_c[rl], hh, ww, np.inf)
             if ns <= 2:
                 continue
             lab_r[rl] = lab_rl
             s1 = lab_r[o[act]]
-            area = np.bincount(s1, minlength=ns)
             flux = np.bincount(s1, weights=dvs[act], minlength=ns)
             first = np.zeros(ns, np.int64)
             pos = np.arange(act.size)
@@ -531,8 +530,8 @@ def detect(
     tlm = np.inf
     if det is None and deblend and np.ndim(rms) == 0:
         tlm = t + PROMINENCE * (KERNEL_NOISE if smooth else 1.0) * rms
-    prow, pcol, plab, nlab, lm = K.label_list(flat, dv, h, w, float(tlm))
-    area = np.bincount(plab, minlength=nlab)[1:]
+    prow, pcol, plab, nlab, lm, area = K.label_list(flat, dv, h, w, float(tlm))
+    area = area[1:]  # np.bincount(plab, minlength=nlab)[1:]
     pix = (prow, pcol, plab)
     keep = area >= min_area
     if max_area is not None:
