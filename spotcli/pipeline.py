@@ -235,10 +235,11 @@ def centroid_frame(batches, det, method: str | None, params: dict, settings: Set
         cols["parent"] = np.asarray(parent, dtype=np.int64)
 
     def put(k, v, idx):
-        v = np.asarray(v)
-        if k not in cols:
-            cols[k] = np.full(n, np.nan if v.dtype.kind == "f" else 0, dtype=v.dtype)
-        cols[k][idx] = v
+        col = cols.get(k)
+        if col is None:
+            v = np.asarray(v)
+            col = cols[k] = _blank(n, v.dtype)
+        col[idx] = v
 
     for idx, batch in batches:
         cols["background"][idx] = batch.background
@@ -275,6 +276,23 @@ def centroid_frame(batches, det, method: str | None, params: dict, settings: Set
             bbox_h=det.bbox[:, 3].astype(np.int64),
         )
     return cols
+
+
+def _blank(n: int, dtype: np.dtype) -> np.ndarray:
+    """``np.full(n, nan or 0, dtype)`` (NaN for floats), without ``full``'s casts."""
+    if dtype.kind not in "fiub":
+        return np.full(n, 0, dtype=dtype)
+    a = np.empty(n, dtype)
+    a.fill(np.nan if dtype.kind == "f" else 0)
+    return a
+
+
+def _const(n: int, v, dtype) -> np.ndarray:
+    """``np.full(n, v, dtype)``; an object array holds ``v`` itself in every row
+    (``full`` casts a str through a unicode array: a new str a row, ~10x slower)."""
+    a = np.empty(n, dtype)
+    a.fill(v)
+    return a
 
 
 # ------------------------------------------------------------------ one frame
@@ -317,11 +335,11 @@ def process_frame(frame, job: Job) -> FrameOut:
         out.skip = f"internal error ({type(exc).__name__}: {exc})"
         return out
     head = {
-        "frame": np.full(n, frame.index, dtype=np.int64),
-        "file": np.full(n, frame.file, dtype=object),
-        "frame_in_file": np.full(n, frame.frame_in_file, dtype=np.int64),
+        "frame": _const(n, frame.index, np.int64),
+        "file": _const(n, frame.file, object),
+        "frame_in_file": _const(n, frame.frame_in_file, np.int64),
         "spot": np.arange(n, dtype=np.int64),
-        "method": np.full(n, job.method or "detect", dtype=object),
+        "method": _const(n, job.method or "detect", object),
     }
     allcols = {**head, **cols, **extra}
     out.n = n
@@ -379,7 +397,7 @@ def _fill(dtype: np.dtype, n: int):
     if dtype.kind == "f":
         return np.full(n, np.nan, dtype=dtype)
     if dtype.kind == "O":
-        return np.full(n, "", dtype=object)
+        return _const(n, "", object)
     return np.zeros(n, dtype=dtype)
 
 
@@ -393,7 +411,8 @@ def conform(cols: dict, schema: dict, n: int) -> dict:
         if v is None:
             out[k] = _fill(dt, n)
         else:
-            v = np.asarray(v)
+            if type(v) is not np.ndarray:
+                v = np.asarray(v)
             out[k] = v if v.dtype == dt else v.astype(dt)
     return out
 

@@ -385,3 +385,59 @@ def test_inverted_and_calibrated_frames_are_scanned(tmp_path):
     dark = np.full((32, 32), np.nan)
     data, bad, scale = DarkFlat(dark, None, None).apply_scan(plain)
     assert bad is not None and bad.all() and scale is None
+
+
+# ------------------------------------- process_frame glue against commit 22b7d57
+@pytest.fixture(scope="module")
+def old_pipeline(oracle_source):
+    """22b7d57's pipeline.py (process_frame, centroid_frame, conform: np.full heads and
+    puts) run over the current detection and kernels."""
+    import sys
+    import types
+
+    g = types.ModuleType("glue_oracle_pipeline")
+    sys.modules[g.__name__] = g  # dataclasses look their module up
+    exec(compile(oracle_source("spotcli/pipeline.py"), "glue_oracle_pipeline", "exec"), g.__dict__)
+    return g
+
+
+def _glue_frames():
+    base = _frame(3, (128, 160))
+    sat = base.copy()
+    sat[40:44, 50:54] = 65535.0
+    return {
+        "spots": base,
+        "noise": np.random.default_rng(5).normal(100.0, 5.0, (64, 80)).round(),
+        "saturated_nan": np.where(np.arange(160) == 7, np.nan, sat),
+        "tiny": _frame(4, (24, 20)),
+    }
+
+
+@pytest.mark.parametrize(
+    "method, settings",
+    [("cg", {}), (None, {}), ("wcg", {}), ("cg", {"crlb": True}), ("cg", {"window": 9})],
+)
+def test_process_frame_equals_round4(old_pipeline, method, settings):
+    """FrameOut of process_frame (columns, dtypes, order, object cells, stats, failed)
+    equal to 22b7d57's glue on frames with and without spots."""
+    from spotcli.pipeline import Job, _probe_schema, process_frame
+    from spotcli.settings import Settings
+
+    cal = io.Calibration.load()
+    for schema in (True, False):
+        job = Job(Settings(**settings), method, {}, cal, None, {}, False)
+        job.schema = _probe_schema(job, None) if schema else {}
+        for i, (name, img) in enumerate(_glue_frames().items()):
+            meta = {"DATE-OBS": "2024-01-01T00:00:00", "EXPTIME": 1.5} if i % 2 else {}
+            fr = io.Frame(img, f"f{i}.fits", i + 3, i, meta, 65535.0)
+            a, b = process_frame(fr, job), old_pipeline.process_frame(fr, job)
+            _same(a, b)
+            assert (a.index, a.file, a.frame_in_file) == (b.index, b.file, b.frame_in_file)
+            if a.cols is not None and a.n:
+                for k in a.cols:
+                    if a.cols[k].dtype == object:
+                        assert list(a.cols[k]) == list(b.cols[k]), (name, k)
+                        assert [type(v) for v in a.cols[k]] == [type(v) for v in b.cols[k]]
+                want = int(np.count_nonzero(b.cols["flag"] & int(Flag.FAILED)))
+                assert a.failed == want, name
+            assert a.stats == b.stats, name
