@@ -210,15 +210,17 @@ def _pixel_lists(labels: np.ndarray):
     return rows, cols, labels.ravel()[flat].astype(np.int64)
 
 
-def _candidates(dv, lm, plab, nlab, keep, thresh, noise, prow, pcol, smooth):
+def _candidates(dv, lm, plab, nlab, keep, thresh, noise, prow, pcol, smooth, lm_above=False):
     """Components to deblend: >= 2 local maxima rising PROMINENCE filtered-noise σ
-    above the threshold (``lm``: the listed pixels that are local maxima)."""
+    above the threshold (``lm``: the listed pixels that are local maxima;
+    ``lm_above``: only those above that level already, label_list's ``tlm``)."""
     # A branch must rise PROMINENCE filtered-noise σ above a level >= the threshold:
     # local maxima below that (noise bumps in a star's wings) cannot start one.
-    knoise = KERNEL_NOISE if smooth else 1.0
-    tl = thresh if np.ndim(thresh) == 0 else thresh[prow, pcol]
-    nl = noise if np.ndim(noise) == 0 else noise[prow, pcol]
-    lm = lm & (dv >= tl + PROMINENCE * knoise * nl)
+    if not lm_above:
+        knoise = KERNEL_NOISE if smooth else 1.0
+        tl = thresh if np.ndim(thresh) == 0 else thresh[prow, pcol]
+        nl = noise if np.ndim(noise) == 0 else noise[prow, pcol]
+        lm = lm & (dv >= tl + PROMINENCE * knoise * nl)
     nmax = np.bincount(plab[lm], minlength=nlab)
     cand = keep & (nmax >= 2)
     cand[0] = False
@@ -258,14 +260,17 @@ def deblend_components(
     return out, root
 
 
-def _deblend_lists(shape, pix, nlab, dv, lm, ids, thresh, noise, nthresh, cont, gain, smooth):
+def _deblend_lists(
+    shape, pix, nlab, dv, lm, ids, thresh, noise, nthresh, cont, gain, smooth, lm_above=False
+):
     """:func:`deblend_components` on the pixel lists: the new id of every listed pixel
     (0: dropped) and ``root``. ``dv``: detection-image values of the listed pixels,
-    ``lm``: which of them are local maxima (float32, 8-neighbours)."""
+    ``lm``: which of them are local maxima (float32, 8-neighbours); ``lm_above``: see
+    :func:`_candidates`."""
     keep = np.zeros(nlab, bool)
     keep[ids] = True
     prow, pcol, plab = pix
-    cand = _candidates(dv, lm, plab, nlab, keep, thresh, noise, prow, pcol, smooth)
+    cand = _candidates(dv, lm, plab, nlab, keep, thresh, noise, prow, pcol, smooth, lm_above)
     if not cand.any() or nthresh <= 1:  # nothing to split: kept components renumbered
         plain = np.flatnonzero(keep)
         comp_lut = np.zeros(nlab, np.int32)
@@ -443,21 +448,23 @@ def _fast_list(img, level, t, smooth=True):
     K = kernels()
     kern = K.smooth_threshold if smooth else K.subtract_threshold
     while True:
-        bufs = [
-            scratch(f"list_{k}", (cap,), dt)
-            for k, dt in (("i", np.int64), ("d", float), ("r", float))
-        ]
+        bufs = getattr(_SCRATCH, "lists", None)  # the last three lists, if long enough
+        if bufs is None or bufs[0].size != cap:
+            bufs = _SCRATCH.lists = tuple(
+                scratch(f"list_{k}", (cap,), dt)
+                for k, dt in (("i", np.int64), ("d", float), ("r", float))
+            )
         n, mx = kern(img, float(level), float(t), *bufs)
         if n <= cap:
             break
         cap = n
-    if mx >= np.uint64(0x7FF0000000000000):  # a value is not finite: nor is the sum
+    if mx >= 0x7FF0000000000000:  # a value is not finite: nor is the sum
         return None
     if smooth:  # without the filter, finite values are enough (detection_image)
-        amax = float(np.array([mx], np.uint64).view(np.float64)[0])
+        amax = float(np.uint64(mx).view(np.float64))
         if amax * img.size > 1e307 and not np.isfinite(img.sum()):  # the sum overflows
             return None
-    return tuple(b[:n] for b in bufs)
+    return bufs[0][:n], bufs[1][:n], bufs[2][:n]
 
 
 def _gather(a: np.ndarray, flat: np.ndarray) -> np.ndarray:
@@ -566,6 +573,8 @@ def detect(
             deblend_cont,
             gain,
             smooth,
+            # label_list's maxima are those at or above tlm, _candidates' level
+            lm_above=det is None,
         )
         nobj = root.size
         obj = np.arange(1, nobj)
