@@ -481,3 +481,18 @@ def test_cg_columns_random_batches(old, footprint, others):
             same_array(got[0][k], o[k], k)
     b = _random_batch(rng, 5, 2, 7, False, False)
     assert moments.cg_columns(b) is None  # layouts the kernels do not take
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 7, 8, 9])
+def test_shape_finish_groups_of_four(old, n):
+    """shape_finish's cross sums four spots at a time (and the rest one by one): the
+    oracle's columns for every batch size around a multiple of four."""
+    from spotcli import columns
+
+    rng = np.random.default_rng(40 + n)
+    for h, w in [(3, 3), (7, 11), (13, 13)]:
+        b = _random_batch(rng, n, h, w, n % 2 == 0, n % 3 == 0)
+        out = moments.cg(b)
+        same_columns(columns.spot_columns(b, dict(out)), old.columns.spot_columns(b, dict(out)))
+        got = moments.cg_columns(b)
+        same_columns(got[1], old.columns.spot_columns(b, dict(got[0])))

@@ -817,7 +817,7 @@ def shape_finish(
     ``p = 2·σxy`` and ``q = σx² − σy²`` for theta's ``arctan2``, ``err = sqrt(var)``;
     ``fwhm = fk·sqrt((fa² + fb²)/2)``, ``ell = 1 − fb/fa``, ``snr = fl/fe`` (NaN where
     ``fe <= 0``), each read after spot ``k``'s own values are written (``fa`` may be
-    ``a``, ``fe`` may be ``err``)."""
+    ``a``, ``fe`` may be ``err``; ``p`` is not an input)."""
     n, h, w = wts.shape
     npx = h * w
     wfl = wts.reshape(-1)
@@ -826,6 +826,37 @@ def shape_finish(
     dx = np.empty(w)
     dy = np.empty(h)
     tmp = np.empty(max(h, w))
+    dx4 = np.empty((4, w))
+    n4 = n - n % 4
+    for k in range(0, n4, 4):  # four spots' cross sums side by side, each in its own order
+        for j in range(4):  # (four independent chains: 58 -> 44 us on 383 13x13 windows)
+            xm = qx[k + j] / s[k + j]
+            for c in range(w):
+                dx4[j, c] = c - xm
+        y0 = qy[k] / s[k]
+        y1 = qy[k + 1] / s[k + 1]
+        y2 = qy[k + 2] / s[k + 2]
+        y3 = qy[k + 3] / s[k + 3]
+        a0 = 0.0
+        a1 = 0.0
+        a2 = 0.0
+        a3 = 0.0
+        for r in range(h):
+            r0 = r - y0
+            r1 = r - y1
+            r2 = r - y2
+            r3 = r - y3
+            o = k * npx + r * w
+            for c in range(w):
+                i = o + c
+                a0 += wfl[_u(i)] * r0 * dx4[0, c]
+                a1 += wfl[_u(i + npx)] * r1 * dx4[1, c]
+                a2 += wfl[_u(i + 2 * npx)] * r2 * dx4[2, c]
+                a3 += wfl[_u(i + 3 * npx)] * r3 * dx4[3, c]
+        p[k] = a0  # the cross sums until p's own values
+        p[k + 1] = a1
+        p[k + 2] = a2
+        p[k + 3] = a3
     for k in range(n):
         sk = s[k]
         xm = qx[k] / sk
@@ -840,12 +871,15 @@ def shape_finish(
             dy[_u(r)] = d
             tmp[_u(r)] = (yfl[_u(k * h + r)] * d) * d
         y2 = _total(tmp, 0, h) / sk
-        lo = k * npx
-        acc = 0.0
-        for r in range(h):
-            yr = dy[_u(r)]
-            for c in range(w):
-                acc += wfl[_u(lo + r * w + c)] * yr * dx[_u(c)]
+        if k < n4:
+            acc = p[k]
+        else:
+            lo = k * npx
+            acc = 0.0
+            for r in range(h):
+                yr = dy[_u(r)]
+                for c in range(w):
+                    acc += wfl[_u(lo + r * w + c)] * yr * dx[_u(c)]
         xy = acc / sk
         if (x2 * y2 - xy * xy) < 1.0 / 144.0:
             x2 = x2 + 1.0 / 12.0
