@@ -594,10 +594,11 @@ def ball_pairs(cx, cy, reach, px, py):
 
 
 @njit(cache=True)
-def object_stats(rows, cols, lab, v, ok, nlab, flat, out):
+def object_stats(rows, cols, lab, raw, lv, ok, nlab, flat, out):
     """components._objects in one kernel: per label area, bbox (as
     :func:`list_bbox`), brightest valid pixel (index into the list) and flux (valid
-    pixels, list order). The brightest pixel: the first in list order, or where
+    pixels, list order) of the values ``raw - lv`` (``lv``: one level, or one per
+    pixel); ``ok``: the valid pixels, or empty when all are. The brightest pixel: the first in list order, or where
     several tie (a saturated plateau) the tied pixel nearest their mean position
     (ties again: the first), as the numpy code before (bincount means, a stable
     argsort of the squared distances). Sums run in registers along each run of
@@ -606,6 +607,8 @@ def object_stats(rows, cols, lab, v, ok, nlab, flat, out):
     if out.size:
         for i in range(lab.size):
             out[flat[i]] = lab[i]
+    one = lv.size == 1
+    allok = ok.size == 0
     area = np.zeros(nlab, np.int64)
     flux = np.zeros(nlab)
     best = np.zeros(nlab, np.int64)
@@ -625,13 +628,13 @@ def object_stats(rows, cols, lab, v, ok, nlab, flat, out):
         if not seen[lb]:
             seen[lb] = True
             best[lb] = i
-            bkey[lb] = v[i] if ok[i] else -np.inf
+            bkey[lb] = raw[i] - lv[0 if one else i] if allok or ok[i] else -np.inf
         be, bk = best[lb], bkey[lb]
         a0, b0, a1, b1 = x0[lb], y0[lb], x1[lb], y1[lb]
         while i < n and lab[i] == lb:
             ar += 1
-            if ok[i]:
-                key = v[i]
+            if allok or ok[i]:
+                key = raw[i] - lv[0 if one else i]
                 fl += key
             else:
                 key = -np.inf
@@ -665,7 +668,7 @@ def object_stats(rows, cols, lab, v, ok, nlab, flat, out):
         sc = np.zeros(nlab)
         for i in range(n):
             lb = lab[i]
-            key = v[i] if ok[i] else -np.inf
+            key = raw[i] - lv[0 if one else i] if allok or ok[i] else -np.inf
             if key == bkey[lb] and np.isfinite(key):
                 sr[lb] += rows[i]
                 sc[lb] += cols[i]
@@ -676,7 +679,7 @@ def object_stats(rows, cols, lab, v, ok, nlab, flat, out):
         d2best = np.full(nlab, np.inf)
         for i in range(n):
             lb = lab[i]
-            key = v[i] if ok[i] else -np.inf
+            key = raw[i] - lv[0 if one else i] if allok or ok[i] else -np.inf
             if key == bkey[lb] and np.isfinite(key):
                 dr = rows[i] - sr[lb]
                 dc = cols[i] - sc[lb]

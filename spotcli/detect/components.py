@@ -187,6 +187,8 @@ def detection_image(img, level, bad=None, smooth=True, out=None) -> np.ndarray:
 
 
 _NO_FILL = (np.empty(0, np.int64), np.empty(0, np.int32))
+_ZERO = np.zeros(1)  # object_stats' level for values already subtracted
+_ALL_OK = np.empty(0, bool)  # object_stats: every pixel valid
 
 
 def _objects(pix, nlab: int, v: np.ndarray, ok: np.ndarray, fill=_NO_FILL):
@@ -195,7 +197,7 @@ def _objects(pix, nlab: int, v: np.ndarray, ok: np.ndarray, fill=_NO_FILL):
     ``fill``: (flat indices of the pixels, flat int32 label image) to write the
     labels to, or empty arrays."""
     rows, cols, lab = pix
-    area, bbox, first, flux = kernels().object_stats(rows, cols, lab, v, ok, nlab, *fill)
+    area, bbox, first, flux = kernels().object_stats(rows, cols, lab, v, _ZERO, ok, nlab, *fill)
     if not lab.size:  # np.bincount's dtype for an empty list, as before
         flux = np.bincount(lab, weights=np.where(ok, v, 0.0), minlength=nlab)
     pr = rows[first] if lab.size else np.zeros(nlab, np.int64)
@@ -587,10 +589,16 @@ def detect(
     # Objects over the whole list (the kernel also fills ``labels``): the dropped
     # pixels (id 0) only feed label 0's entries, which no object reads (each label's
     # reductions run in list order).
-    lv = level if np.ndim(level) == 0 else level[prow, pcol]
-    okv = np.isfinite(iv) if bad is None else np.isfinite(iv) & ~bad[prow, pcol]
+    if np.ndim(level) == 0:
+        lv = np.full(1, level, np.float64)
+    else:
+        lv = level[prow, pcol].astype(np.float64, copy=False)
+    if fast is not None:  # the fused pass: every value finite, no bad pixel
+        okv = _ALL_OK
+    else:
+        okv = np.isfinite(iv) if bad is None else np.isfinite(iv) & ~bad[prow, pcol]
     oarea, bbox, first, flux = K.object_stats(
-        prow, pcol, keepl, iv - lv, okv, nobj, flat, labels.reshape(-1)
+        prow, pcol, keepl, iv, lv, okv, nobj, flat, labels.reshape(-1)
     )
     if oarea[0] == keepl.size:  # no kept pixel: np.bincount's empty dtype, as before
         flux = np.zeros(nobj, np.int64)
