@@ -656,6 +656,7 @@ def cg_finish(
     mfl = m.reshape(-1)
     gx = np.empty(npx)
     gy = np.empty(npx)
+    gb = np.empty(npx)
     dxx = np.empty(w)
     dyy = np.empty(h)
     for k in range(n):
@@ -686,15 +687,23 @@ def cg_finish(
         lo = k * npx
         nz2 = noise[k] * noise[k]
         tk = t * t
-        if full[k]:
+        if full[k]:  # g in one flat loop first (the divisions vectorise: 82 -> 67 us, 383 spots)
             b = bg[k]
+            if unit:
+                for i in range(npx):
+                    v = dfl[_u(lo + i)] - b
+                    cl = v if (v > 0.0 or v != v) else 0.0
+                    gb[_u(i)] = (1.0 * (nz2 + cl)) / tk
+            else:
+                for i in range(npx):
+                    v = dfl[_u(lo + i)] - b
+                    cl = v if (v > 0.0 or v != v) else 0.0
+                    gb[_u(i)] = (1.0 * (nz2 + cl / gain)) / tk
             for r in range(h):
                 yr = dyy[_u(r)]
                 for c in range(w):
                     i = r * w + c
-                    v = dfl[_u(lo + i)] - b
-                    cl = v if (v > 0.0 or v != v) else 0.0
-                    g = (1.0 * (nz2 + (cl if unit else cl / gain))) / tk
+                    g = gb[_u(i)]
                     gx[_u(i)] = g * dxx[_u(c)]
                     gy[_u(i)] = g * yr
         else:
