@@ -291,3 +291,30 @@ def test_siblings_equal_np_unique():
         assert parent.dtype == np.int64 and deblended.dtype == bool
         np.testing.assert_array_equal(parent, first_idx[inv])
         np.testing.assert_array_equal(deblended, np.bincount(inv)[inv] > 1)
+
+
+@pytest.mark.parametrize("drop", [(), (1,), (3, 7), "all"])
+def test_plain_renumbering_equals_the_lookup_table(drop):
+    """_deblend_lists without candidates: the identity shortcut (every component
+    kept) and the lookup table give the same labels and roots."""
+    rng = np.random.default_rng(5)
+    nlab = 12
+    plab = np.sort(rng.integers(1, nlab, 300))
+    plab[:5] = np.arange(1, 6)
+    plab = np.sort(np.r_[plab, np.arange(1, nlab)])
+    ids = np.arange(1, nlab) if drop != "all" else np.empty(0, np.int64)
+    ids = np.setdiff1d(ids, np.array(drop if drop != "all" else (), np.int64))
+    rows, cols = np.divmod(np.arange(plab.size), 50)
+    dv = rng.normal(10, 1, plab.size)
+    lm = np.zeros(plab.size, bool)
+    newl, root = components._deblend_lists(
+        (20, 50), (rows, cols, plab), nlab, dv, lm, ids, 1.0, 1.0, 32, 0.005, 1.0, True
+    )
+    keep = np.zeros(nlab, bool)
+    keep[ids] = True
+    plain = np.flatnonzero(keep)
+    lut = np.zeros(nlab, np.int32)
+    lut[plain] = np.arange(1, plain.size + 1, dtype=np.int32)
+    assert newl.dtype == np.int32
+    np.testing.assert_array_equal(newl, lut[plab])
+    np.testing.assert_array_equal(root, np.concatenate([[0], plain]))

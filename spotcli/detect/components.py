@@ -275,6 +275,9 @@ def _deblend_lists(
     cand = _candidates(dv, lm, plab, nlab, keep, thresh, noise, prow, pcol, smooth, lm_above)
     if not cand.any() or nthresh <= 1:  # nothing to split: kept components renumbered
         plain = np.flatnonzero(keep)
+        if plain.size == nlab - 1 and (plain.size == 0 or plain[0] == 1):
+            # every component kept: the renumbering is the identity
+            return plab.astype(np.int32), np.concatenate([[0], plain])
         comp_lut = np.zeros(nlab, np.int32)
         comp_lut[plain] = np.arange(1, plain.size + 1, dtype=np.int32)
         return comp_lut[plab], np.concatenate([[0], plain])
