@@ -583,11 +583,12 @@ def detect(
         )
         nobj = root.size
         obj = np.arange(1, nobj)
+        sel = slice(1, nobj)  # = obj, as views
     else:
         keepl = plab.astype(np.int32)  # every component, as the label image had them
         root = np.arange(nlab)
         nobj = nlab
-        obj = ids
+        obj = sel = ids
     labels = np.zeros((h, w), np.int32)
     # Objects over the whole list (the kernel also fills ``labels``): the dropped
     # pixels (id 0) only feed label 0's entries, which no object reads (each label's
@@ -605,9 +606,9 @@ def detect(
     )
     if oarea[0] == keepl.size:  # no kept pixel: np.bincount's empty dtype, as before
         flux = np.zeros(nobj, np.int64)
-    bbox = bbox[obj]
-    fo = first[obj]  # each object's brightest valid pixel (index into the list)
-    r = root[obj]
+    bbox = bbox[sel]
+    fo = first[sel]  # each object's brightest valid pixel (index into the list)
+    r = root[sel]
     # siblings: the first object of each component is the parent of all
     parent, deblended = _siblings(r)
     x0, y0 = bbox[:, 0], bbox[:, 1]
@@ -619,9 +620,9 @@ def detect(
         peak_x=pcol[fo],
         peak_y=prow[fo],
         peak=iv[fo],  # = img at (peak_y, peak_x): iv lists img's values
-        npix=oarea[obj],
+        npix=oarea[sel],
         bbox=bbox,
-        flux=flux[obj],
+        flux=flux[sel],
         flag=flag if flag.dtype == np.int64 else flag.astype(np.int64),
         threshold=float(t) if np.ndim(t) == 0 else threshold * background.global_rms,
         parent=parent,
