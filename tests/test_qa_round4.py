@@ -214,15 +214,15 @@ EXPECTED_ROWS: dict[str, str] = {
     "blends-cg": "70:3e706a94252c47f2",
     "blends-gf": "70:8a64c3bc9fce1de7",
     "blends-fgf": "70:6b9fefc099bd915f",
-    "blends-tc": "70:e3746c8360143723",
+    "blends-tc": "70:6dce9d2353bcb950",
     "hot_3pct-cg": "20:b93f9c4e3eabb9d6",
     "hot_3pct-gf": "20:cad9a9aa709acfd2",
     "hot_3pct-fgf": "20:4f0b2864f10cb0f3",
-    "hot_3pct-tc": "20:64447a36e33c9161",
+    "hot_3pct-tc": "20:0560b3f1dc1277e6",
     "nan_f64-cg": "20:bbf1fac8b5c4b76f",
     "nan_f64-gf": "20:fd92ed5144209f70",
     "nan_f64-fgf": "20:77a30d3cdb668e6c",
-    "nan_f64-tc": "20:e758aca9d0b03e49",
+    "nan_f64-tc": "20:5fba9c67fd244866",
     "spots_u16-cgt": "40:3ce5a71b744e615f",
     "spots_u16-wcg": "40:b76f0873bd8bddec",
     "spots_u16-fcg": "40:7ca9020400076728",
@@ -257,9 +257,31 @@ def test_detection_equals_22b7d57(case):
     assert detection_digest(*case) == EXPECTED_DET[key]
 
 
+def _one_blas_thread_digest(run) -> str:
+    """rows_digest in a fresh process with one BLAS thread: tc's correlations are
+    matrix products, whose last bits depend on how many threads OpenBLAS splits
+    them over (the CLI always runs with one, spotcli.runtime); the digests were
+    recorded with one."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, importlib.util\n"
+        f"spec = importlib.util.spec_from_file_location('qa4', {__file__!r})\n"
+        "m = importlib.util.module_from_spec(spec); spec.loader.exec_module(m)\n"
+        f"print(m.rows_digest(*{run!r}))\n"
+    )
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert p.returncode == 0, p.stderr
+    return p.stdout.split()[-1]
+
+
 @pytest.mark.parametrize("run", RUNS, ids=_rid)
 def test_rows_equal_22b7d57(run):
-    assert rows_digest(*run) == EXPECTED_ROWS[_rid(run)]
+    got = _one_blas_thread_digest(run) if run[1] == "tc" else rows_digest(*run)
+    assert got == EXPECTED_ROWS[_rid(run)]
 
 
 if __name__ == "__main__":
