@@ -10,7 +10,7 @@
   uint16 -> float64 conversion of each frame is inside the timing.
 - The CLI end to end (a fresh process, imports and start-up included) with
   ``--jobs 1``, ``2``, ``auto`` and ``--scheduler local``; gf too.
-- A long run (``--long`` frames, the same files again through symbolic links) with
+- A long run (``--long`` frames, the same files again as hard links) with
   ``--jobs 1`` and ``2``: its wall time, and the rate once start-up is paid,
   ``(N_long - N) / (t_long - t_N)``.
 - Peak memory (max RSS of the run, workers included) against the run's length.
@@ -236,14 +236,15 @@ def main():
                 }
             )
         if a.long > a.frames:
-            # a long run (the same files again, by symbolic links): its wall time, and
+            # a long run (the same files again, as hard links: inputs are deduplicated by
+            # their real path): its wall time, and
             # the rate once start-up is paid, (N_long - N) / (t_long - t_N) against
             # the --frames run of the same --jobs
             longdir = os.path.join(tmp, "long")
             os.makedirs(longdir)
             for i in range(a.long):
                 src = os.path.join(folder, f"f{i % a.frames:05d}.fits")
-                os.symlink(src, os.path.join(longdir, f"l{i:05d}.fits"))
+                os.link(src, os.path.join(longdir, f"l{i:05d}.fits"))
             for jobs in ("1", "2"):
                 short = next(r for r in rows if r["run"] == f"CLI --jobs {jobs}")
                 dt, rss = cli_run(longdir, out, "--jobs", jobs, repeat=a.repeat)
