@@ -3,17 +3,23 @@
 * ``RawHeader`` (spotcli/io/formats/fits.py) against astropy's ``Header`` on odd
   card values and header layouts; the raw FITS read against the astropy read path
   (planes, meta, sky and time columns).
-* End-to-end results against the previous code (bb3d317): digests of the numeric
-  columns recorded by running this file's helpers on bb3d317, for synthetic FITS
-  frames (WCS + time, BSCALE = 1e300) and hostile arrays (non-contiguous,
-  big-endian, integer dtypes, a saturated plateau over half the frame).
+* End-to-end results against the previous code (bb3d317): fingerprints of the
+  numeric columns (``_fingerprint``: integers exact, floats within the few ulp by
+  which machines differ) in ``data/qa_fastpaths.json``, recorded by running this
+  file's helpers on bb3d317 (``python tests/test_qa_fastpaths.py --record`` with
+  that tree on PYTHONPATH), for synthetic FITS frames (WCS + time, BSCALE =
+  1e300) and hostile arrays (non-contiguous, big-endian, integer dtypes, a
+  saturated plateau over half the frame).
 """
 
 from __future__ import annotations
 
-import hashlib
+import functools
+import json
 import re
+import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +27,11 @@ import pytest
 import spotcli
 from spotcli import sky
 from spotcli.io.formats import fits as ff
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _fingerprint import fingerprints, mismatches  # noqa: E402
+
+REFERENCE = Path(__file__).parent / "data" / "qa_fastpaths.json"
 
 astropy_fits = pytest.importorskip("astropy.io.fits")
 
@@ -292,9 +303,10 @@ def _spots(h, w, n, seed, amp=800.0, sig=1.3):
     return img
 
 
-def _digest(df) -> str:
-    vals = np.ascontiguousarray(df.select_dtypes("number").to_numpy(dtype=float))
-    return f"{len(df)}:{hashlib.md5(vals.tobytes()).hexdigest()[:16]}"
+def _numbers(df) -> dict:
+    out = {"columns": ",".join(df.columns), "rows": len(df)}
+    out.update({c: df[c].to_numpy() for c in df.select_dtypes("number").columns})
+    return out
 
 
 def _run(source, **kw):
@@ -349,26 +361,30 @@ def _cases(tmp_path):
     }
 
 
-#: digests of the numeric columns on bb3d317 (this file's helpers run there)
-EXPECTED = {
-    "bigendian_i4_nc": "24:007feee52726213d",
-    "huge_scale_fits": "11:bd20525cf76522ec",
-    "nan_and_inf": "26:92e63c09dc1bd245",
-    "negstride_wcg": "26:d25703b0ae82fbdc",
-    "noncontig": "24:8d615fffb573d9a4",
-    "plateau_half": "1:b3bb07808e2b2c1e",
-    "uint32_iwcog": "26:ba01990e6b3662fd",
-    "wcs_fits_cg": "11:0f246f4269b415be",
-    "wcs_fits_gf_crlb": "11:a843cdb6129b4632",
-    "wcs_fits_mesh": "11:b3062b72d51366e7",
-}
+NAMES = [
+    "bigendian_i4_nc",
+    "huge_scale_fits",
+    "nan_and_inf",
+    "negstride_wcg",
+    "noncontig",
+    "plateau_half",
+    "uint32_iwcog",
+    "wcs_fits_cg",
+    "wcs_fits_gf_crlb",
+    "wcs_fits_mesh",
+]
+
+
+@functools.cache
+def _reference() -> dict:
+    return json.loads(REFERENCE.read_text())
 
 
 @pytest.mark.filterwarnings("ignore")
-@pytest.mark.parametrize("name", sorted(EXPECTED))
+@pytest.mark.parametrize("name", NAMES)
 def test_results_equal_bb3d317(tmp_path, name):
     source, kw = _cases(tmp_path)[name]
-    assert _digest(_run(source, **kw)) == EXPECTED[name]
+    assert mismatches(fingerprints(_numbers(_run(source, **kw))), _reference()[name]) == []
 
 
 def _tiny_frame():
@@ -438,3 +454,17 @@ def test_constant_frame_message_gives_the_frames_own_value():
     for value in (1e300, 1e-300, 5.0):
         with pytest.raises(ValueError, match=re.escape(f"all pixels {value:g})")):
             detect_frame(np.full((16, 16), value), None, Settings(), None)
+
+
+if __name__ == "__main__" and "--record" in sys.argv:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cases = _cases(Path(tmp))
+        ref = {n: fingerprints(_numbers(_run(*cases[n][:1], **cases[n][1]))) for n in NAMES}
+    body = ",\n".join(
+        f"{json.dumps(k)}: {json.dumps(v, sort_keys=True, separators=(',', ':'))}"
+        for k, v in ref.items()
+    )
+    REFERENCE.write_text("{\n" + body + "\n}\n")
+    print(f"wrote {REFERENCE}")
