@@ -157,7 +157,7 @@ def _arrow_col(v, texts: list | None = None):
         bits = np.packbits(v, bitorder="little")
         return pa.Array.from_buffers(pa.bool_(), len(v), [None, pa.py_buffer(bits)])
     if v.dtype == object or kind in "UST":
-        if v.ndim == 1 and (kind in "US" or set(map(type, v)) <= {str, type(None)}):
+        if v.ndim == 1 and (kind in "US" or set(map(type, v.tolist())) <= {str, type(None)}):
             with contextlib.suppress(UnicodeError):  # (lone surrogates: pyarrow says why)
                 return _text_runs(v, texts)
         values = [_text(x) for x in v.ravel()]
@@ -237,6 +237,10 @@ def _quoting(table, texts: list | None = None) -> str:
     return "none"
 
 
+#: most rows pyarrow formats at once (its default is 1024; memory: the text of a batch)
+CSV_BATCH = 1 << 16
+
+
 def _csv_bytes(table, quote: str | None = None) -> bytes:
     """Rows of a pyarrow table as CSV text (no header), strings quoted only if needed."""
     import pyarrow as pa
@@ -245,7 +249,13 @@ def _csv_bytes(table, quote: str | None = None) -> bytes:
     if quote is None:
         quote = _quoting(table)
     buf = pa.BufferOutputStream()
-    opts = pcsv.WriteOptions(include_header=False, quoting_style=quote, delimiter=",")
+    # one batch for a worker's chunk (pyarrow's default 1024 rows cuts it in pieces and
+    # casts every column per piece: 1600 rows x 22 columns 2.7 -> 2.5 ms); the text
+    # does not depend on the batching
+    rows = min(max(table.num_rows, 1), CSV_BATCH)
+    opts = pcsv.WriteOptions(
+        include_header=False, quoting_style=quote, delimiter=",", batch_size=rows
+    )
     pcsv.write_csv(table, buf, opts)
     return buf.getvalue().to_pybytes()
 

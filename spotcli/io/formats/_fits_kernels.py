@@ -3,7 +3,13 @@ into a native unsigned view) to physical float64 in one pass, byte swap, BLANK -
 NaN and ``BZERO + BSCALE * stored`` in the order of ``fits._physical``:
 ``float64(stored) + BZERO`` for ``BSCALE = 1`` without BLANK, else
 ``float64(stored) * BSCALE + BZERO`` (BLANK pixels NaN). ``mode``: 0 unscaled,
-1 ``+ bzero`` only, 2 ``* bscale + bzero``."""
+1 ``+ bzero`` only, 2 ``* bscale + bzero``.
+
+The 8-, 16- and 32-bit stored values are returned as int32 (they fit exactly): AVX2
+converts int32 to float64 in vector registers (``vcvtdq2pd``) but int64 only with
+AVX-512DQ, so an int64 value made the loop convert one pixel at a time (16-bit
+frame, 1 Mpx: 0.34-0.43 -> 0.28-0.29 ms on Zen 3). ``float64`` of an int32 and of
+the same int64 are the same number, and ``v == blank`` compares as int64."""
 
 from __future__ import annotations
 
@@ -22,21 +28,21 @@ _S56 = np.uint64(56)
 
 @njit(cache=True)
 def _v8(u):
-    return np.int64(u)
+    return np.int32(u)
 
 
 @njit(cache=True)
 def _v16(u):
     x = np.int64(u)
     s = (x >> 8) | ((x & 0xFF) << 8)
-    return s - ((s & 0x8000) << 1)
+    return np.int32(s - ((s & 0x8000) << 1))
 
 
 @njit(cache=True)
 def _v32(u):
     x = np.int64(u)
     s = (x >> 24) | ((x >> 8) & 0xFF00) | ((x & 0xFF00) << 8) | ((x & 0xFF) << 24)
-    return s - ((s & 0x80000000) << 1)
+    return np.int32(s - ((s & 0x80000000) << 1))
 
 
 @njit(cache=True)
