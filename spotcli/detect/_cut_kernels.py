@@ -32,8 +32,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from llvmlite import ir as _ir
 from numba import njit
+from numba import types as _types
 from numba import uint64 as _u
+from numba.core import cgutils as _cgutils
+from numba.extending import intrinsic as _intrinsic
 
 # spotcli.flags.Flag bits (plain ints for numba)
 _SATURATED = 2
@@ -243,6 +247,62 @@ def _total(buf, lo, n):
 # ------------------------------------------------------------------ cutouts
 
 
+@_intrinsic
+def _prefetch(typingctx, arr, idx):
+    """``llvm.prefetch`` (read, keep in all cache levels) of ``arr``'s element ``idx``
+    (a flat C array): a hint, no load; an address outside the array does not fault.
+    Inlined into the kernel that calls it (no kernel of its own)."""
+    sig = _types.void(arr, idx)
+
+    def codegen(context, builder, signature, args):
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        i8p = _ir.IntType(8).as_pointer()
+        ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), i8p)
+        i32 = _ir.IntType(32)
+        fnty = _ir.FunctionType(_ir.VoidType(), [i8p, i32, i32, i32])
+        fn = _cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+        builder.call(fn, [ptr, _ir.Constant(i32, 0), _ir.Constant(i32, 3), _ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _prefetch_rows(a, lo, n, rows, stride):
+    """Prefetch ``rows`` rows of ``n`` elements of the flat array ``a``, the first at
+    ``lo``, ``stride`` elements apart: every 64-byte line they touch."""
+    step = max(64 // a.itemsize, 1)
+    for r in range(rows):
+        src = lo + r * stride
+        for c in range(0, n, step):
+            _prefetch(a, _u(src + c))
+        _prefetch(a, _u(src + n - 1))
+
+
+#: windows ahead of the one being cut whose frame rows :func:`cut_windows` prefetches
+#: (the frame and label rows of a window are 13+ scattered lines each; without the
+#: prefetch each window waited for its own cache misses: 383 13x13 windows right after
+#: detection 395 -> 277 us)
+PREFETCH_AHEAD = 6
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _prefetch_window(im, lb_, bd, has_bad, ht, has_hot, lvf, has_level, ys, xs, n, hh, ww):
+    """Prefetch the frame rows window ``(ys, xs)`` (side ``n``) will read, if it lies
+    inside the frame (:func:`cut_windows`'s fast path)."""
+    if ys < 0 or xs < 0 or ys + n > hh or xs + n > ww:
+        return
+    lo = ys * ww + xs
+    _prefetch_rows(im, lo, n, n, ww)
+    _prefetch_rows(lb_, lo, n, n, ww)
+    if has_bad:
+        _prefetch_rows(bd, lo, n, n, ww)
+    if has_hot:
+        _prefetch_rows(ht, lo, n, n, ww)
+    if has_level:
+        _prefetch_rows(lvf, lo, n, n, ww)
+
+
 @njit(cache=True, error_model="numpy")
 def cut_windows(
     img,
@@ -271,7 +331,8 @@ def cut_windows(
     ``flags`` (as ``cutouts.cut_batches`` defines them). C-contiguous frames.
 
     Windows inside the frame: the rows are gathered first, then one loop over the
-    window's pixels. Clipped windows: :func:`_cut_clipped`, pixel by pixel."""
+    window's pixels; the rows of the window :data:`PREFETCH_AHEAD` further on are
+    prefetched meanwhile. Clipped windows: :func:`_cut_clipped`, pixel by pixel."""
     hh, ww = img.shape
     m, n, _ = data.shape
     npx = n * n
@@ -288,9 +349,15 @@ def cut_windows(
     bb = np.zeros(npx, np.bool_)
     hb = np.zeros(npx, np.bool_)
     lv = np.empty(npx)
+    ahead = PREFETCH_AHEAD
+    for k in range(min(ahead, m)):
+        _prefetch_window(im, lb_, bd, has_bad, ht, has_hot, lvf, has_level, y0[k], x0[k], n, hh, ww)
     for k in range(m):
         ys = y0[k]
         xs = x0[k]
+        if k + ahead < m:
+            ya, xa = y0[k + ahead], x0[k + ahead]
+            _prefetch_window(im, lb_, bd, has_bad, ht, has_hot, lvf, has_level, ya, xa, n, hh, ww)
         if ys < 0 or xs < 0 or ys + n > hh or xs + n > ww:
             _cut_clipped(
                 img, bad, has_bad, hot, has_hot, labels, level, has_level, lvl_peak[k],
