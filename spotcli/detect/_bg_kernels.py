@@ -508,15 +508,26 @@ def box_keys(sub, bad, has_bad, b, ny, nx, base, out):
                         row[o + cc] = INVALID
                     continue
                 src = sub[sr]
-                bm = bad[sr] if has_bad else bad[0]
                 nonint = 0
-                for cc in range(m):
-                    x = src[c0 + cc]
-                    ok = np.isfinite(x) and not (has_bad and bm[c0 + cc])
-                    d = x - base if ok else 0.0
-                    kk = np.int64(d) if abs(d) <= lim else np.int64(0)
-                    nonint += ok and (abs(d) > lim or base + kk != x)
-                    row[o + cc] = np.int32(kk) if ok else INVALID
+                # one loop per case of has_bad, int32 conversions (|d| <= lim): vectorised
+                # on AVX2 (sample_runs' first loop)
+                if has_bad:
+                    bm = bad[sr]
+                    for cc in range(m):
+                        x = src[c0 + cc]
+                        ok = np.isfinite(x) and not bm[c0 + cc]
+                        d = x - base if ok else 0.0
+                        kk = np.int32(d if abs(d) <= lim else 0.0)
+                        nonint += ok and (abs(d) > lim or base + kk != x)
+                        row[o + cc] = kk if ok else INVALID
+                else:
+                    for cc in range(m):
+                        x = src[c0 + cc]
+                        ok = np.isfinite(x)
+                        d = x - base if ok else 0.0
+                        kk = np.int32(d if abs(d) <= lim else 0.0)
+                        nonint += ok and (abs(d) > lim or base + kk != x)
+                        row[o + cc] = kk if ok else INVALID
                 if nonint:
                     return False
                 for cc in range(m, b):
@@ -694,17 +705,34 @@ def sample_runs(flat, bad, has_bad, hist, tab, sub, sbad, has_sbad, b, ny, nx, k
     m = flat.size
     cnt = 0
     fail = 0
-    kmin = np.int64(2**62)
-    kmax = np.int64(-(2**62))
-    for i in range(m):  # branch-free: vectorised
-        x = flat[i]
-        valid = np.isfinite(x) and not (has_bad and bad[i])
-        small = abs(x) < 2.0**31
-        k = np.int64(x if small else 0.0)
-        fail |= valid and (not small or k != x)
-        kmin = min(kmin, k if valid else np.int64(2**62))
-        kmax = max(kmax, k if valid else np.int64(-(2**62)))
-        cnt += valid
+    # Branch-free, and vectorised only when written out for each case of has_bad
+    # (in this function LLVM did not unswitch it: a scalar loop with branches, 4x the
+    # time on AVX2) and with int32 conversions (AVX2 has none from double to int64);
+    # |x| < 2**31 truncates into int32, the values are those of an int64.
+    kmin32 = np.int32(2**31 - 1)
+    kmax32 = np.int32(-(2**31))
+    if has_bad:
+        for i in range(m):
+            x = flat[i]
+            valid = np.isfinite(x) and not bad[i]
+            small = abs(x) < 2.0**31
+            k = np.int32(x if small else 0.0)
+            fail |= valid and (not small or k != x)
+            kmin32 = min(kmin32, k if valid else np.int32(2**31 - 1))
+            kmax32 = max(kmax32, k if valid else np.int32(-(2**31)))
+            cnt += valid
+    else:
+        for i in range(m):
+            x = flat[i]
+            valid = np.isfinite(x)
+            small = abs(x) < 2.0**31
+            k = np.int32(x if small else 0.0)
+            fail |= valid and (not small or k != x)
+            kmin32 = min(kmin32, k if valid else np.int32(2**31 - 1))
+            kmax32 = max(kmax32, k if valid else np.int32(-(2**31)))
+            cnt += valid
+    kmin = np.int64(kmin32)
+    kmax = np.int64(kmax32)
     nan = np.nan
     if fail or cnt == 0 or kmax - kmin >= SPAN:
         return 0, cnt, nan, nan, nan, nan, nan, nan, False
