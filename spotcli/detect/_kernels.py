@@ -152,7 +152,7 @@ def smooth_subtract(img, lvl, out):
         )
 
 
-_ABS = np.uint64(0x7FFFFFFFFFFFFFFF)
+_IABS = np.int64(0x7FFFFFFFFFFFFFFF)
 
 
 @njit(cache=True)
@@ -174,21 +174,19 @@ def _filter_px(a, b, d, lvl, cl, c, cr):
 
 
 @njit(cache=True)
-def _row_sums(x, out):
-    """``out[c]`` = x[c-1] + x[c+1] + 2·x[c] (reflected at the ends); returns the
-    largest ``|x|`` bit pattern."""
+def _screen_row(x, ts, s, hs):
+    """The screen of one row: ``s[c + 1] = x[c] > ts`` (``s``: w + 2 bytes, the ends
+    stay 0) and ``hs[c] = s[c] | s[c + 1] | s[c + 2]`` (a pixel or a horizontal
+    neighbour passes); returns the largest ``|x|`` bit pattern."""
+    xi = x.view(np.int64)  # signed: |x| bits are < 2^63 (AVX2 has no unsigned max)
     w = x.size
-    xu = x.view(np.uint64)
-    m = max(xu[0] & _ABS, xu[w - 1] & _ABS)
-    if w == 1:
-        out[0] = (x[0] + x[0]) + (x[0] + x[0])
-        return m
-    out[0] = (x[0] + x[1]) + (x[0] + x[0])
-    for c in range(1, w - 1):
-        m = max(m, xu[c] & _ABS)
-        out[c] = (x[c - 1] + x[c + 1]) + (x[c] + x[c])
-    out[w - 1] = (x[w - 2] + x[w - 1]) + (x[w - 1] + x[w - 1])
-    return m
+    m = np.int64(0)
+    for c in range(w):
+        m = max(m, xi[c] & _IABS)
+        s[c + 1] = x[c] > ts
+    for c in range(w):
+        hs[c] = (s[c] | s[c + 1]) | s[c + 2]
+    return np.uint64(m)
 
 
 @njit(cache=True)
@@ -199,72 +197,71 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
     number (all of them, also those that did not fit) and the largest ``|value|``
     bit pattern of ``img`` (>= 0x7FF0... when a pixel is not finite).
 
-    A cheap bound first: 16× the filter of the raw values as separable sums
-    (row sums, then rows r-1 + r+1 + 2·r); only 8-pixel words with a pixel whose
-    bound reaches ``16(t + lvl)`` minus an error margin (2^-40 of the magnitudes,
-    far above both sums' rounding) get the exact filter, with
-    :func:`smooth_subtract`'s arithmetic. Rows with magnitudes above 1e300 (or not
-    finite) take the exact filter everywhere (docs/detection.md, Speed)."""
+    Two cheap tests before the exact filter, per 8-pixel word of a row:
+
+    * a screen on the raw values: a pixel's filter can exceed ``t`` only if a raw
+      value in its 3×3 exceeds ``ts = lvl + t`` minus 2^-40 of ``|lvl| + |t|`` and
+      1e-300 (the filter is a weighted mean with rounding errors of a few ulp of
+      the terms; NaN and -inf never give a value above ``t``; a non-finite ``ts``
+      passes everything). One vectorised pass per row, which also takes the row's
+      largest ``|value|``; only the words with a screened pixel in rows r-1..r+1,
+      columns -1..8 go on;
+    * on those (inner words, rows with magnitudes <= 1e300): 16× the filter of
+      the raw values as separable sums (rows a + d + 2·b, then columns), against
+      ``16(t + lvl)`` minus an error margin (2^-40 of the magnitudes, far above
+      both sums' rounding) (docs/detection.md, Speed).
+
+    The words left get the exact filter, with :func:`smooth_subtract`'s arithmetic."""
     h, w = img.shape
     cap = idx.size
-    hr = np.empty((3, w))  # row sums of rows r-1, r, r+1 (ring)
+    nw = (w + 7) // 8
+    s = np.zeros(w + 2, np.uint8)
+    hs = np.zeros((3, 8 * nw), np.uint8)  # screened columns of rows r-1, r, r+1 (ring)
     rm = np.zeros(3, np.uint64)  # their largest |value| bits
     bits = np.empty(1, np.uint64)
     fbits = bits.view(np.float64)
-    nw = (w + 7) // 8
-    flg = np.zeros(8 * nw, np.uint8)
-    fu = flg.view(np.uint64)
     wl = np.empty(nw, np.int64)
     ex = np.empty(8)
+    vs = np.empty(10)
     k0, k1, k2 = 1.0 / 16.0, 2.0 / 16.0, 4.0 / 16.0
+    ts = (lvl + t) - ((abs(lvl) + abs(t)) * 2.0**-40 + 1e-300)
+    if not (ts > -np.inf and ts < np.inf):
+        ts = -np.inf
     n = 0
-    mx = np.uint64(0)
-    rm[0] = _row_sums(img[0], hr[0])
+    rm[0] = _screen_row(img[0], ts, s, hs[0])
+    mx = rm[0]
     for r in range(h):
         rn = r + 1 if r < h - 1 else h - 1
         ra = r - 1 if r > 0 else 0
         a = img[ra]
         b = img[r]
         d = img[rn]
-        ha, hb, hd = hr[ra % 3], hr[r % 3], hr[rn % 3]
-        mr = rm[r % 3]
-        mx = max(mx, mr)
         if r < h - 1:
-            du = d.view(np.uint64)
-            m = np.uint64(0)
-            for c in range(w):
-                m = max(m, du[c] & _ABS)
-            rm[rn % 3] = m
-        bits[0] = max(max(rm[ra % 3], mr), rm[rn % 3])
+            rm[rn % 3] = _screen_row(d, ts, s, hs[rn % 3])
+            mx = max(mx, rm[rn % 3])
+        bits[0] = max(max(rm[ra % 3], rm[r % 3]), rm[rn % 3])
         lim = fbits[0] + abs(lvl) + abs(t)
-        if lim <= 1e300:
-            t16 = 16.0 * (t + lvl) - 16.0 * (lim * 2.0**-40 + 1e-300)
-            if r < h - 1:  # the next row's sums and this row's bound in one loop
-                if w == 1:
-                    hd[0] = (d[0] + d[0]) + (d[0] + d[0])
-                else:
-                    hd[0] = (d[0] + d[1]) + (d[0] + d[0])
-                    hd[w - 1] = (d[w - 2] + d[w - 1]) + (d[w - 1] + d[w - 1])
-                flg[0] = ((ha[0] + hd[0]) + (hb[0] + hb[0])) > t16
-                flg[w - 1] = ((ha[w - 1] + hd[w - 1]) + (hb[w - 1] + hb[w - 1])) > t16
-                for c in range(1, w - 1):
-                    hv = (d[c - 1] + d[c + 1]) + (d[c] + d[c])
-                    hd[c] = hv
-                    flg[c] = ((ha[c] + hv) + (hb[c] + hb[c])) > t16
-            else:
-                for c in range(w):
-                    flg[c] = ((ha[c] + hd[c]) + (hb[c] + hb[c])) > t16
-        else:
-            if r < h - 1:
-                _row_sums(d, hd)
-            flg[:w] = 1
+        bnd = lim <= 1e300
+        t16 = 16.0 * (t + lvl) - 16.0 * (lim * 2.0**-40 + 1e-300)
+        ha = hs[ra % 3].view(np.uint64)
+        hb = hs[r % 3].view(np.uint64)
+        hd = hs[rn % 3].view(np.uint64)
         nf = 0
-        for j in range(nw):  # the flagged words, without a branch per word
+        for j in range(nw):  # the screened words, without a branch per word
             wl[nf] = j
-            nf += fu[j] != 0
+            nf += ((ha[j] | hb[j]) | hd[j]) != 0
         for q in range(nf):
             c0 = 8 * wl[q]
             if c0 >= 1 and c0 + 9 <= w and n + 8 <= cap:
+                if bnd:
+                    for i in range(10):
+                        cc = c0 - 1 + i
+                        vs[i] = (a[cc] + d[cc]) + (b[cc] + b[cc])
+                    hit = False
+                    for i in range(8):
+                        hit |= ((vs[i] + vs[i + 2]) + (vs[i + 1] + vs[i + 1])) > t16
+                    if not hit:
+                        continue
                 for i in range(8):
                     c = c0 + i
                     ex[i] = (
@@ -278,9 +275,10 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
                         + k1 * (d[c] - lvl)
                         + k0 * (d[c + 1] - lvl)
                     )
+                base = r * w + c0
                 for i in range(8):  # written always, kept if above
                     f = ex[i]
-                    idx[n] = r * w + c0 + i
+                    idx[n] = base + i
                     val[n] = f
                     raw[n] = b[c0 + i]
                     n += f > t
@@ -302,28 +300,49 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
 def subtract_threshold(img, lvl, t, idx, val, raw):
     """:func:`smooth_threshold` without the filter: the pixels with ``img - lvl > t``
     (flat indices, ``img - lvl``, ``img``); returns their number and the largest
-    ``|img - lvl|`` bit pattern (>= 0x7FF0... when one is not finite)."""
+    ``|img - lvl|`` bit pattern (>= 0x7FF0... when one is not finite). One
+    vectorised pass per row (values, magnitudes, a flag byte per pixel), then the
+    8-pixel words with a flag set are listed without a branch per pixel."""
     h, w = img.shape
     cap = idx.size
     n = 0
-    mx = np.uint64(0)
+    mx = np.int64(0)
+    nw = (w + 7) // 8
     row = np.empty(w, np.float64)
-    ru = row.view(np.uint64)
+    ri = row.view(np.int64)
+    flg = np.zeros(8 * nw, np.uint8)
+    fu = flg.view(np.uint64)
+    wl = np.empty(nw, np.int64)
     for r in range(h):
         b = img[r]
         for c in range(w):
             row[c] = b[c] - lvl
         for c in range(w):
-            x = ru[c] & _ABS
-            mx = max(x, mx)
-        for c in range(w):
-            if row[c] > t:
-                if n < cap:
-                    idx[n] = r * w + c
+            mx = max(mx, ri[c] & _IABS)
+            flg[c] = row[c] > t
+        nf = 0
+        for j in range(nw):  # the flagged words, without a branch per word
+            wl[nf] = j
+            nf += fu[j] != 0
+        base = r * w
+        for q in range(nf):
+            c0 = 8 * wl[q]
+            c1 = min(c0 + 8, w)
+            if n + 8 <= cap:
+                for c in range(c0, c1):  # written always, kept if above
+                    idx[n] = base + c
                     val[n] = row[c]
                     raw[n] = b[c]
-                n += 1
-    return n, mx
+                    n += flg[c]
+            else:
+                for c in range(c0, c1):
+                    if flg[c]:
+                        if n < cap:
+                            idx[n] = base + c
+                            val[n] = row[c]
+                            raw[n] = b[c]
+                        n += 1
+    return n, np.uint64(mx)
 
 
 @njit(cache=True)
