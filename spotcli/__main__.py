@@ -6,6 +6,7 @@ quick exit."""
 def main() -> None:
     from spotcli import runtime
 
+    runtime.hold_gc()  # until the frame loop starts (or the command, without one)
     runtime.configure()
     from spotcli.cli import main as cli_main
 

@@ -98,8 +98,10 @@ def ordered_map(job, units, sources, names, offsets, jobs: int = 1, scheduler=No
     pool or a cluster, a SIGINT/SIGTERM is only recorded by the handler (raising it
     inside the executor's locks could hang the shutdown) and is turned into
     KeyboardInterrupt here, at the next poll (every 0.1 s)."""
+    from spotcli import runtime
     from spotcli.pipeline import run_unit
 
+    runtime.release_gc()  # the CLI's start-up is over (imports, kernels): see runtime
     if scheduler:
         yield from _dask_map(job, units, sources, names, offsets, jobs, scheduler, signals)
         return

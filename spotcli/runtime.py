@@ -24,6 +24,17 @@ would start threads of its own is held to one per process:
   effect: numba's ``np.correlate``/``np.convolve`` would use its own loop, which no
   spotcli kernel calls. ``SPOTCLI_NUMBA_EXTRAS=1`` turns this off.
 
+* **the cyclic garbage collector** during start-up: importing numba and loading its
+  cached kernels make ~115k long-lived objects, and the full collections they trigger
+  traverse them all (two per run, 18 ms and 100 ms; the second fell in the first
+  unit of frames). :func:`hold_gc` (the CLI's first call) turns collection off;
+  :func:`release_gc` (when the frame loop starts, :func:`spotcli.parallel.ordered_map`,
+  or at once for commands without one) moves every object made so far into the
+  permanent generation (``gc.freeze``) and turns collection back on, so later
+  collections see only the run's own objects; forked workers inherit that (the
+  pattern the ``gc.freeze`` documentation gives for fork). ``SPOTCLI_NO_GC_FREEZE=1``
+  turns this off.
+
 Environment variables the user set are respected (``setdefault``); the malloc
 tuning is skipped where there is no glibc. Only the command line calls
 :func:`configure`: the Python API leaves its host process alone.
@@ -62,6 +73,35 @@ def configure() -> None:
     _tune_malloc()
     if not os.environ.get("SPOTCLI_NUMBA_EXTRAS") and "numba" not in sys.modules:
         sys.meta_path.insert(0, _NumbaExtras())
+
+
+_GC_HELD = False
+
+
+def hold_gc() -> None:
+    """No cyclic garbage collection until :func:`release_gc` (the CLI's start-up only:
+    the Python API never calls this)."""
+    global _GC_HELD
+    if _GC_HELD or os.environ.get("SPOTCLI_NO_GC_FREEZE"):
+        return
+    import gc
+
+    if gc.isenabled():
+        gc.disable()
+        _GC_HELD = True
+
+
+def release_gc() -> None:
+    """After :func:`hold_gc`: freeze the objects made so far and collect again (once;
+    a no-op otherwise)."""
+    global _GC_HELD
+    if not _GC_HELD:
+        return
+    _GC_HELD = False
+    import gc
+
+    gc.freeze()
+    gc.enable()
 
 
 class _NumbaExtras:

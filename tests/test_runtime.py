@@ -83,3 +83,99 @@ def test_second_run_compiles_nothing(tmp_path):
     assert "data loaded" in runs[1].stdout + runs[1].stderr  # the cache is in use
     saved = [ln for ln in (runs[1].stdout + runs[1].stderr).splitlines() if "saved" in ln]
     assert saved == []
+
+
+# --- the garbage collector held during the CLI's start-up ---------------------------
+
+GC_PROBE = r"""
+import gc, json, sys
+from spotcli import runtime
+runtime.hold_gc()
+held = not gc.isenabled()
+from spotcli import pipeline
+seen = []
+run_unit = pipeline.run_unit
+def spy(*a, **k):
+    seen.append((gc.isenabled(), gc.get_freeze_count() > 0))
+    return run_unit(*a, **k)
+pipeline.run_unit = spy
+from spotcli.cli import main
+sys.argv = ["spotcli", *sys.argv[1:]]
+try:
+    main()
+except SystemExit:
+    pass
+print(json.dumps({"held": held, "seen": seen, "end": gc.isenabled()}))
+"""
+
+
+def _gc_probe(args, env_extra=None):
+    env = dict(os.environ, **(env_extra or {}))
+    p = subprocess.run(
+        [sys.executable, "-c", GC_PROBE, *args], capture_output=True, text=True, env=env
+    )
+    assert p.returncode == 0, p.stderr
+    import json
+
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def _tiny_frames(tmp_path, n=2):
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    imgs = (100 + rng.normal(0, 3, (n, 48, 48))).astype(np.uint16)
+    imgs[:, 20:23, 20:23] += 2000
+    paths = []
+    for k, img in enumerate(imgs):
+        p = tmp_path / f"f{k}.fits"
+        _write_fits(p, img)
+        paths.append(str(p))
+    return paths
+
+
+def _write_fits(path, img):
+    from astropy.io import fits
+
+    fits.PrimaryHDU(img).writeto(path)
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_gc_held_until_the_frame_loop(tmp_path, jobs):
+    paths = _tiny_frames(tmp_path, 3)
+    out = str(tmp_path / "o.csv")
+    got = _gc_probe(["centroid", *paths, "-m", "cg", "-q", "-o", out, "--jobs", jobs])
+    assert got["held"] and got["end"]
+    if jobs == "1":  # units run in this process: collection is back on, objects frozen
+        assert got["seen"] and all(on and frozen for on, frozen in got["seen"])
+
+
+def test_gc_released_for_commands_without_frame_loop():
+    got = _gc_probe(["methods"])
+    assert got["held"] and got["end"] and not got["seen"]
+
+
+def test_gc_hold_can_be_turned_off():
+    got = _gc_probe(["methods"], {"SPOTCLI_NO_GC_FREEZE": "1"})
+    assert not got["held"] and got["end"]
+
+
+def test_hold_release_in_process(monkeypatch):
+    import gc
+
+    monkeypatch.delenv("SPOTCLI_NO_GC_FREEZE", raising=False)
+    runtime.release_gc()  # not held: nothing happens
+    assert gc.isenabled()
+    try:
+        runtime.hold_gc()
+        assert not gc.isenabled()
+        runtime.hold_gc()  # idempotent
+        from spotcli import parallel
+
+        list(parallel.ordered_map(None, [], [], [], []))  # the loop's start releases it
+        assert gc.isenabled() and gc.get_freeze_count() > 0
+        runtime.release_gc()  # once
+        assert gc.isenabled()
+    finally:
+        gc.unfreeze()
+        gc.enable()

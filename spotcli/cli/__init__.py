@@ -53,6 +53,11 @@ def _hoist_config(args: list[str]) -> list[str]:
     return front + out
 
 
+#: commands whose start-up ends where their frame loop starts
+#: (:func:`spotcli.parallel.ordered_map` releases the garbage collector there)
+_FRAME_LOOPS = ("centroid", "detect")
+
+
 class SpotGroup(click.Group):
     """The group: commands are added explicitly; errors are one line."""
 
@@ -123,6 +128,10 @@ def cli(ctx, config):
     """
     from spotcli.config import apply_config
 
+    if ctx.invoked_subcommand not in _FRAME_LOOPS:
+        from spotcli import runtime
+
+        runtime.release_gc()  # no frame loop to wait for (see spotcli.runtime)
     path = apply_config(ctx, config, cli.commands)
     if path:
         ctx.meta["config"] = path
