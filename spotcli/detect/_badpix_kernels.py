@@ -15,7 +15,8 @@ difference does). With the band ``|value - b| <= F/2`` around the level ``b``:
   is in the float32 band, so the codes can only over-report (NaN, inf, --mask:
   whatever they get, their filled value is the level). The codes are summed over
   the 3×3 eight columns at a time (SWAR); only the pixels with a code or a count
-  >= 5 are judged. A degenerate band (tiny ``F`` beside the level) judges all.
+  >= 5 are judged (one bit per candidate byte, found by ``tzcnt``). A degenerate
+  band (tiny ``F`` beside the level) judges all.
 * level or noise maps: a pixel is judged when any of its 9 values leaves its own
   band (3×3 max/min).
 
@@ -24,8 +25,16 @@ NaN/inf (and no --mask), ``F > 0``, ``k >= 0``: an outlier is hot, so the 3×3 m
 (``v >= nbmax``) with ``v - m > F``: 5 values ``a <= v - F``; or dead, so
 ``m - v > F``: 5 values ``a >= v + F`` (``k·σ >= 0`` forces the sign of
 ``v - m``). The counts use the float32 slack of the median test, doubled to cover
-the float32 rounding of the raw values. Only the pixels passing (spot peaks,
-spikes) have their filled 3×3, median network and hot/dead tests computed.
+the float32 rounding of the raw values. With ``k >= 0`` (a scalar ``F``, no
+--mask) the 8 columns of a candidate word are first tested at once (vectorised):
+a pixel with a neighbour above ``v`` (+ slack) is not hot, and one whose value and
+4 opposite-neighbour pairs (a pair's minimum) stay below ``v + F`` (- slack) has
+at most 4 of the 9 values there, so is not dead: the pixels this skips are a
+subset of those the counts skip (spot shoulders: 88 % of the candidates of the
+benchmark frame). Only the pixels passing (spot peaks, spikes) have their filled
+3×3, median network and hot/dead tests computed. The frame's row two ahead is
+prefetched while a row's candidates are judged (the band codes then read it
+from cache instead of waiting on memory).
 The second pass judges only the 3×3 of the first pass's outliers: elsewhere the
 neighbourhood and the value are the first pass's, and so is the outcome (not an
 outlier); a row with few marks reads them from the frame, a row with many from
@@ -36,16 +45,43 @@ Import through :func:`spotcli.jit.kernels` (cache set-up)."""
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.core.extending import intrinsic
+from numba.cpython.unsafe.numbers import trailing_zeros
 
 #: relative slack of the band half-width (float32 rounding of values and level)
 _SLACK = 1e-6
-#: de Bruijn multiplier and table: index of the lowest set bit of a uint64
+#: de Bruijn multiplier and table: index of the lowest set bit of a uint64 (second pass)
 _DB = 0x022FDD63CC95386D
 _DBT = np.zeros(64, np.int64)
 for _i in range(64):
     _DBT[(((1 << _i) * _DB) & (2**64 - 1)) >> 58] = _i
 assert sorted(_DBT) == list(range(64))
+
+
+@intrinsic
+def _prefetch(typingctx, arr, i, j):
+    """Prefetch the cache line of ``arr[i, j]`` (``llvm.prefetch``: a read, kept in
+    every cache level; no fault, no result). Inlined into the kernel, not a kernel."""
+
+    def codegen(context, builder, sig, args):
+        aryty = sig.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(
+            context, builder, aryty, ary, [args[1], args[2]], wraparound=False
+        )
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+        rw, locality, data = ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)
+        builder.call(fn, [builder.bitcast(ptr, i8p), rw, locality, data])
+        return context.get_dummy_value()
+
+    return types.void(arr, i, j), codegen
+
 
 #: bits of the (H, W) uint8 mark array (all zero between calls)
 OUTLIER = 1  #: a first-pass outlier: the second pass sees its median (refv)
@@ -171,24 +207,30 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
     cw = cand.view(np.uint64)
     b1 = np.uint64(0x0101010101010101)
     n03 = b1 * np.uint64(3)
-    n08 = b1 * np.uint64(8)
     n0f = b1 * np.uint64(15)
     u8 = np.uint64(8)
     u4 = np.uint64(4)
+    u3 = np.uint64(3)
     u56 = np.uint64(56)
     u58 = np.uint64(58)
     z64 = np.uint64(0)
     one = np.uint64(1)
     udb = np.uint64(_DB)
     kpos = k >= 0
+    f8v = np.float64(floor[0, 0])
+    vec = kpos and not hasbad and not fmap and f8v > 0
     nf = 0
     for r in range(h):
         for j in range(0 if r == 0 else r + 1, min(r + 2, h)):
             s = j % 3
             if scal:
                 for c in range(w):  # branch-free: vectorises
+                    # codes as float selects: one float-to-int conversion per 4
+                    # values instead of packing two compare masks (AVX2)
                     x = img[j, c]
-                    E[s, c] = (x > hi) + 16 * (x < lo)
+                    a = 1.0 if x > hi else 0.0
+                    b = 16.0 if x < lo else 0.0
+                    E[s, c] = np.uint8(np.int32(a + b))
                 E[s, w] = E[s, w - 2]
                 continue
             nbadv = 0
@@ -230,7 +272,8 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
                 nn = vb + ((vb << u8) | (va >> u56)) + ((vb >> u8) | (vc << u56))
                 lo4 = nn & n0f
                 hi4 = (nn >> u4) & n0f
-                cw[jw] = e0[jw] | ((lo4 + n03) & n08) | ((hi4 + n03) & n08)
+                e = e0[jw]  # bit 0 of each byte: a code (1 or 16) or a count >= 5
+                cw[jw] = (e | (e >> u4) | ((lo4 + n03) >> u3) | ((hi4 + n03) >> u3)) & b1
             if allc:
                 for jw in range(nw):
                     cw[jw] = b1
@@ -245,13 +288,39 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
         rm = r - 1 if r > 0 else 1
         rp = r + 1 if r < h - 1 else h - 2
         Im, I0, Ip = img[rm], img[r], img[rp]
+        jpf = min(r + 2, h - 1)  # the band codes' row after next: one line per word
         for jw in range(nw):
+            if jw < nw - 1:
+                _prefetch(img, jpf, 8 * jw)
             x = cw[jw]
+            if x == z64:
+                continue
+            c0 = 8 * jw
+            if vec and c0 > 0 and c0 + 8 < w:
+                # the prefilter below, its hot and dead parts in cheaper forms, for
+                # the eight columns at once (vectorises): a pixel with a brighter
+                # neighbour is not hot; one with fewer than 5 values >= hi8 is not
+                # dead: 5 of the 8 neighbours in 4 opposite pairs put a pair >= hi8
+                sk = z64
+                for b in range(8):
+                    c = c0 + b
+                    x0, x1, x2 = Im[c - 1], Im[c], Im[c + 1]
+                    x3, x4, x5 = I0[c - 1], I0[c], I0[c + 1]
+                    x6, x7, x8 = Ip[c - 1], Ip[c], Ip[c + 1]
+                    sx = ((x0 + x1) + (x2 + x3)) + ((x4 + x5) + (x6 + x7)) + x8
+                    v8 = np.float64(np.float32(x4))
+                    sl = 2.0 * _SLACK * (abs(v8) + f8v) + 1e-38
+                    hi8 = v8 + f8v - sl
+                    hv = v8 + sl
+                    mx = max(max(max(x0, x1), max(x2, x3)), max(max(x5, x6), max(x7, x8)))
+                    q = max(max(min(x0, x8), min(x1, x7)), max(min(x2, x6), min(x3, x5)))
+                    ok = (sx - sx == 0.0) & (v8 - v8 == 0.0) & (mx > hv) & (q < hi8) & (x4 < hi8)
+                    sk |= np.uint64(ok) << np.uint64(8 * b)
+                x &= ~sk
             while x:
-                # lowest set bit -> its byte (de Bruijn), then clear that byte
-                b = _DBT[((x & (~x + one)) * udb) >> u58] >> 3
-                x &= ~(np.uint64(255) << np.uint64(8 * b))
-                c = 8 * jw + b
+                # one bit per candidate byte: lowest set bit -> its column
+                c = 8 * jw + np.int64(trailing_zeros(x) >> u3)
+                x &= x - one
                 if c >= w:
                     break
                 cm = c - 1 if c > 0 else 1
@@ -271,6 +340,15 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
                         sl = 2.0 * _SLACK * (abs(v8) + f8) + 1e-38
                         lo8 = v8 - f8 + sl
                         hi8 = v8 + f8 - sl
+                        if kpos:  # the cheaper skip of the eight-column test
+                            hv = v8 + sl
+                            mx = max(max(max(x0, x1), max(x2, x3)), max(max(x5, x6), max(x7, x8)))
+                            if mx > hv:  # not the 3×3 maximum: not hot
+                                q = max(
+                                    max(min(x0, x8), min(x1, x7)), max(min(x2, x6), min(x3, x5))
+                                )
+                                if q < hi8 and x4 < hi8:  # nhi < 5: not dead
+                                    continue
                         nlo = (x0 <= lo8) + (x1 <= lo8) + (x2 <= lo8) + (x3 <= lo8) + (x4 <= lo8)
                         nlo += (x5 <= lo8) + (x6 <= lo8) + (x7 <= lo8) + (x8 <= lo8)
                         nhi = (x0 >= hi8) + (x1 >= hi8) + (x2 >= hi8) + (x3 >= hi8) + (x4 >= hi8)
