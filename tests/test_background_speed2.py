@@ -121,6 +121,19 @@ def _hostile():
     out.append(("coarse_key_at_minus_limit", lim.copy(), None))
     lim[4, 8] = 900.0 - 2**31 + 1
     out.append(("coarse_key_over_minus_limit", lim.copy(), None))
+    # many keys above the coarse boxes' histogram window (the radix sort), spanning
+    # 1 to 4 bytes, below and above the sample minimum; a box with few (insertion)
+    for name, span in (
+        ("outliers_8bit", 200),
+        ("outliers_16bit", 40000),
+        ("outliers_31bit", 2**30),
+    ):
+        img = base.copy()
+        co = img[4::12, ::4]  # coarse boxes only (rows 4, 8 mod 12 are not in the sample)
+        sel = rng.random(co.shape) < 0.3
+        co[sel] = 1000.0 + rng.integers(-span, span, int(sel.sum()))
+        img[8::12, ::4][:2, :4] = 5000.0  # few outliers, one value repeated
+        out.append((name, img, None))
     # non-finite and masked pixels where the loops look
     nan = base.copy()
     nan[::4, ::4][rng.random(nan[::4, ::4].shape) < 0.1] = np.nan
@@ -214,3 +227,44 @@ def test_hostile_frames_reach_the_paths():
         assert r is not None and r[6] is not None and r[0] == 900.0, name
     r = bgmod._frame_runs(FRAMES["mask_bool"][0], FRAMES["mask_bool"][1], 64)
     assert r is not None and r[6] is not None
+    k = bgmod._kernels()
+    for name in ("outliers_8bit", "outliers_16bit", "outliers_31bit", "bench_f64_a"):
+        r = bgmod._frame_runs(FRAMES[name][0], None, 64)
+        keys, ny, nx = r[6]
+        width = bgmod._hist_width(r[5])
+        assert width > 0, name
+        # the counted runs give what the sorted rows give, bit for bit
+        a = k.mesh_stats(
+            keys.copy(),
+            width,
+            r[0],
+            r[1],
+            r[2],
+            r[3],
+            bgmod._tab(),
+            ny,
+            nx,
+            3,
+            r[4],
+            np.array([0.25, 0.1, 10.0]),
+        )
+        srt = np.sort(keys, axis=1)
+        b = k.mesh_stats(
+            srt,
+            0,
+            r[0],
+            r[1],
+            r[2],
+            r[3],
+            bgmod._tab(),
+            ny,
+            nx,
+            3,
+            r[4],
+            np.array([0.25, 0.1, 10.0]),
+        )
+        for x, y in zip(a, b, strict=True):
+            assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), name
+        if name != "bench_f64_a":  # boxes with many keys above the window
+            mn = np.where(keys == bgmod._kernels().INVALID, 2**31, keys).min(axis=1)
+            assert ((keys >= mn[:, None] + width) & (keys != k.INVALID)).sum(1).max() > 16

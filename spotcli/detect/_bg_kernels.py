@@ -489,38 +489,55 @@ INVALID = np.int32(2**31 - 1)
 
 
 @njit(cache=True)
-def box_keys(sub, bad, has_bad, b, ny, nx, base, out):
+def box_keys(sub, step, bad, has_bad, b, ny, nx, base, out):
     """:func:`box_cells` as int32 keys ``value - base`` (INVALID for invalid or outside
-    pixels), for integer data: int32 rows sort 2.5x faster than float64. Returns False
-    (``out`` unusable) if a valid value is not ``base`` plus an int32."""
-    sh, sw = sub.shape
+    pixels), for integer data: int32 rows sort 2.5x faster than float64. The samples
+    are ``sub[::step, ::step]`` (``bad[::step, ::step]``): the frame itself at step 4
+    (the coarse mesh, no copy of it) or a strided copy at step 1. Returns False
+    (``out`` unusable) if a valid value is not ``base`` plus an int32.
+
+    The sample is read row by row (each frame row once, in order). The key loops are
+    branch-free with int32 conversions (|d| <= lim), one per case, step 4 written
+    out: vectorised on AVX2 (AVX2 has no double -> int64 conversion, and a variable
+    stride or an unswitched has_bad left them scalar)."""
+    h, w = sub.shape
+    sh = (h + step - 1) // step
+    sw = (w + step - 1) // step
     lim = 2.0**31 - 2
     for j in range(ny):
-        for i in range(nx):
-            row = out[j * nx + i]
-            c0 = i * b
-            m = max(min(c0 + b, sw) - c0, 0)
-            for rr in range(b):
-                sr = j * b + rr
-                o = rr * b
-                if sr >= sh:
+        for rr in range(b):
+            sr = j * b + rr
+            o = rr * b
+            if sr >= sh:
+                for i in range(nx):
+                    row = out[j * nx + i]
                     for cc in range(b):
                         row[o + cc] = INVALID
-                    continue
-                src = sub[sr]
-                nonint = 0
-                # one loop per case of has_bad, int32 conversions (|d| <= lim): vectorised
-                # on AVX2 (sample_runs' first loop)
+                continue
+            src = sub[sr * step]
+            bm = bad[sr * step] if has_bad else bad[0]
+            nonint = 0
+            for i in range(nx):
+                row = out[j * nx + i]
+                c0 = i * b
+                m = max(min(c0 + b, sw) - c0, 0)
                 if has_bad:
-                    bm = bad[sr]
                     for cc in range(m):
-                        x = src[c0 + cc]
-                        ok = np.isfinite(x) and not bm[c0 + cc]
+                        x = src[(c0 + cc) * step]
+                        ok = np.isfinite(x) and not bm[(c0 + cc) * step]
                         d = x - base if ok else 0.0
                         kk = np.int32(d if abs(d) <= lim else 0.0)
                         nonint += ok and (abs(d) > lim or base + kk != x)
                         row[o + cc] = kk if ok else INVALID
-                else:
+                elif step == 4:
+                    for cc in range(m):
+                        x = src[(c0 + cc) * 4]
+                        ok = np.isfinite(x)
+                        d = x - base if ok else 0.0
+                        kk = np.int32(d if abs(d) <= lim else 0.0)
+                        nonint += ok and (abs(d) > lim or base + kk != x)
+                        row[o + cc] = kk if ok else INVALID
+                elif step == 1:
                     for cc in range(m):
                         x = src[c0 + cc]
                         ok = np.isfinite(x)
@@ -528,10 +545,18 @@ def box_keys(sub, bad, has_bad, b, ny, nx, base, out):
                         kk = np.int32(d if abs(d) <= lim else 0.0)
                         nonint += ok and (abs(d) > lim or base + kk != x)
                         row[o + cc] = kk if ok else INVALID
-                if nonint:
-                    return False
+                else:
+                    for cc in range(m):
+                        x = src[(c0 + cc) * step]
+                        ok = np.isfinite(x)
+                        d = x - base if ok else 0.0
+                        kk = np.int32(d if abs(d) <= lim else 0.0)
+                        nonint += ok and (abs(d) > lim or base + kk != x)
+                        row[o + cc] = kk if ok else INVALID
                 for cc in range(m, b):
                     row[o + cc] = INVALID
+            if nonint:
+                return False
     return True
 
 
@@ -691,13 +716,13 @@ SPAN = 1 << 17
 
 
 @njit(cache=True)
-def sample_runs(flat, bad, has_bad, hist, tab, sub, sbad, has_sbad, b, ny, nx, keys):
+def sample_runs(flat, bad, has_bad, hist, tab, sub, cstep, sbad, has_sbad, b, ny, nx, keys):
     """background's global estimate of an integer-valued sample in one call: the
     finite (and, with ``has_bad``, not ``bad``) values of ``flat`` counted into
     ``hist`` (SPAN·4 int32, zero on entry and on return; four interleaved counters
     per value), their runs (those of the former compact + int_runs), quant_step,
-    clip_points and stats_runs. With ``ny`` > 0 also :func:`box_keys` of ``sub``
-    (base: the sample minimum) into ``keys``.
+    clip_points and stats_runs. With ``ny`` > 0 also :func:`box_keys` of ``sub`` at
+    ``cstep`` (base: the sample minimum) into ``keys``.
 
     Returns (status, n, vmin, q, lo, hi, level, sigma, keys_ok); status 1 for that
     result, 0 when a valid value is not an integer of magnitude < 2**31, the values
@@ -782,7 +807,7 @@ def sample_runs(flat, bad, has_bad, hist, tab, sub, sbad, has_sbad, b, ny, nx, k
     level, sig = stats_runs(u, c, cum, nu, cnt - 1, q, lo, hi, tab)
     ok = False
     if ny > 0:
-        ok = box_keys(sub, sbad, has_sbad, b, ny, nx, u[0], keys)
+        ok = box_keys(sub, cstep, sbad, has_sbad, b, ny, nx, u[0], keys)
     return 1, cnt, u[0], q, lo, hi, level, sig, ok
 
 
@@ -817,13 +842,23 @@ def _median3(a):
     return out
 
 
+#: keys above mesh_stats' histogram window sorted by insertion up to this many, else
+#: by a radix sort
+_FEW = 16
+
+
 @njit(cache=True)
-def mesh_stats(s, base, q, clip_lo, clip_hi, tab, ny, nx, size, gmed, dev):
-    """:func:`stats_rows_keys` of the row-sorted keys ``s`` as an (ny, nx) mesh and,
-    when every box is valid (finite, σ > 0), the ``size``×``size`` median-filtered
-    mesh (size <= 1: unfiltered) and :func:`smooth_gradient` of it (``dev``: min_dev,
-    fraction, max_dev). Returns (level, σ, filtered level, filtered σ, all valid,
-    gradient); the last three are only meaningful when all boxes are valid."""
+def mesh_stats(s, width, base, q, clip_lo, clip_hi, tab, ny, nx, size, gmed, dev):
+    """:func:`stats_rows_keys` of the keys ``s`` as an (ny, nx) mesh and, when every
+    box is valid (finite, σ > 0), the ``size``×``size`` median-filtered mesh (size <= 1:
+    unfiltered) and :func:`smooth_gradient` of it (``dev``: min_dev, fraction,
+    max_dev). Returns (level, σ, filtered level, filtered σ, all valid, gradient); the
+    last three are only meaningful when all boxes are valid.
+
+    ``width`` 0: the rows of ``s`` are sorted (INVALID last). ``width`` > 0: unsorted
+    rows, whose runs are counted instead of sorted (the values within ``width`` of
+    the row minimum in a histogram, the few above it sorted); the runs, and so every
+    result, are the same."""
     m, k = s.shape
     level = np.empty((ny, nx))
     sig = np.empty((ny, nx))
@@ -833,8 +868,100 @@ def mesh_stats(s, base, q, clip_lo, clip_hi, tab, ny, nx, size, gmed, dev):
     c = np.empty(k + 1, np.int64)
     cum = np.empty(k + 1, np.int64)
     good = True
+    w = np.int64(max(width, 0))
+    hist = np.zeros(w + 1, np.int32)
+    bufs = np.empty((2, k), np.int32)
+    digits = np.empty(256, np.int64)
     for i in range(m):
         row = s[i]
+        if width > 0:
+            # Runs of the unsorted row, the same as from the sorted row below, without
+            # the sort: the keys in [min, min + width) counted into hist (the last bin
+            # for the others; zero again after each row) and read in order up to the
+            # last of them; the keys above (spots in the box) sorted by insertion when
+            # few, else by an LSD radix sort (8-bit digits of key - their minimum).
+            kmin = INVALID
+            nv = 0
+            for t in range(k):  # vectorised
+                v = row[t]
+                kmin = min(kmin, v)
+                nv += v != INVALID
+            nu = 0
+            run = 0
+            if nv > 0:
+                o = bufs[0]
+                km = np.int64(kmin)
+                no = 0
+                for t in range(k):  # branch-free
+                    v = row[t]
+                    d = np.int64(v) - km
+                    valid = v != INVALID
+                    inw = (d < w) & valid
+                    hist[d if inw else w] += 1
+                    o[no] = v
+                    no += (~inw) & valid
+                hist[w] = 0
+                target = nv - no
+                bb = 0
+                while run < target:  # the window's runs in order, bins cleared
+                    x = hist[bb]
+                    hist[bb] = 0
+                    u[nu] = base + np.float64(km + bb)
+                    run += x
+                    cum[nu] = run
+                    c[nu] = x
+                    nu += x > 0
+                    bb += 1
+                if no > _FEW:
+                    omin = np.int64(o[0])
+                    omax = omin
+                    for t in range(no):
+                        omin = min(omin, np.int64(o[t]))
+                        omax = max(omax, np.int64(o[t]))
+                    span = omax - omin
+                    a = o
+                    b2 = bufs[1]
+                    shift = 0
+                    while True:  # stable passes, lowest digit first
+                        digits[:] = 0
+                        for t in range(no):
+                            digits[((np.int64(a[t]) - omin) >> shift) & 255] += 1
+                        p0 = 0
+                        for dd in range(256):
+                            x = digits[dd]
+                            digits[dd] = p0
+                            p0 += x
+                        for t in range(no):
+                            dd = ((np.int64(a[t]) - omin) >> shift) & 255
+                            b2[digits[dd]] = a[t]
+                            digits[dd] += 1
+                        a, b2 = b2, a
+                        shift += 8
+                        if (span >> shift) == 0:
+                            break
+                    o = a
+                else:
+                    for x in range(1, no):  # insertion sort
+                        vv = o[x]
+                        y = x - 1
+                        while y >= 0 and o[y] > vv:
+                            o[y + 1] = o[y]
+                            y -= 1
+                        o[y + 1] = vv
+                for t in range(no):
+                    vv = o[t]
+                    if t == 0 or vv != o[t - 1]:
+                        u[nu] = base + np.float64(vv)
+                        c[nu] = 0
+                        nu += 1
+                    c[nu - 1] += 1
+                    run += 1
+                    cum[nu - 1] = run
+            a, g = stats_runs(u, c, cum, nu, k - 1, q, clip_lo, clip_hi, tab)
+            lf[i] = a
+            sf[i] = g
+            good = good and np.isfinite(a) and np.isfinite(g) and g > 0
+            continue
         # valid keys: those before the first INVALID (sorted last)
         lo = 0
         nn = k

@@ -73,6 +73,7 @@ convention) and frames with 3 % hot/dead pixels.
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass
 
@@ -304,7 +305,8 @@ def _box_keys(img, bad, box, step, base):
     sub, sb, b, ny, nx = _box_grid(img, bad, box, step)
     out = scratch("bg_keys", (ny * nx, b * b), np.int32)
     has = sb is not None
-    if not _kernels().box_keys(sub, sb if has else _NO_MASK, has, b, ny, nx, float(base), out):
+    k = _kernels()
+    if not k.box_keys(sub, 1, sb if has else _NO_MASK, has, b, ny, nx, float(base), out):
         return None
     return out, ny, nx
 
@@ -386,15 +388,20 @@ def estimate_background(
             keys = _box_keys(img, bad, box, step, vmin)
         if keys is not None:  # integer data: int32 keys sort faster than float64
             keys, ny, nx = keys
-            keys.sort(axis=1)  # invalid last
             if filter_size <= 7:
+                # the boxes' runs counted in a window of ~12 σ above each box minimum
+                # (no sort), unless σ is so wide that sorting is cheaper
+                width = _hist_width(grms)
+                if not width:
+                    keys.sort(axis=1)  # invalid last
                 dev = np.array([AUTO_MIN_DEV, AUTO_FRACTION, AUTO_MAX_DEV])
                 med, sig, fmed, fsig, good, grad = _kernels().mesh_stats(
-                    keys, vmin, q, lo, hi, _tab(), ny, nx, int(filter_size), gmed, dev
+                    keys, width, vmin, q, lo, hi, _tab(), ny, nx, int(filter_size), gmed, dev
                 )
                 if good:  # every box valid: nothing to fill, filtered in the kernel
                     return fmed, fsig, bool(grad)
             else:
+                keys.sort(axis=1)  # invalid last
                 med, sig = _kernels().stats_rows_keys(keys, vmin, q, lo, hi, _tab())
         else:
             cells, ny, nx = _box_cells(img, bad, box, step)
@@ -427,6 +434,21 @@ def estimate_background(
     return Background(level, rms, "mesh", float(np.median(med)), float(np.median(sig)), q)
 
 
+#: :func:`_hist_width`'s window (ADU) in box σ and its largest value
+_HIST_SIGMAS = 12.0
+_HIST_MAX = 4096
+
+
+def _hist_width(sigma: float) -> int:
+    """Histogram window (keys) of :func:`_bg_kernels.mesh_stats` for boxes of noise
+    ``sigma``: ``_HIST_SIGMAS`` σ, at least 64; 0 (sort the boxes) when that exceeds
+    ``_HIST_MAX`` or σ is not finite. Any width gives the same results."""
+    wd = _HIST_SIGMAS * sigma
+    if not wd <= _HIST_MAX:
+        return 0
+    return max(64, int(math.ceil(wd)))
+
+
 _LOCAL = threading.local()
 _NO_KEYS = np.zeros((1, 1), np.int32)
 _NO_SUB = np.zeros((1, 1))
@@ -446,12 +468,17 @@ def _frame_runs(img, bad, box: int):
     step = max(1, int(np.ceil(np.sqrt(img.size / MAX_SAMPLES))))
     buf, sb = _strided(img, bad, step, "bg_sample")
     has = sb is not None
-    sub, csb, b, ny, nx = _NO_SUB, None, 0, 0, 0
+    sub, cstep, csb, b, ny, nx = _NO_SUB, 1, None, 0, 0, 0
     keys = _NO_KEYS
     if box:
         from spotcli.detect.components import scratch
 
-        sub, csb, b, ny, nx = _box_grid(img, bad, box, 4)
+        if bad is None and img.dtype == np.float64 and img.flags.c_contiguous:
+            # the kernel reads every 4th pixel of the frame itself (no strided copy)
+            sub, cstep, csb, b = img, 4, None, box // 4
+            ny, nx = -(-img.shape[0] // box), -(-img.shape[1] // box)
+        else:
+            sub, csb, b, ny, nx = _box_grid(img, bad, box, 4)
         keys = scratch("bg_keys", (ny * nx, b * b), np.int32)
     hasc = csb is not None
     st, n, vmin, q, lo, hi, level, sig, kok = _kernels().sample_runs(
@@ -461,6 +488,7 @@ def _frame_runs(img, bad, box: int):
         hist,
         _tab(),
         sub,
+        cstep,
         csb if hasc else _NO_MASK,
         hasc,
         b,
