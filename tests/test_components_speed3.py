@@ -1,5 +1,6 @@
 """spotcli.detect after issue 10's fifth round (AVX2): the fused filter pass screens
-the raw values before the bound and the exact filter, the no-filter pass lists
+vertical pair sums (or, at the edges and for large magnitudes, the raw values)
+before the bound and the exact filter, the no-filter pass lists
 flagged 8-pixel words without a branch per pixel. Both kernels' lists (indices,
 values, raw values, count, largest magnitude) and every Detection field equal those
 of commit fab07aa (components and its kernels loaded from git) on the benchmark
@@ -124,7 +125,7 @@ def test_tiny_and_odd_shapes(old, name, shape):
 
 
 @pytest.mark.parametrize("name", KERNELS)
-@pytest.mark.parametrize("kind", range(10))
+@pytest.mark.parametrize("kind", range(12))
 def test_hostile_values_levels_and_thresholds(old, name, kind):
     rng = np.random.default_rng(kind)
     img = rng.normal(100, 10, (67, 83))
@@ -147,8 +148,13 @@ def test_hostile_values_levels_and_thresholds(old, name, kind):
         img = -img
     elif kind == 8:
         img = np.round(img)  # ties at the threshold
-    else:
+    elif kind == 9:
         img[some < 0.3] = 5e299
+    elif kind == 10:  # magnitudes about the pair screen's bound 2^20 (|lvl| + |t|)
+        img = rng.normal(0, 1, img.shape) * 2.0**20 * 120
+    else:  # pair sums that cancel: +-1e8 checkerboard rows plus noise
+        sign = np.where((np.arange(img.shape[0]) % 2)[:, None] == 0, 1.0, -1.0)
+        img = sign * 1.2e8 + rng.normal(0, 30, img.shape)
     fin = img[np.isfinite(img)]
     sc = float(np.abs(fin).max()) if fin.size else 1.0
     cases = [(100.0, 20.0), (100.0, 0.0), (0.0, 0.0), (sc, 0.1 * sc), (0.5 * sc, 1e-3 * sc)]
@@ -156,6 +162,7 @@ def test_hostile_values_levels_and_thresholds(old, name, kind):
     cases += [(np.inf, 1.0), (-np.inf, 1.0), (np.nan, 1.0), (100.0, np.inf)]
     cases += [(100.0, -np.inf), (100.0, np.nan), (1e-310, 1e-310), (0.0, -1e-320)]
     cases += [(float(v), float(u)) for v, u in rng.normal([100, 10], [20, 20], (10, 2))]
+    cases += [(0.0, 1.0), (0.0, 40.0), (1e8, 100.0), (-1e8, 50.0), (100.0, 1e6)]
     with np.errstate(over="ignore", invalid="ignore"):
         for lvl, t in cases:
             same_lists(old, name, img, lvl, t)

@@ -174,16 +174,22 @@ def _filter_px(a, b, d, lvl, cl, c, cr):
 
 
 @njit(cache=True)
-def _screen_row(x, ts, s, hs):
-    """The screen of one row: ``s[c + 1] = x[c] > ts`` (``s``: w + 2 bytes, the ends
-    stay 0) and ``hs[c] = s[c] | s[c + 1] | s[c + 2]`` (a pixel or a horizontal
-    neighbour passes); returns the largest ``|x|`` bit pattern."""
+def _screen_row(x, y, ts, s, hs, pair):
+    """The screen of one row: ``s[c + 1] = v[c] > ts`` with ``v = y + x`` (``pair``)
+    or ``x`` (``s``: w + 2 bytes, the ends stay 0) and ``hs[c] = s[c] | s[c + 1] |
+    s[c + 2]`` (a column or a horizontal neighbour passes); returns the largest
+    ``|x|`` bit pattern."""
     xi = x.view(np.int64)  # signed: |x| bits are < 2^63 (AVX2 has no unsigned max)
     w = x.size
     m = np.int64(0)
-    for c in range(w):
-        m = max(m, xi[c] & _IABS)
-        s[c + 1] = x[c] > ts
+    if pair:
+        for c in range(w):
+            m = max(m, xi[c] & _IABS)
+            s[c + 1] = (y[c] + x[c]) > ts
+    else:
+        for c in range(w):
+            m = max(m, xi[c] & _IABS)
+            s[c + 1] = x[c] > ts
     for c in range(w):
         hs[c] = (s[c] | s[c + 1]) | s[c + 2]
     return np.uint64(m)
@@ -199,13 +205,20 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
 
     Two cheap tests before the exact filter, per 8-pixel word of a row:
 
-    * a screen on the raw values: a pixel's filter can exceed ``t`` only if a raw
-      value in its 3×3 exceeds ``ts = lvl + t`` minus 2^-40 of ``|lvl| + |t|`` and
+    * a screen, one vectorised pass per row that also takes the row's largest
+      ``|value|``; only the words with a screened pixel in columns -1..8 go on.
+      Inner rows whose three rows have magnitudes <= ``l0 = 2^20 (|lvl| + |t|)``
+      screen vertical pair sums: 16× the filter's weighted sum is the sum of the
+      6 pair sums of rows (r-1, r) and (r, r+1), columns c-1..c+1, with weights
+      1, 2, 1 (8 in all), so a pixel's filter can exceed ``t`` only if one of them
+      exceeds
+      ``2(lvl + t)`` minus 2^-37 of ``l0 + |lvl| + |t|`` and 1e-300 (the filter's
+      and the pair sums' rounding are a few ulp of the magnitudes). Other rows
+      (edges, larger or non-finite magnitudes) screen the raw values: a raw value
+      in the 3×3 must exceed ``ts = lvl + t`` minus 2^-40 of ``|lvl| + |t|`` and
       1e-300 (the filter is a weighted mean with rounding errors of a few ulp of
       the terms; NaN and -inf never give a value above ``t``; a non-finite ``ts``
-      passes everything). One vectorised pass per row, which also takes the row's
-      largest ``|value|``; only the words with a screened pixel in rows r-1..r+1,
-      columns -1..8 go on;
+      passes everything);
     * on those (inner words, rows with magnitudes <= 1e300): 16× the filter of
       the raw values as separable sums (rows a + d + 2·b, then columns), against
       ``16(t + lvl)`` minus an error margin (2^-40 of the magnitudes, far above
@@ -216,8 +229,9 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
     cap = idx.size
     nw = (w + 7) // 8
     s = np.zeros(w + 2, np.uint8)
-    hs = np.zeros((3, 8 * nw), np.uint8)  # screened columns of rows r-1, r, r+1 (ring)
-    rm = np.zeros(3, np.uint64)  # their largest |value| bits
+    hs = np.zeros((3, 8 * nw), np.uint8)  # pair (or raw) screens, ring
+    hq = np.zeros((3, 8 * nw), np.uint8)  # raw screens of rows r-1, r, r+1 on demand
+    rm = np.zeros(3, np.uint64)
     bits = np.empty(1, np.uint64)
     fbits = bits.view(np.float64)
     wl = np.empty(nw, np.int64)
@@ -227,8 +241,15 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
     ts = (lvl + t) - ((abs(lvl) + abs(t)) * 2.0**-40 + 1e-300)
     if not (ts > -np.inf and ts < np.inf):
         ts = -np.inf
+    # pair screen: rows with |x| <= l0
+    l0 = 2.0**20 * (abs(lvl) + abs(t))
+    tp = 2.0 * (lvl + t) - ((l0 + abs(lvl) + abs(t)) * 2.0**-37 + 1e-300)
+    pair = h >= 3 and l0 <= 1e300 and tp > -np.inf and tp < np.inf
     n = 0
-    rm[0] = _screen_row(img[0], ts, s, hs[0])
+    if pair:
+        rm[0] = _screen_row(img[0], img[0], ts, s, hq[0], False)  # magnitudes only
+    else:
+        rm[0] = _screen_row(img[0], img[0], ts, s, hs[0], False)
     mx = rm[0]
     for r in range(h):
         rn = r + 1 if r < h - 1 else h - 1
@@ -237,19 +258,37 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
         b = img[r]
         d = img[rn]
         if r < h - 1:
-            rm[rn % 3] = _screen_row(d, ts, s, hs[rn % 3])
+            if pair:  # pair r: rows r, r + 1
+                rm[rn % 3] = _screen_row(d, b, tp, s, hs[r % 3], True)
+            else:
+                rm[rn % 3] = _screen_row(d, d, ts, s, hs[rn % 3], False)
             mx = max(mx, rm[rn % 3])
         bits[0] = max(max(rm[ra % 3], rm[r % 3]), rm[rn % 3])
         lim = fbits[0] + abs(lvl) + abs(t)
         bnd = lim <= 1e300
         t16 = 16.0 * (t + lvl) - 16.0 * (lim * 2.0**-40 + 1e-300)
-        ha = hs[ra % 3].view(np.uint64)
-        hb = hs[r % 3].view(np.uint64)
-        hd = hs[rn % 3].view(np.uint64)
         nf = 0
-        for j in range(nw):  # the screened words, without a branch per word
-            wl[nf] = j
-            nf += ((ha[j] | hb[j]) | hd[j]) != 0
+        if pair and 1 <= r < h - 1 and fbits[0] <= l0:
+            ha = hs[(r - 1) % 3].view(np.uint64)
+            hb = hs[r % 3].view(np.uint64)
+            for j in range(nw):
+                wl[nf] = j
+                nf += (ha[j] | hb[j]) != 0
+        else:
+            if pair:
+                _screen_row(a, a, ts, s, hq[0], False)
+                _screen_row(b, b, ts, s, hq[1], False)
+                _screen_row(d, d, ts, s, hq[2], False)
+                ha = hq[0].view(np.uint64)
+                hb = hq[1].view(np.uint64)
+                hd = hq[2].view(np.uint64)
+            else:
+                ha = hs[ra % 3].view(np.uint64)
+                hb = hs[r % 3].view(np.uint64)
+                hd = hs[rn % 3].view(np.uint64)
+            for j in range(nw):
+                wl[nf] = j
+                nf += ((ha[j] | hb[j]) | hd[j]) != 0
         for q in range(nf):
             c0 = 8 * wl[q]
             if c0 >= 1 and c0 + 9 <= w and n + 8 <= cap:
