@@ -64,6 +64,12 @@ mesh 8.1 -> 2.7 ms. Round 4: an integer frame's global estimate (and the coarse
 mesh's int32 keys) is one kernel call (``sample_runs``), the coarse mesh's stats,
 median filter and decision another (``mesh_stats``), bit-identical to 22b7d57:
 auto 0.57 -> 0.42 ms standalone, 0.96 -> 0.69 ms (median) inside process_frame.
+Round 5 (AVX2 machine, bit-identical to fab07aa, tests/test_background_speed2.py):
+the validation loops of ``sample_runs`` and ``box_keys`` vectorised (written out per
+mask case, int32 conversions: AVX2 converts doubles to int32 only), the coarse keys
+read from the frame itself, and ``mesh_stats`` counting each box's runs in a
+histogram window above the box minimum instead of sorting the rows: 4 rotating
+benchmark frames, A/B in one process, auto 1.17 -> 0.84 ms, global 0.54 -> 0.32 ms.
 
 Measured (benchmarks/detection.py, 1024² frames): σ within 2 % of the truth
 for 16-bit with offset, 8-bit with black level 0 (where the MAD σ was 0.4×
