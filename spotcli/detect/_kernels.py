@@ -354,11 +354,12 @@ def subtract_threshold(img, lvl, t, idx, val, raw):
     wl = np.empty(nw, np.int64)
     for r in range(h):
         b = img[r]
+        m = np.int64(0)
         for c in range(w):
             row[c] = b[c] - lvl
-        for c in range(w):
-            mx = max(mx, ri[c] & _IABS)
+            m = max(m, ri[c] & _IABS)
             flg[c] = row[c] > t
+        mx = max(mx, m)
         nf = 0
         for j in range(nw):  # the flagged words, without a branch per word
             wl[nf] = j
