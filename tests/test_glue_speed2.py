@@ -338,3 +338,80 @@ def test_process_frame_equals_head(head, method, kw):
             for finite, ordinary in ((False, False), (ok, False), (ok, ok)):
                 fr = io.Frame(img, f"f{i}.fits", i + 3, i, meta, 65535.0, finite, ordinary)
                 _same_out(process_frame(fr, job), head.pipeline.process_frame(fr, job))
+
+
+# ------------------------------------------------------------------ cg + columns
+
+
+def _random_batch(rng, n, h, w, *, footprint, others, full, gain):
+    from spotcli.batch import Camera, from_cutouts
+
+    d = rng.normal(100.0, 5.0, (n, h, w))
+    yy, xx = np.mgrid[0:h, 0:w]
+    cx, cy = rng.uniform(0, w - 1, n), rng.uniform(0, h - 1, n)
+    amp = rng.uniform(-50, 5000, n)
+    d += amp[:, None, None] * np.exp(
+        -((xx - cx[:, None, None]) ** 2 + (yy - cy[:, None, None]) ** 2) / 3.0
+    )
+    mask = rng.random((n, h, w)) > (0.0 if full else 0.1)
+    mask[: n // 3] = True  # some full windows in any case
+    b = from_cutouts(d, x0=rng.integers(-5, 500, n), y0=rng.integers(-5, 500, n), mask=mask,
+                     background=rng.normal(100.0, 2.0, n), camera=Camera(gain=gain))  # fmt: skip
+    if footprint:
+        b.footprint = d > 100.0 + 0.3 * amp[:, None, None]
+    if others:
+        o = np.zeros((n, h, w), bool)
+        o[::3, :2, :] = True
+        b.others = o & ~b.footprint if footprint else o
+    b.noise[::5] = 0.0
+    b.flag[::4] = 16  # FAILED from detection: NaN x, y
+    b.data[min(3, n - 1)] = 0.0  # no flux: FAILED
+    return b
+
+
+@pytest.mark.parametrize(
+    "footprint, others", [(True, True), (True, False), (False, True), (False, False)]
+)
+@pytest.mark.parametrize("full", [True, False])
+@pytest.mark.parametrize("gain", [1.0, 0.7])
+def test_cg_columns_equals_head(head, footprint, others, full, gain):
+    """moments.cg_columns (its shape finish inside cg_finish, a full window's total taken
+    once, the mask-free loop of full windows with a footprint) == fab07aa's, and cg() ==
+    fab07aa's cg(), on random batches of every size around the four-spot groups."""
+    from spotcli.centroid import moments
+
+    rng = np.random.default_rng(int(footprint) + 2 * others + 4 * full + 8 * (gain == 1.0))
+    for h, w in [(3, 3), (5, 9), (13, 13), (11, 11), (17, 15), (31, 31)]:
+        for n in (1, 2, 4, 5, 9, 29):
+            b = _random_batch(
+                rng, n, h, w, footprint=footprint, others=others, full=full, gain=gain
+            )
+            got, ref = moments.cg_columns(b), head.moments.cg_columns(b)
+            for u, v in zip(got, ref, strict=True):
+                assert list(u) == list(v)
+                for k in u:
+                    same_array(u[k], v[k], (k, h, w, n))
+            got, ref = moments.cg(b), head.moments.cg(b)
+            assert list(got) == list(ref)
+            for k in got:
+                same_array(got[k], ref[k], k)
+    b = _random_batch(rng, 5, 2, 7, footprint=False, others=False, full=True, gain=gain)
+    assert moments.cg_columns(b) is None and head.moments.cg_columns(b) is None
+
+
+def test_cg_columns_odd_flags_fall_back(head):
+    """A batch whose flags are not int64 (n,) gets None (run + spot_columns then give
+    what fab07aa's fused path gave)."""
+    from spotcli import columns
+    from spotcli.centroid import moments, registry
+
+    rng = np.random.default_rng(3)
+    b = _random_batch(rng, 7, 9, 9, footprint=True, others=True, full=False, gain=1.0)
+    b.flag = b.flag.astype(np.int32)
+    assert moments.cg_columns(b) is None
+    ref = head.moments.cg_columns(b)
+    out = registry.run("cg", b)
+    for u, v in zip((out, columns.spot_columns(b, dict(out))), ref, strict=True):
+        assert list(u) == list(v)
+        for k in u:
+            same_array(u[k], v[k], k)

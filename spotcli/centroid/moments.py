@@ -139,34 +139,73 @@ def _cg_finish(batch, sums: tuple, contract: bool = False) -> dict:
     args = (tot, qx, qy, batch.x0, batch.y0, batch.data, batch.background, full, s, m)
     gain = float(batch.camera.gain)
     args += (batch.noise, gain, batch.flag if contract else flag, contract)
-    kernels().cg_finish(*args, x, y, err_x, err_y, flag)
+    kernels().cg_finish(*args, x, y, err_x, err_y, flag, False, *_NO_SHAPE)
     return {"x": x, "y": y, "flag": flag, "flux": tot, "err_x": err_x, "err_y": err_y}
+
+
+def _no_shape() -> tuple:
+    """``cg_finish``'s shape arguments when it does not read them: arrays of the fused
+    call's types (writeable, or numba would compile another variant)."""
+    f1, f2, f3 = np.zeros(1), np.zeros((1, 1)), np.zeros((1, 1, 1))
+    return (f1, f2, f2, f1, f1, f3, f1, 0.0, f1, f1, f1, f1, np.zeros(1, np.bool_), f1, f1, f1, f1)
+
+
+_NO_SHAPE = _no_shape()
 
 
 def cg_columns(batch):
     """``registry.run("cg", batch)`` and ``columns.spot_columns(batch, <that>)`` as
-    ``(out, columns)``, the same arrays from one pass over the pixels
-    (``_cut_kernels.cg_shape_sums``); None for a batch the kernels do not take."""
-    from spotcli.centroid.registry import CHUNK, contract
+    ``(out, columns)``, the same arrays from two numba calls (``_cut_kernels.cg_shape_sums``,
+    one pass over the pixels, and ``cg_finish`` with ``shape_finish`` in it) around numpy's
+    dot products and ``arctan2`` as ``_cg_finish`` and ``columns._finish`` have them; None
+    for a batch the kernels do not take (then run + spot_columns give the same)."""
+    from spotcli.centroid.registry import CHUNK
 
     if not fast_batch(batch) or batch.n > CHUNK:  # run() cuts larger batches in chunks
         return None
+    n, h, wd = batch.data.shape
+    bf = batch.flag
+    if not (isinstance(bf, np.ndarray) and bf.dtype == np.int64 and bf.shape == (n,)):
+        return None  # the contract's own flag handling (not detection's batches)
     from spotcli import columns
     from spotcli.detect.cutouts import kernels
 
-    n, h, wd = batch.data.shape
-    cgs = _cg_empty(n, h, wd)
-    sums = columns._empty_sums(n, h, wd)
+    k = kernels()
+    cgs = s, m, full, tot, colp, rowp = _cg_empty(n, h, wd)
+    e = np.empty
+    stot, wx, wy, flux, var, wts = e(n), e((n, wd)), e((n, h)), e(n), e(n), e((n, h, wd))
     data, mask, bg, noise, gain, sel, has_sel, oth, has_o, kn = columns._pixels(batch)
     args = (data, mask, oth, has_o, bg, *cgs, noise, gain, sel, has_sel, kn)
-    kernels().cg_shape_sums(*args, *sums)
-    bf = batch.flag
-    if isinstance(bf, np.ndarray) and bf.dtype == np.int64 and bf.shape == (n,):
-        out = _cg_finish(batch, cgs, contract=True)
-    else:
-        out = contract("cg", batch, _cg_finish(batch, cgs))
-    want = [c for c in columns.COLUMNS if c not in out]
-    return out, columns._finish(batch, out, want, sums)
+    k.cg_shape_sums(*args, stot, wx, wy, flux, var, wts)
+    c, r = np.arange(wd, dtype=np.float64), np.arange(h, dtype=np.float64)
+    qx, qy = colp @ c, rowp @ r  # numpy's BLAS order, as _cg_finish and columns._finish
+    sqx, sqy = wx @ c, wy @ r
+    x, y, err_x, err_y, flag = e(n), e(n), e(n), e(n), e(n, np.int64)
+    a, b, p, q, err, fwhm, ell, snr, nok = (
+        e(n),
+        e(n),
+        e(n),
+        e(n),
+        e(n),
+        e(n),
+        e(n),
+        e(n),
+        e(n, bool),
+    )
+    k.cg_finish(
+        tot, qx, qy, batch.x0, batch.y0, data, bg, full, s, m, noise, gain, bf, True,
+        x, y, err_x, err_y, flag, True, stot, wx, wy, sqx, sqy, wts, var,
+        columns.FWHM_PER_SIGMA, a, b, p, q, nok, err, fwhm, ell, snr,
+    )  # fmt: skip
+    out = {"x": x, "y": y, "flag": flag, "flux": tot, "err_x": err_x, "err_y": err_y}
+    theta = np.arctan2(p, q)  # as columns._finish
+    np.multiply(theta, 0.5, out=theta)
+    np.degrees(theta, out=theta)
+    np.add(theta, 180.0, out=theta, where=theta <= -90.0)
+    np.copyto(theta, np.nan, where=nok)
+    cols = {"a": a, "b": b, "theta": theta, "fwhm": fwhm, "ellipticity": ell}
+    cols.update(flux_err=err, snr=snr)
+    return out, {c: cols[c] for c in columns._ORDER if c in columns.COLUMNS}
 
 
 def fast_batch(batch) -> bool:

@@ -706,15 +706,35 @@ def _fill(d, v, o, has_others, b, lo, h, w, s):
 
 @njit(cache=True, error_model="numpy")
 def cg_finish(
-    tot, qx, qy, x0, y0, data, bg, full, s, m, noise, gain, bflag, contract, x, y, ex, ey, flag
-):
+    tot, qx, qy, x0, y0, data, bg, full, s, m, noise, gain, bflag, contract, x, y, ex, ey, flag,
+    shape, stot, wx, wy, sqx, sqy, wts, var, fk, a, b, p, q, nok, err, fwhm, ell, snr,
+):  # fmt: skip
     """The rest of ``moments.cg`` after :func:`cg_sums` and the profiles' dot products
     ``qx = colp @ c``, ``qy = rowp @ r`` (numpy's BLAS, kept in numpy): ``x, y`` (frame
     coordinates, NaN and ``FAILED`` where ``tot <= 0``) and ``err_x, err_y`` =
     ``sqrt(Σ g·dx²)``, ``sqrt(Σ g·dy²)`` (numpy's pairwise order) with
     ``g = (m · (noise² + max(s, 0) / gain)) / tot²`` (``s``, ``m`` of :func:`cg_sums`,
     recomputed as ``data - bg``, True where ``full``). ``contract``: ``x, y, flag`` as
-    ``registry.contract`` makes them (``bflag``: the batch's flags)."""
+    ``registry.contract`` makes them (``bflag``: the batch's flags).
+
+    ``shape``: then also :func:`shape_finish` after :func:`cg_shape_sums` (``stot``,
+    ``wx``, ``wy``, ``wts``, ``var``; ``sqx``, ``sqy`` the dot products of ``wx``, ``wy``)
+    with cg's flux ``tot`` and the shape's own ``a``, ``b``, ``err`` (``columns._finish``
+    for cg's output), in the same call. Else the arrays after ``shape`` are not read."""
+    _cg_fin(tot, qx, qy, x0, y0, data, bg, full, s, m, noise, gain, bflag, contract, x, y, ex, ey,
+            flag)  # fmt: skip
+    if shape:
+        shape_finish(
+            stot, wx, wy, sqx, sqy, wts, var, a, b, tot, err, fk, a, b, p, q, nok, err, fwhm,
+            ell, snr,
+        )  # fmt: skip
+
+
+@njit(cache=True, error_model="numpy")
+def _cg_fin(
+    tot, qx, qy, x0, y0, data, bg, full, s, m, noise, gain, bflag, contract, x, y, ex, ey, flag
+):
+    """:func:`cg_finish`'s own part."""
     n, h, w = s.shape
     npx = h * w
     unit = gain == 1.0  # x / 1.0 == x exactly: no division
@@ -845,13 +865,42 @@ def _shape_spot(
 
 
 @njit(cache=True, error_model="numpy")
+def _shape_spot_full(dfl, pfl, k, h, w, b, noise, unit, gain, wfl, cfl, rfl, sb, vb):
+    """:func:`_shape_spot` of a window whose mask is all True, with a footprint
+    (``has_sel``): the same values (``m`` True: ``v = data - b``, ``p`` = the footprint),
+    without the mask's loads and selects, and without the division when ``gain`` is 1."""
+    npx = h * w
+    lo = k * npx
+    nz2 = noise * noise
+    if unit:
+        for i in range(npx):
+            iu = _u(lo + i)
+            v = dfl[iu] - b
+            sb[_u(i)] = v
+            wfl[iu] = v * (1.0 if pfl[iu] else 0.0)
+            cl = v if (v > 0.0 or v != v) else 0.0
+            vb[_u(i)] = (nz2 + cl) * 1.0
+    else:
+        for i in range(npx):
+            iu = _u(lo + i)
+            v = dfl[iu] - b
+            sb[_u(i)] = v
+            wfl[iu] = v * (1.0 if pfl[iu] else 0.0)
+            cl = v if (v > 0.0 or v != v) else 0.0
+            vb[_u(i)] = (nz2 + cl / gain) * 1.0
+    tot = _sums(wfl, lo, h, w, cfl, k * w, rfl, k * h)
+    return tot, _total(sb, 0, npx), _total(vb, 0, npx)
+
+
+@njit(cache=True, error_model="numpy")
 def cg_shape_sums(
     data, mask, others, has_others, bg, s_out, m_out, full, tot, colp, rowp,
     noise, gain, sel, has_sel, kn, stot, wx, wy, flux, var, wts,
 ):  # fmt: skip
     """:func:`cg_sums` and :func:`shape_sums` of one batch in one pass (the same
     outputs; ``sel``/``has_sel`` as in shape_sums, ``others`` shared): a full window's
-    ``s`` is shape's ``sub``."""
+    ``s`` is shape's ``sub``, and its total is shape's ``flux`` (the same sum of the
+    same values, taken once)."""
     n, h, w = data.shape
     npx = h * w
     unit = gain == 1.0
@@ -870,14 +919,21 @@ def cg_shape_sums(
     vb = np.empty(npx)
     for k in range(n):
         b = bg[k]
-        stot[k], flux[k], var[k] = _shape_spot(
-            dfl, mfl, pfl, has_sel, ofl, has_others, k, h, w, b, kn[k], noise[k],
-            unit, gain, wfl, xfl, yfl, sb, vb,
-        )  # fmt: skip
         f = _full(mfl, ofl, has_others, k * npx, npx)
         full[k] = f
+        if f and has_sel:  # mask all True: the footprint's weights without the mask
+            stot[k], flux[k], var[k] = _shape_spot_full(
+                dfl, pfl, k, h, w, b, noise[k], unit, gain, wfl, xfl, yfl, sb, vb
+            )
+        else:
+            stot[k], flux[k], var[k] = _shape_spot(
+                dfl, mfl, pfl, has_sel, ofl, has_others, k, h, w, b, kn[k], noise[k],
+                unit, gain, wfl, xfl, yfl, sb, vb,
+            )  # fmt: skip
         if f:  # mask all True: sub = data - bg = s
-            tot[k] = _sums(sb, 0, h, w, cfl, k * w, rfl, k * h)
+            _colsum(sb, 0, h, w, cfl, k * w)
+            _rowsum(sb, 0, h, w, rfl, k * h)
+            tot[k] = flux[k]
         else:
             tot[k] = _cg_partial(dfl, mfl, ofl, has_others, b, k, h, w, sfl, vfl, cfl, rfl)
 
