@@ -222,7 +222,8 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
     * on those (inner words, rows with magnitudes <= 1e300): 16× the filter of
       the raw values as separable sums (rows a + d + 2·b, then columns), against
       ``16(t + lvl)`` minus an error margin (2^-40 of the magnitudes, far above
-      both sums' rounding) (docs/detection.md, Speed).
+      both sums' rounding) (docs/detection.md, Speed); word by word, or for the
+      whole row at once when more than 2/3 of its words passed the screen.
 
     The words left get the exact filter, with :func:`smooth_subtract`'s arithmetic."""
     h, w = img.shape
@@ -237,6 +238,9 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
     wl = np.empty(nw, np.int64)
     ex = np.empty(8)
     vs = np.empty(10)
+    vr = np.empty(w)  # a + d + 2b of a dense row
+    fb = np.ones(8 * nw, np.uint8)  # its bound flags (the edge columns stay 1)
+    fbu = fb.view(np.uint64)
     k0, k1, k2 = 1.0 / 16.0, 2.0 / 16.0, 4.0 / 16.0
     ts = (lvl + t) - ((abs(lvl) + abs(t)) * 2.0**-40 + 1e-300)
     if not (ts > -np.inf and ts < np.inf):
@@ -289,10 +293,21 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
             for j in range(nw):
                 wl[nf] = j
                 nf += ((ha[j] | hb[j]) | hd[j]) != 0
+        # a row with most words screened (low thresholds): the bound for the whole
+        # row in two vectorised loops instead of word by word
+        dense = bnd and 3 * nf > 2 * nw and w > 2
+        if dense:
+            for c in range(w):
+                vr[c] = (a[c] + d[c]) + (b[c] + b[c])
+            for c in range(1, w - 1):
+                fb[c] = ((vr[c - 1] + vr[c + 1]) + (vr[c] + vr[c])) > t16
         for q in range(nf):
             c0 = 8 * wl[q]
             if c0 >= 1 and c0 + 9 <= w and n + 8 <= cap:
-                if bnd:
+                if dense:
+                    if fbu[wl[q]] == 0:
+                        continue
+                elif bnd:
                     for i in range(10):
                         cc = c0 - 1 + i
                         vs[i] = (a[cc] + d[cc]) + (b[cc] + b[cc])
