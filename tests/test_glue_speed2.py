@@ -415,3 +415,19 @@ def test_cg_columns_odd_flags_fall_back(head):
         assert list(u) == list(v)
         for k in u:
             same_array(u[k], v[k], k)
+
+
+def test_size_classes_equal_unique():
+    """cut_batches' size classes (bincount for int64 sides) == np.unique's, on sides of
+    any spread, one class, big sides, empty, and the types kept on np.unique."""
+    rng = np.random.default_rng(12)
+    cases = [rng.integers(3, 40, int(rng.integers(1, 500))) * 2 + 1 for _ in range(50)]
+    cases += [np.full(7, 13, np.int64), np.array([3], np.int64), np.array([4001, 5, 5], np.int64)]
+    cases += [
+        np.empty(0, np.int64),
+        np.array([7, 5], np.int32),
+        np.array([5.0, 7.0]),
+        np.array([-1, 3]),
+    ]
+    for a in cases:
+        same_array(cutouts._classes(a), np.unique(a), a)
