@@ -198,3 +198,43 @@ def test_detect_every_variant_equals_the_old_code(old, bench_frames):
                         np.testing.assert_array_equal(a, b, err_msg=f)
                     else:
                         assert a == b or (a != a and b != b), f
+
+
+def _same_stats(old, *args):
+    a = components.kernels().object_stats(*args)
+    b = old._KERNELS.object_stats(*args)
+    for x, y in zip(a, b, strict=True):
+        assert x.dtype == y.dtype and x.shape == y.shape
+        assert np.array_equal(x.view(np.uint8), y.view(np.uint8))
+
+
+def test_object_stats_ties_only_where_a_label_has_them(old, bench_frames):
+    """The tie passes (brightest pixel of a plateau) skip labels with one pixel at
+    their maximum: same areas, boxes, brightest pixels and fluxes as fab07aa."""
+    rng = np.random.default_rng(7)
+    none = (np.empty(0, np.int64), np.empty(0, np.int32))
+    img = bench_frames[0]
+    bg = estimate_background(img, None, "auto")
+    k = components.kernels()
+    for smooth in (True, False):
+        flat, dv, iv = (a.copy() for a in components._fast_list(img, bg.level, 3 * bg.rms, smooth))
+        prow, pcol, plab, nlab, _, _ = k.label_list(flat, dv, *img.shape, np.inf)
+        lab = plab.astype(np.int32)
+        for raw in (iv, np.round(iv / 50) * 50, np.minimum(iv, 1000.0)):  # plateaus
+            for lv in (np.full(1, bg.level), bg.level + rng.normal(0, 1, flat.size)):
+                for ok in (np.empty(0, bool), rng.random(flat.size) < 0.9):
+                    _same_stats(old, prow, pcol, lab, raw, lv, ok, nlab, *none)
+    for trial in range(200):
+        n, nlab = int(rng.integers(0, 300)), int(rng.integers(1, 20))
+        lab = rng.integers(0, nlab, n).astype(np.int32)
+        if trial % 2:
+            lab.sort()
+        raw = np.round(rng.normal(0, 2, n))
+        if trial % 3 == 0:
+            raw[rng.random(n) < 0.1] = np.nan
+        if trial % 5 == 0:
+            raw[rng.random(n) < 0.1] = np.inf
+        ok = rng.random(n) < 0.8 if trial % 4 == 0 else np.empty(0, bool)
+        lv = np.zeros(1) if trial % 2 else rng.normal(0, 1, n)
+        rows, cols = rng.integers(0, 50, n), rng.integers(0, 50, n)
+        _same_stats(old, rows, cols, lab, raw, lv, ok, nlab, *none)

@@ -740,8 +740,10 @@ def object_stats(rows, cols, lab, raw, lv, ok, nlab, flat, out):
     if tie:
         sr = np.zeros(nlab)
         sc = np.zeros(nlab)
-        for i in range(n):
+        for i in range(n):  # only labels with a tie (one pixel at the max: no change)
             lb = lab[i]
+            if cnt[lb] <= 1:
+                continue
             key = raw[i] - lv[0 if one else i] if allok or ok[i] else -np.inf
             if key == bkey[lb] and np.isfinite(key):
                 sr[lb] += rows[i]
@@ -753,6 +755,8 @@ def object_stats(rows, cols, lab, raw, lv, ok, nlab, flat, out):
         d2best = np.full(nlab, np.inf)
         for i in range(n):
             lb = lab[i]
+            if cnt[lb] <= 1:
+                continue
             key = raw[i] - lv[0 if one else i] if allok or ok[i] else -np.inf
             if key == bkey[lb] and np.isfinite(key):
                 dr = rows[i] - sr[lb]
