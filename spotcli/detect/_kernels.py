@@ -175,14 +175,18 @@ def _filter_px(a, b, d, lvl, cl, c, cr):
 
 @njit(cache=True)
 def _screen_row(x, y, ts, s, hs, pair):
-    """The screen of one row: ``s[c + 1] = v[c] > ts`` with ``v = y + x`` (``pair``)
-    or ``x`` (``s``: w + 2 bytes, the ends stay 0) and ``hs[c] = s[c] | s[c + 1] |
-    s[c + 2]`` (a column or a horizontal neighbour passes); returns the largest
-    ``|x|`` bit pattern."""
+    """The screen of one row: ``s[c + 1] = v[c] > ts`` with ``v = y + x`` (``pair``
+    1) or ``x`` (0) (``s``: w + 2 bytes, the ends stay 0) and ``hs[c] = s[c] |
+    s[c + 1] | s[c + 2]`` (a column or a horizontal neighbour passes); ``pair`` 2:
+    no screen. Returns the largest ``|x|`` bit pattern."""
     xi = x.view(np.int64)  # signed: |x| bits are < 2^63 (AVX2 has no unsigned max)
     w = x.size
     m = np.int64(0)
-    if pair:
+    if pair == 2:
+        for c in range(w):
+            m = max(m, xi[c] & _IABS)
+        return np.uint64(m)
+    if pair == 1:
         for c in range(w):
             m = max(m, xi[c] & _IABS)
             s[c + 1] = (y[c] + x[c]) > ts
@@ -223,7 +227,9 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
       the raw values as separable sums (rows a + d + 2·b, then columns), against
       ``16(t + lvl)`` minus an error margin (2^-40 of the magnitudes, far above
       both sums' rounding) (docs/detection.md, Speed); word by word, or for the
-      whole row at once when more than 2/3 of its words passed the screen.
+      whole row at once when more than 2/3 of its words passed the screen. When
+      48 of the first 64 rows were such rows (low thresholds), the rest of the
+      frame skips the screen and takes the whole-row bound on every row.
 
     The words left get the exact filter, with :func:`smooth_subtract`'s arithmetic."""
     h, w = img.shape
@@ -250,10 +256,12 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
     tp = 2.0 * (lvl + t) - ((l0 + abs(lvl) + abs(t)) * 2.0**-37 + 1e-300)
     pair = h >= 3 and l0 <= 1e300 and tp > -np.inf and tp < np.inf
     n = 0
+    skip = False
+    ndense = 0
     if pair:
-        rm[0] = _screen_row(img[0], img[0], ts, s, hq[0], False)  # magnitudes only
+        rm[0] = _screen_row(img[0], img[0], ts, s, hq[0], 2)  # magnitudes only
     else:
-        rm[0] = _screen_row(img[0], img[0], ts, s, hs[0], False)
+        rm[0] = _screen_row(img[0], img[0], ts, s, hs[0], 0)
     mx = rm[0]
     for r in range(h):
         rn = r + 1 if r < h - 1 else h - 1
@@ -262,17 +270,23 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
         b = img[r]
         d = img[rn]
         if r < h - 1:
-            if pair:  # pair r: rows r, r + 1
-                rm[rn % 3] = _screen_row(d, b, tp, s, hs[r % 3], True)
+            if skip:  # dense frame: no screen
+                rm[rn % 3] = _screen_row(d, d, ts, s, hs[rn % 3], 2)
+            elif pair:  # pair r: rows r, r + 1
+                rm[rn % 3] = _screen_row(d, b, tp, s, hs[r % 3], 1)
             else:
-                rm[rn % 3] = _screen_row(d, d, ts, s, hs[rn % 3], False)
+                rm[rn % 3] = _screen_row(d, d, ts, s, hs[rn % 3], 0)
             mx = max(mx, rm[rn % 3])
         bits[0] = max(max(rm[ra % 3], rm[r % 3]), rm[rn % 3])
         lim = fbits[0] + abs(lvl) + abs(t)
         bnd = lim <= 1e300
         t16 = 16.0 * (t + lvl) - 16.0 * (lim * 2.0**-40 + 1e-300)
         nf = 0
-        if pair and 1 <= r < h - 1 and fbits[0] <= l0:
+        if skip:
+            for j in range(nw):
+                wl[j] = j
+            nf = nw
+        elif pair and 1 <= r < h - 1 and fbits[0] <= l0:
             ha = hs[(r - 1) % 3].view(np.uint64)
             hb = hs[r % 3].view(np.uint64)
             for j in range(nw):
@@ -280,9 +294,9 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
                 nf += (ha[j] | hb[j]) != 0
         else:
             if pair:
-                _screen_row(a, a, ts, s, hq[0], False)
-                _screen_row(b, b, ts, s, hq[1], False)
-                _screen_row(d, d, ts, s, hq[2], False)
+                _screen_row(a, a, ts, s, hq[0], 0)
+                _screen_row(b, b, ts, s, hq[1], 0)
+                _screen_row(d, d, ts, s, hq[2], 0)
                 ha = hq[0].view(np.uint64)
                 hb = hq[1].view(np.uint64)
                 hd = hq[2].view(np.uint64)
@@ -296,6 +310,9 @@ def smooth_threshold(img, lvl, t, idx, val, raw):
         # a row with most words screened (low thresholds): the bound for the whole
         # row in two vectorised loops instead of word by word
         dense = bnd and 3 * nf > 2 * nw and w > 2
+        ndense += dense
+        if r == 63 and ndense >= 48:  # most rows so far: no screen from here on
+            skip = True
         if dense:
             for c in range(w):
                 vr[c] = (a[c] + d[c]) + (b[c] + b[c])
