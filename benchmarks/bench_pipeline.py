@@ -50,6 +50,8 @@ def spotcli_frame(img, **settings):
     """One frame through ``pipeline.process_frame`` (detection with the given
     settings, default ones otherwise, then cg and the shape/photometry columns)."""
     from spotcli import io
+    from spotcli.io.formats.base import Plane
+    from spotcli.io.frames import _frame
     from spotcli.pipeline import Job, _probe_schema, process_frame
     from spotcli.settings import Settings
 
@@ -58,7 +60,8 @@ def spotcli_frame(img, **settings):
         job = Job(Settings(**settings), "cg", {}, io.Calibration.load(), None, {}, False)
         job.schema = _probe_schema(job, None)
         _JOBS[key] = job
-    frame = io.Frame(img.astype(np.float64), "mem", 0, 0, {}, 65535.0)
+    # as the readers make it: float64, marked finite and ordinary for integer data
+    frame = _frame(Plane(0, img, 65535.0), "mem", 0, False, print)
     out = process_frame(frame, _JOBS[key])
     return int(np.isfinite(out.cols["x"]).sum()) if out.cols else 0
 

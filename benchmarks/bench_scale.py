@@ -7,7 +7,9 @@
 - In-process detect + cg on one core (``pipeline.process_frame``), with the
   default detection settings and with each default (matched filter, deblending,
   hot-pixel rejection) turned off, to give what each costs. Like SEP's, the
-  uint16 -> float64 conversion of each frame is inside the timing.
+  uint16 -> float64 conversion of each frame is inside the timing; the frame is
+  made by the readers' own function (``io.frames._frame``), so it is marked, as a
+  camera frame read from a file is, as integer data that needs no calibration scan.
 - The CLI end to end (a fresh process, imports and start-up included) with
   ``--jobs 1``, ``2``, ``auto`` and ``--scheduler local``; gf too.
 - A long run (``--long`` frames, the same files again as hard links) with
@@ -110,6 +112,8 @@ def sep_fps(frames, repeat=3):
 def inprocess_fps(frames, method="cg", repeat=3, **settings):
     """detect + method on one core through pipeline.process_frame (frames in memory)."""
     from spotcli import io
+    from spotcli.io.formats.base import Plane
+    from spotcli.io.frames import _frame
     from spotcli.pipeline import Job, _probe_schema, process_frame
     from spotcli.settings import Settings
 
@@ -117,8 +121,8 @@ def inprocess_fps(frames, method="cg", repeat=3, **settings):
     job = Job(s, method, {}, io.Calibration.load(), None, {}, False, None, 1.0)
     job.schema = _probe_schema(job, None)
 
-    def one(i, f):  # the float64 conversion inside the timing, as SEP's is
-        return process_frame(io.Frame(f.astype(np.float64), "mem", 0, i, {}, 65535.0), job).n
+    def one(i, f):  # the readers' float64 conversion inside the timing, as SEP's is
+        return process_frame(_frame(Plane(0, f, 65535.0), "mem", i, False, print), job).n
 
     one(0, frames[0])
     best, n = np.inf, 0
