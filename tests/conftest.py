@@ -8,7 +8,6 @@ Gaussian family: ``paper003_batch`` (the paper 003 §3.3 camera and spot).
 from __future__ import annotations
 
 import os
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -31,19 +30,10 @@ def oracle_source():
     """``read(path) -> str``: a spotcli file as of commit :data:`ORACLE` (``git
     show``; ``read.commit`` names it). A test that asks for one is skipped where the
     commit is missing (a shallow clone or a source archive)."""
-    root = Path(__file__).resolve().parents[1]
+    from _oracle import git_show
 
     def read(path: str) -> str:
-        try:
-            return subprocess.run(
-                ["git", "show", f"{ORACLE}:{path}"],
-                cwd=root,
-                capture_output=True,
-                text=True,
-                check=True,
-            ).stdout
-        except (OSError, subprocess.CalledProcessError):
-            pytest.skip(f"commit {ORACLE} is not available (shallow clone?)")
+        return git_show(ORACLE, path)
 
     read.commit = ORACLE
     return read

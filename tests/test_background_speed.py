@@ -622,46 +622,17 @@ def round4():
     """estimate_background of commit ROUND4, running that commit's kernel module
     (written to a fixed temporary directory, rewritten only when it differs, so
     numba's on-disk cache of it is reused by later runs)."""
-    import importlib.util
-    import subprocess
     import sys
-    import tempfile
-    import types
-    from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
+    from _oracle import file_module
 
-    def show(path):
-        try:
-            return subprocess.run(
-                ["git", "show", f"{ROUND4}:{path}"],
-                cwd=root,
-                capture_output=True,
-                text=True,
-                check=True,
-            ).stdout
-        except (OSError, subprocess.CalledProcessError):
-            pytest.skip(f"commit {ROUND4} is not available (shallow clone?)")
-
-    d = Path(tempfile.gettempdir()) / f"spotcli_bg_oracle_{ROUND4}"
-    d.mkdir(exist_ok=True)
-    kpath = d / "bg_oracle_kernels.py"
-    ksrc = show("spotcli/detect/_bg_kernels.py")
-    if not kpath.exists() or kpath.read_text() != ksrc:
-        kpath.write_text(ksrc)
-    spec = importlib.util.spec_from_file_location("bg_oracle_kernels", kpath)
-    k = importlib.util.module_from_spec(spec)
-    sys.modules["bg_oracle_kernels"] = k
-    spec.loader.exec_module(k)
-    src = show("spotcli/detect/background.py")
-    src = src.replace(
-        'jit.kernels("spotcli.detect._bg_kernels")', 'jit.kernels("bg_oracle_kernels")'
+    file_module(ROUND4, "spotcli/detect/_bg_kernels.py", "bg_oracle_kernels")
+    g = file_module(
+        ROUND4,
+        "spotcli/detect/background.py",
+        "bg_oracle_background",
+        [('jit.kernels("spotcli.detect._bg_kernels")', 'jit.kernels("bg_oracle_kernels")')],
     )
-    assert '"bg_oracle_kernels"' in src
-    g = types.ModuleType("bg_oracle_background")
-    g.__file__ = str(d / "bg_oracle_background.py")
-    sys.modules[g.__name__] = g  # the dataclass looks its module up
-    exec(compile(src, g.__file__, "exec"), g.__dict__)
     yield g
     sys.modules.pop("bg_oracle_kernels", None)
     sys.modules.pop(g.__name__, None)

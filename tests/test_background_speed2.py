@@ -9,15 +9,11 @@ objects and saturation in the boxes."""
 
 from __future__ import annotations
 
-import importlib.util
-import subprocess
 import sys
-import tempfile
-import types
-from pathlib import Path
 
 import numpy as np
 import pytest
+from _oracle import file_module
 from test_background_speed import IDENTITY_FRAMES, _identical, _run
 
 from spotcli.batch import Camera
@@ -28,39 +24,18 @@ from spotcli.simulate import expose, place_spots, render_frame
 OLD = "fab07aa"
 
 
-def _git_show(path: str) -> str:
-    root = Path(__file__).resolve().parents[1]
-    try:
-        return subprocess.run(
-            ["git", "show", f"{OLD}:{path}"], cwd=root, capture_output=True, text=True, check=True
-        ).stdout
-    except (OSError, subprocess.CalledProcessError):
-        pytest.skip(f"commit {OLD} is not available (shallow clone?)")
-
-
 @pytest.fixture(scope="module")
 def old():
-    """background of commit fab07aa running that commit's kernel module (written to
-    a fixed temporary directory, rewritten only when it differs, so numba's on-disk
-    cache of it is reused by later runs)."""
-    d = Path(tempfile.gettempdir()) / f"spotcli_bg_oracle_{OLD}"
-    d.mkdir(exist_ok=True)
+    """background of commit fab07aa running that commit's kernel module (both as file
+    modules, so numba's on-disk cache of the kernels is reused by later runs)."""
     kname = f"bg_oracle_kernels_{OLD}"
-    kpath = d / f"{kname}.py"
-    ksrc = _git_show("spotcli/detect/_bg_kernels.py")
-    if not kpath.exists() or kpath.read_text() != ksrc:
-        kpath.write_text(ksrc)
-    spec = importlib.util.spec_from_file_location(kname, kpath)
-    k = importlib.util.module_from_spec(spec)
-    sys.modules[kname] = k
-    spec.loader.exec_module(k)
-    src = _git_show("spotcli/detect/background.py")
-    src = src.replace('jit.kernels("spotcli.detect._bg_kernels")', f'jit.kernels("{kname}")')
-    assert f'"{kname}"' in src
-    g = types.ModuleType(f"bg_oracle_background_{OLD}")
-    g.__file__ = str(d / f"{g.__name__}.py")
-    sys.modules[g.__name__] = g  # the dataclass looks its module up
-    exec(compile(src, g.__file__, "exec"), g.__dict__)
+    file_module(OLD, "spotcli/detect/_bg_kernels.py", kname)
+    g = file_module(
+        OLD,
+        "spotcli/detect/background.py",
+        f"bg_oracle_background_{OLD}",
+        [('jit.kernels("spotcli.detect._bg_kernels")', f'jit.kernels("{kname}")')],
+    )
     yield g
     sys.modules.pop(kname, None)
     sys.modules.pop(g.__name__, None)

@@ -10,13 +10,12 @@ on its own, in numpy, on random and tied 3×3 neighbourhoods."""
 
 from __future__ import annotations
 
-import importlib
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _oracle import file_module
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_badpix import _inject, oracle
@@ -31,33 +30,19 @@ SLACK = 1e-6  #: spotcli.detect._badpix_kernels._SLACK at BEFORE
 
 
 @pytest.fixture(scope="module")
-def before(tmp_path_factory):
+def before():
     """find_bad_pixels of commit :data:`BEFORE` (its badpix.py and kernels as
-    modules of a temporary directory, so that numba can cache them)."""
-    d = tmp_path_factory.mktemp("badpix_fab07aa")
-    try:
-        for path, name in (
-            ("spotcli/detect/_badpix_kernels.py", "bp_fab07aa_kernels"),
-            ("spotcli/detect/badpix.py", "bp_fab07aa"),
-        ):
-            src = subprocess.run(
-                ["git", "show", f"{BEFORE}:{path}"],
-                cwd=ROOT,
-                capture_output=True,
-                text=True,
-                check=True,
-            ).stdout
-            src = src.replace('"spotcli.detect._badpix_kernels"', '"bp_fab07aa_kernels"')
-            (d / f"{name}.py").write_text(src)
-    except (OSError, subprocess.CalledProcessError):
-        pytest.skip(f"commit {BEFORE} is not available (shallow clone?)")
-    sys.path.insert(0, str(d))
-    try:
-        yield importlib.import_module("bp_fab07aa").find_bad_pixels
-    finally:
-        sys.path.remove(str(d))
-        for n in ("bp_fab07aa", "bp_fab07aa_kernels"):
-            sys.modules.pop(n, None)
+    file modules, so that numba can cache them)."""
+    file_module(BEFORE, "spotcli/detect/_badpix_kernels.py", "bp_fab07aa_kernels")
+    m = file_module(
+        BEFORE,
+        "spotcli/detect/badpix.py",
+        "bp_fab07aa",
+        [('"spotcli.detect._badpix_kernels"', '"bp_fab07aa_kernels"')],
+    )
+    yield m.find_bad_pixels
+    for n in ("bp_fab07aa", "bp_fab07aa_kernels"):
+        sys.modules.pop(n, None)
 
 
 def _check(before, img, level, rms, bad=None, k=6.0, gain=1.0, ref=False):

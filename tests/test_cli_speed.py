@@ -2,12 +2,12 @@
 CSV formatting): bit- and byte-identical to commit :data:`BASE` (``git show``), in
 one process, on hostile inputs."""
 
-import subprocess
 import types
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _oracle import git_show
 
 from spotcli.io import tables
 from spotcli.io.formats import fits as ff
@@ -17,16 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _source(path: str) -> str:
-    try:
-        return subprocess.run(
-            ["git", "show", f"{BASE}:{path}"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout
-    except (OSError, subprocess.CalledProcessError):
-        pytest.skip(f"commit {BASE} is not available (shallow clone?)")
+    return git_show(BASE, path)
 
 
 @pytest.fixture(scope="module")

@@ -8,14 +8,12 @@ non-contiguous and 8-bit input, list overflow."""
 
 from __future__ import annotations
 
-import importlib.util
 import sys
-import tempfile
-import types
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _oracle import file_module
 
 from spotcli.batch import Camera
 from spotcli.detect import components
@@ -28,37 +26,12 @@ FIELDS += ("threshold", "parent", "warning")
 VARIANTS = [{}, {"deblend": False}, {"smooth": False}, {"smooth": False, "deblend": False}]
 
 
-def _git_show(path: str) -> str:
-    import subprocess
-
-    root = Path(__file__).resolve().parents[1]
-    try:
-        return subprocess.run(
-            ["git", "show", f"{OLD}:{path}"], cwd=root, capture_output=True, text=True, check=True
-        ).stdout
-    except (OSError, subprocess.CalledProcessError):
-        pytest.skip(f"commit {OLD} is not available (shallow clone?)")
-
-
 @pytest.fixture(scope="module")
 def old():
-    """components and _kernels of commit 22b7d57 (the kernel file in a fixed temporary
-    directory, rewritten only when it differs, so numba's cache of it is reused)."""
-    d = Path(tempfile.gettempdir()) / f"spotcli_components_oracle_{OLD}"
-    d.mkdir(exist_ok=True)
-    kpath = d / "components_oracle_kernels.py"
-    ksrc = _git_show("spotcli/detect/_kernels.py")
-    if not kpath.exists() or kpath.read_text() != ksrc:
-        kpath.write_text(ksrc)
-    spec = importlib.util.spec_from_file_location("components_oracle_kernels", kpath)
-    k = importlib.util.module_from_spec(spec)
-    sys.modules["components_oracle_kernels"] = k
-    spec.loader.exec_module(k)
-    src = _git_show("spotcli/detect/components.py")
-    m = types.ModuleType("components_oracle")
-    m.__file__ = str(d / "components_oracle.py")
-    sys.modules["components_oracle"] = m
-    exec(compile(src, m.__file__, "exec"), m.__dict__)
+    """components and _kernels of commit 22b7d57 (as file modules, so numba's cache of
+    the kernels is reused)."""
+    k = file_module(OLD, "spotcli/detect/_kernels.py", "components_oracle_kernels")
+    m = file_module(OLD, "spotcli/detect/components.py", "components_oracle")
     m._KERNELS = k
     yield m
     for n in ("components_oracle", "components_oracle_kernels"):

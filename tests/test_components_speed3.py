@@ -10,15 +10,12 @@ thresholds, and thresholds one ulp around the listed values."""
 
 from __future__ import annotations
 
-import importlib.util
-import subprocess
 import sys
-import tempfile
-import types
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _oracle import file_module
 
 from spotcli.batch import Camera
 from spotcli.detect import components
@@ -31,35 +28,13 @@ FIELDS = ("labels", "label", "peak_x", "peak_y", "peak", "npix", "bbox", "flux",
 FIELDS += ("threshold", "parent", "warning")
 
 
-def _git_show(path: str) -> str:
-    root = Path(__file__).resolve().parents[1]
-    try:
-        return subprocess.run(
-            ["git", "show", f"{OLD}:{path}"], cwd=root, capture_output=True, text=True, check=True
-        ).stdout
-    except (OSError, subprocess.CalledProcessError):
-        pytest.skip(f"commit {OLD} is not available (shallow clone?)")
-
-
 @pytest.fixture(scope="module")
 def old():
-    """components and _kernels of commit fab07aa (the kernel file in a fixed temporary
-    directory, rewritten only when it differs, so numba's cache of it is reused)."""
-    d = Path(tempfile.gettempdir()) / f"spotcli_components_oracle_{OLD}"
-    d.mkdir(exist_ok=True)
+    """components and _kernels of commit fab07aa (as file modules, so numba's cache of
+    the kernels is reused)."""
     name = f"components_oracle_kernels_{OLD}"
-    kpath = d / f"{name}.py"
-    ksrc = _git_show("spotcli/detect/_kernels.py")
-    if not kpath.exists() or kpath.read_text() != ksrc:
-        kpath.write_text(ksrc)
-    spec = importlib.util.spec_from_file_location(name, kpath)
-    k = importlib.util.module_from_spec(spec)
-    sys.modules[name] = k
-    spec.loader.exec_module(k)
-    m = types.ModuleType(f"components_oracle_{OLD}")
-    m.__file__ = str(d / f"components_oracle_{OLD}.py")
-    sys.modules[m.__name__] = m
-    exec(compile(_git_show("spotcli/detect/components.py"), m.__file__, "exec"), m.__dict__)
+    k = file_module(OLD, "spotcli/detect/_kernels.py", name)
+    m = file_module(OLD, "spotcli/detect/components.py", f"components_oracle_{OLD}")
     m._KERNELS = k
     yield m
     for n in (m.__name__, name):

@@ -204,45 +204,15 @@ def test_spot_columns_fresh_float_arrays():
 # ------------------------------------------- apply_scan against commit 22b7d57
 def _round4_darkflat():
     """DarkFlat of commit 22b7d57 (the sum-of-squares scan) with its kernel module."""
-    import importlib.util
-    import subprocess
-    import sys
-    import tempfile
-    import types
-    from pathlib import Path
+    from _oracle import file_module
 
-    root = Path(__file__).resolve().parents[1]
-
-    def show(path):
-        try:
-            return subprocess.run(
-                ["git", "show", f"22b7d57:{path}"],
-                cwd=root,
-                capture_output=True,
-                text=True,
-                check=True,
-            ).stdout
-        except (OSError, subprocess.CalledProcessError):
-            pytest.skip("commit 22b7d57 is not available (shallow clone?)")
-
-    d = Path(tempfile.gettempdir()) / "spotcli_scan_oracle_22b7d57"
-    d.mkdir(exist_ok=True)
-    kpath = d / "scan_oracle_kernels.py"
-    ksrc = show("spotcli/io/_scan_kernels.py")
-    if not kpath.exists() or kpath.read_text() != ksrc:
-        kpath.write_text(ksrc)
-    spec = importlib.util.spec_from_file_location("scan_oracle_kernels", kpath)
-    k = importlib.util.module_from_spec(spec)
-    sys.modules["scan_oracle_kernels"] = k
-    spec.loader.exec_module(k)
-    src = show("spotcli/io/darkflat.py")
-    src = src.replace('"spotcli.io._scan_kernels"', '"scan_oracle_kernels"')
-    assert '"scan_oracle_kernels"' in src
-    g = types.ModuleType("scan_oracle_darkflat")
-    g.__file__ = str(d / "scan_oracle_darkflat.py")
-    sys.modules[g.__name__] = g
-    exec(compile(src, g.__file__, "exec"), g.__dict__)
-    return g
+    file_module("22b7d57", "spotcli/io/_scan_kernels.py", "scan_oracle_kernels")
+    return file_module(
+        "22b7d57",
+        "spotcli/io/darkflat.py",
+        "scan_oracle_darkflat",
+        [('"spotcli.io._scan_kernels"', '"scan_oracle_kernels"')],
+    )
 
 
 def _scan_frames():

@@ -9,76 +9,47 @@ of frame and on hostile ones."""
 
 from __future__ import annotations
 
-import importlib.util
-import subprocess
 import sys
-import tempfile
 import types
-from pathlib import Path
 
 import numpy as np
 import pytest
+from _oracle import file_module
 
 from spotcli import io
 from spotcli.detect import cutouts
 from spotcli.settings import Settings
 
 HEAD = "fab07aa"
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _show(path: str) -> str:
-    try:
-        return subprocess.run(
-            ["git", "show", f"{HEAD}:{path}"], cwd=ROOT, capture_output=True, text=True, check=True
-        ).stdout
-    except (OSError, subprocess.CalledProcessError):
-        pytest.skip(f"commit {HEAD} is not available (shallow clone?)")
-
-
-def _exec(name: str, src: str, repl=()) -> types.ModuleType:
-    for a, b in repl:
-        assert a in src, a
-        src = src.replace(a, b)
-    mod = types.ModuleType(name)
-    mod.__file__ = f"<{HEAD}:{name}>"
-    sys.modules[name] = mod  # dataclasses look their module up
-    exec(compile(src, mod.__file__, "exec"), mod.__dict__)
-    return mod
 
 
 @pytest.fixture(scope="module")
 def head():
-    """fab07aa's _cut_kernels (as a file module), cutouts, moments, frame and pipeline,
-    each calling the others of fab07aa (and today's code for the rest)."""
-    d = Path(tempfile.gettempdir()) / f"spotcli_oracle_{HEAD}"
-    d.mkdir(exist_ok=True)
+    """fab07aa's _cut_kernels, cutouts, moments, frame and pipeline (as file modules,
+    so numba caches the kernels), each calling the others of fab07aa (and today's code
+    for the rest)."""
     kname = f"cut_kernels_{HEAD}"
-    kpath = d / f"{kname}.py"
-    ksrc = _show("spotcli/detect/_cut_kernels.py")
-    if not kpath.exists() or kpath.read_text() != ksrc:
-        kpath.write_text(ksrc)
-    spec = importlib.util.spec_from_file_location(kname, kpath)
-    k = importlib.util.module_from_spec(spec)
-    sys.modules[kname] = k
-    spec.loader.exec_module(k)
+    k = file_module(HEAD, "spotcli/detect/_cut_kernels.py", kname)
     names = [kname]
-    c = _exec(
+    c = file_module(
+        HEAD,
+        "spotcli/detect/cutouts.py",
         f"cutouts_{HEAD}",
-        _show("spotcli/detect/cutouts.py"),
         [('jit.kernels("spotcli.detect._cut_kernels")', f'jit.kernels("{kname}")')],
     )
-    m = _exec(
+    m = file_module(
+        HEAD,
+        "spotcli/centroid/moments.py",
         f"moments_{HEAD}",
-        _show("spotcli/centroid/moments.py"),
         [
             ("from spotcli.centroid.registry import Param, register", _REG),
             ("from spotcli.detect.cutouts import kernels", f"from {c.__name__} import kernels"),
         ],
     )
-    f = _exec(
+    f = file_module(
+        HEAD,
+        "spotcli/detect/frame.py",
         f"frame_{HEAD}",
-        _show("spotcli/detect/frame.py"),
         [
             (
                 "from spotcli.detect.cutouts import cut_batches",
@@ -86,9 +57,10 @@ def head():
             )
         ],
     )
-    p = _exec(
+    p = file_module(
+        HEAD,
+        "spotcli/pipeline.py",
         f"pipeline_{HEAD}",
-        _show("spotcli/pipeline.py"),
         [
             (
                 "    from spotcli.detect import detect_frame\n",
