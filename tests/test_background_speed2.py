@@ -208,36 +208,10 @@ def test_hostile_frames_reach_the_paths():
         keys, ny, nx = r[6]
         width = bgmod._hist_width(r[5])
         assert width > 0, name
+        rest = (*r[:4], bgmod._tab(), ny, nx, 3, r[4], np.array([0.25, 0.1, 10.0]))
         # the counted runs give what the sorted rows give, bit for bit
-        a = k.mesh_stats(
-            keys.copy(),
-            width,
-            r[0],
-            r[1],
-            r[2],
-            r[3],
-            bgmod._tab(),
-            ny,
-            nx,
-            3,
-            r[4],
-            np.array([0.25, 0.1, 10.0]),
-        )
-        srt = np.sort(keys, axis=1)
-        b = k.mesh_stats(
-            srt,
-            0,
-            r[0],
-            r[1],
-            r[2],
-            r[3],
-            bgmod._tab(),
-            ny,
-            nx,
-            3,
-            r[4],
-            np.array([0.25, 0.1, 10.0]),
-        )
+        a = k.mesh_stats(keys.copy(), width, *rest)
+        b = k.mesh_stats(np.sort(keys, axis=1), 0, *rest)
         for x, y in zip(a, b, strict=True):
             assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), name
         if name != "bench_f64_a":  # boxes with many keys above the window

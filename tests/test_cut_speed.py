@@ -408,35 +408,6 @@ def test_non_contiguous_frame_is_cut_like_its_copy():
 
 # ------------------------------------------------------------------ fused cg + columns
 
-#: pipeline.centroid_frame's loop with ``moments.cg_columns`` (the change proposed for
-#: pipeline.py: cg's run and spot_columns from one pass)
-_FUSED_OLD = """        cols["flag"][idx] = batch.flag
-        if method is None:"""
-_FUSED_NEW = """        cols["flag"][idx] = batch.flag
-        fused = None
-        if method == "cg" and not params and not settings.crlb and spot_columns is not None:
-            from spotcli.centroid.moments import cg_columns
-
-            fused = cg_columns(batch)  # run + spot_columns in one pass (the same arrays)
-        if fused is not None:
-            for part in fused:
-                for k, v in part.items():
-                    put(k, v, idx)
-            continue
-        if method is None:"""
-
-
-def _fused_centroid_frame():
-    import inspect
-
-    src = inspect.getsource(pipeline.centroid_frame)
-    if _FUSED_NEW in src:
-        return pipeline.centroid_frame  # already applied
-    assert _FUSED_OLD in src
-    ns = dict(pipeline.__dict__)
-    exec(compile(src.replace(_FUSED_OLD, _FUSED_NEW), "<fused centroid_frame>", "exec"), ns)
-    return ns["centroid_frame"]
-
 
 def _run_and_columns(b):
     from spotcli import columns
@@ -448,14 +419,14 @@ def _run_and_columns(b):
 @pytest.mark.parametrize("name", list(SCENARIOS))
 def test_cg_columns_identical(old, name):
     """moments.cg_columns == run("cg") + spot_columns per batch, and the frame's columns
-    through the fused centroid_frame == the oracle's."""
+    through centroid_frame (which takes cg_columns) == the oracle's."""
     s, det, batches, args = _detect(name)
     for _, b in batches:
         got, ref = moments.cg_columns(b), _run_and_columns(b)
         for u, v in zip(got, ref, strict=True):
             same_columns(u, v)
     ref_batches = old.cutouts.cut_batches(*args, hot=det.hot)
-    new = _fused_centroid_frame()(batches, det, "cg", {}, s)
+    new = pipeline.centroid_frame(batches, det, "cg", {}, s)
     with _oracle_methods(old):
         ref = pipeline.centroid_frame(ref_batches, det, "cg", {}, s)
     same_columns(new, ref)

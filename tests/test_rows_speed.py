@@ -8,25 +8,12 @@ import types
 
 import numpy as np
 import pytest
+from test_scale import _frames
 
 from spotcli import pipeline
-from spotcli.batch import Camera
 from spotcli.io import tables, write_frames
 from spotcli.io.tables import csv_rows, format_csv, open_table
 from spotcli.pipeline import FrameOut, UnitOut, execute
-from spotcli.simulate import expose, place_spots, render_frame
-
-
-def _frames(n, shape, spots, seed):
-    rng = np.random.default_rng(seed)
-    x, y = place_spots(spots, shape, 12, 8, rng)
-    cam = Camera(1.0, 5.0, 100.0)
-    out = []
-    for _ in range(n):
-        dx, dy = rng.normal(0, 0.3, 2)
-        img = expose(render_frame(shape, x + dx, y + dy, 1.2, 1.2, 2e4, 100.0), cam, rng)
-        out.append(img.astype(np.uint16))
-    return np.array(out)
 
 
 @pytest.fixture(scope="module")

@@ -45,11 +45,10 @@ Import through :func:`spotcli.jit.kernels` (cache set-up)."""
 from __future__ import annotations
 
 import numpy as np
-from llvmlite import ir
-from numba import njit, types
-from numba.core import cgutils
-from numba.core.extending import intrinsic
+from numba import njit
 from numba.cpython.unsafe.numbers import trailing_zeros
+
+from spotcli.detect._prefetch import prefetch
 
 #: relative slack of the band half-width (float32 rounding of values and level)
 _SLACK = 1e-6
@@ -59,28 +58,6 @@ _DBT = np.zeros(64, np.int64)
 for _i in range(64):
     _DBT[(((1 << _i) * _DB) & (2**64 - 1)) >> 58] = _i
 assert sorted(_DBT) == list(range(64))
-
-
-@intrinsic
-def _prefetch(typingctx, arr, i, j):
-    """Prefetch the cache line of ``arr[i, j]`` (``llvm.prefetch``: a read, kept in
-    every cache level; no fault, no result). Inlined into the kernel, not a kernel."""
-
-    def codegen(context, builder, sig, args):
-        aryty = sig.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(
-            context, builder, aryty, ary, [args[1], args[2]], wraparound=False
-        )
-        i8p = ir.IntType(8).as_pointer()
-        i32 = ir.IntType(32)
-        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
-        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
-        rw, locality, data = ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)
-        builder.call(fn, [builder.bitcast(ptr, i8p), rw, locality, data])
-        return context.get_dummy_value()
-
-    return types.void(arr, i, j), codegen
 
 
 #: bits of the (H, W) uint8 mark array (all zero between calls)
@@ -291,7 +268,7 @@ def run(img, lvl, rms2, floor, bad, k, g, rho, dr, mark, refv, l1, out):
         jpf = min(r + 2, h - 1)  # the band codes' row after next: one line per word
         for jw in range(nw):
             if jw < nw - 1:
-                _prefetch(img, jpf, 8 * jw)
+                prefetch(img, (jpf, 8 * jw))
             x = cw[jw]
             if x == z64:
                 continue

@@ -32,12 +32,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from llvmlite import ir as _ir
 from numba import njit
-from numba import types as _types
 from numba import uint64 as _u
-from numba.core import cgutils as _cgutils
-from numba.extending import intrinsic as _intrinsic
+
+from spotcli.detect._prefetch import prefetch
 
 # spotcli.flags.Flag bits (plain ints for numba)
 _SATURATED = 2
@@ -247,26 +245,6 @@ def _total(buf, lo, n):
 # ------------------------------------------------------------------ cutouts
 
 
-@_intrinsic
-def _prefetch(typingctx, arr, idx):
-    """``llvm.prefetch`` (read, keep in all cache levels) of ``arr``'s element ``idx``
-    (a flat C array): a hint, no load; an address outside the array does not fault.
-    Inlined into the kernel that calls it (no kernel of its own)."""
-    sig = _types.void(arr, idx)
-
-    def codegen(context, builder, signature, args):
-        ary = context.make_array(signature.args[0])(context, builder, args[0])
-        i8p = _ir.IntType(8).as_pointer()
-        ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), i8p)
-        i32 = _ir.IntType(32)
-        fnty = _ir.FunctionType(_ir.VoidType(), [i8p, i32, i32, i32])
-        fn = _cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
-        builder.call(fn, [ptr, _ir.Constant(i32, 0), _ir.Constant(i32, 3), _ir.Constant(i32, 1)])
-        return context.get_dummy_value()
-
-    return sig, codegen
-
-
 @njit(cache=True, inline="always", error_model="numpy")
 def _prefetch_rows(a, lo, n, rows, stride):
     """Prefetch ``rows`` rows of ``n`` elements of the flat array ``a``, the first at
@@ -275,8 +253,8 @@ def _prefetch_rows(a, lo, n, rows, stride):
     for r in range(rows):
         src = lo + r * stride
         for c in range(0, n, step):
-            _prefetch(a, _u(src + c))
-        _prefetch(a, _u(src + n - 1))
+            prefetch(a, _u(src + c))
+        prefetch(a, _u(src + n - 1))
 
 
 #: windows ahead of the one being cut whose frame rows :func:`cut_windows` prefetches

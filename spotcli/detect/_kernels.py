@@ -95,24 +95,32 @@ def flat_nonzero(words, tail):
 
 
 @njit(cache=True)
+def _filter_px(a, b, d, lvl, cl, c, cr):
+    """One pixel of the 3×3 default.conv filter of rows ``a``, ``b``, ``d`` minus
+    ``lvl`` (columns ``cl``, ``c``, ``cr``), products summed in the kernel's
+    row-major order."""
+    k0, k1, k2 = 1.0 / 16.0, 2.0 / 16.0, 4.0 / 16.0
+    return (
+        k0 * (a[cl] - lvl)
+        + k1 * (a[c] - lvl)
+        + k0 * (a[cr] - lvl)
+        + k1 * (b[cl] - lvl)
+        + k2 * (b[c] - lvl)
+        + k1 * (b[cr] - lvl)
+        + k0 * (d[cl] - lvl)
+        + k1 * (d[c] - lvl)
+        + k0 * (d[cr] - lvl)
+    )
+
+
+@njit(cache=True)
 def _smooth_row(a, b, d, lvl, o):
     """``o`` = row ``b`` of the 3×3 default.conv filter of the frame minus ``lvl``,
     ``a``/``d`` the rows above and below (already reflected at the frame's edge),
     border cv2.BORDER_REFLECT, products summed in the kernel's row-major order."""
     w = b.size
     k0, k1, k2 = 1.0 / 16.0, 2.0 / 16.0, 4.0 / 16.0
-    cb = 1 if w > 1 else 0  # column 0: its left neighbour is itself
-    o[0] = (
-        k0 * (a[0] - lvl)
-        + k1 * (a[0] - lvl)
-        + k0 * (a[cb] - lvl)
-        + k1 * (b[0] - lvl)
-        + k2 * (b[0] - lvl)
-        + k1 * (b[cb] - lvl)
-        + k0 * (d[0] - lvl)
-        + k1 * (d[0] - lvl)
-        + k0 * (d[cb] - lvl)
-    )
+    o[0] = _filter_px(a, b, d, lvl, 0, 0, 1 if w > 1 else 0)  # left neighbour: itself
     for c in range(1, w - 1):
         o[c] = (
             k0 * (a[c - 1] - lvl)
@@ -126,18 +134,7 @@ def _smooth_row(a, b, d, lvl, o):
             + k0 * (d[c + 1] - lvl)
         )
     c = w - 1
-    ca = c - 1 if c > 0 else 0
-    o[c] = (
-        k0 * (a[ca] - lvl)
-        + k1 * (a[c] - lvl)
-        + k0 * (a[c] - lvl)
-        + k1 * (b[ca] - lvl)
-        + k2 * (b[c] - lvl)
-        + k1 * (b[c] - lvl)
-        + k0 * (d[ca] - lvl)
-        + k1 * (d[c] - lvl)
-        + k0 * (d[c] - lvl)
-    )
+    o[c] = _filter_px(a, b, d, lvl, c - 1 if c > 0 else 0, c, c)  # right neighbour: itself
 
 
 @njit(cache=True)
@@ -153,24 +150,6 @@ def smooth_subtract(img, lvl, out):
 
 
 _IABS = np.int64(0x7FFFFFFFFFFFFFFF)
-
-
-@njit(cache=True)
-def _filter_px(a, b, d, lvl, cl, c, cr):
-    """One pixel of :func:`_smooth_row` (columns ``cl``, ``c``, ``cr``): the same
-    products summed in the same order."""
-    k0, k1, k2 = 1.0 / 16.0, 2.0 / 16.0, 4.0 / 16.0
-    return (
-        k0 * (a[cl] - lvl)
-        + k1 * (a[c] - lvl)
-        + k0 * (a[cr] - lvl)
-        + k1 * (b[cl] - lvl)
-        + k2 * (b[c] - lvl)
-        + k1 * (b[cr] - lvl)
-        + k0 * (d[cl] - lvl)
-        + k1 * (d[c] - lvl)
-        + k0 * (d[cr] - lvl)
-    )
 
 
 @njit(cache=True)
